@@ -1,0 +1,177 @@
+"""The ``dbstereo`` command. Subcommands import torch only when they need it, so ``dbstereo
+serve`` runs in the torch-free service image."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def _cmd_params(args: argparse.Namespace) -> int:
+    from .complexity import variant_table
+
+    table = variant_table(args.height, args.width)
+    if args.json:
+        print(json.dumps(table))
+        return 0
+    print(f"{'variant':<8}{'params':>14}{'GFLOPs':>10}   at {args.height}x{args.width}, one pair")
+    for name, row in table.items():
+        print(f"{name:<8}{row['params']:>14,}{row['gflops']:>10.2f}")
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    import torch
+
+    from .export import build_manifest, export_onnx
+    from .model import DBStereo
+    from .train import load_model_from_checkpoint
+
+    if bool(args.checkpoint) == bool(args.random_init):
+        print("error: give exactly one of --checkpoint FILE or --random-init", file=sys.stderr)
+        return 2
+    if args.checkpoint:
+        model = load_model_from_checkpoint(args.checkpoint)
+        if args.variant and args.variant != model.cfg.name:
+            print(f"error: checkpoint is variant {model.cfg.name!r}, not {args.variant!r}", file=sys.stderr)
+            return 2
+        training = {"weights": "trained", "checkpoint": Path(args.checkpoint).name}
+    else:
+        if not args.variant:
+            print("error: --random-init needs --variant", file=sys.stderr)
+            return 2
+        torch.manual_seed(args.seed)
+        model = DBStereo(args.variant)
+        training = {"weights": "random-init (not trained: not for serving)"}
+    card = json.loads(Path(args.card).read_text()) if args.card else {}
+    out = Path(args.output)
+    onnx_path = out / "model.onnx"
+    seconds = export_onnx(model, onnx_path)
+    name = args.name or f"dbstereo-{model.cfg.name}"
+    manifest = build_manifest(model, onnx_path, name, args.version, training=card.get("training", training),
+                              metrics=card.get("metrics", {}))
+    manifest.write(out / "model.json")
+    print(json.dumps({"onnx": str(onnx_path), "bytes": onnx_path.stat().st_size, "export_seconds": round(seconds, 1),
+                      "sha256": manifest.sha256, "parameters": manifest.parameters}))
+    return 0
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from .train import TrainConfig, train
+
+    fields = TrainConfig.__dataclass_fields__
+    cfg = TrainConfig(**{k: getattr(args, k) for k in fields if getattr(args, k, None) is not None})
+    last = train(cfg, resume=args.resume, progress=not args.no_progress)
+    print(json.dumps(last))
+    return 0
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .evaluate import evaluate, format_table, write_json
+
+    result = evaluate(args.model, args.data, args.baseline, args.count, args.height, args.width,
+                      args.max_disparity, args.threads, args.split)
+    print(format_table(result["summary"]))
+    if args.json:
+        write_json(result, args.json)
+    return 0
+
+
+def _cmd_preview(args: argparse.Namespace) -> int:
+    from .preview import preview
+
+    print(preview(args.model, args.data, args.output, args.pairs, args.height, args.width, args.max_disparity,
+                  args.split))
+    return 0
+
+
+def _cmd_serve(args: argparse.Namespace) -> int:
+    from service.server import serve
+
+    return serve(host=args.host, port=args.port, model_store=args.model_store)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from .train import TrainConfig
+
+    p = argparse.ArgumentParser(prog="dbstereo", description=__doc__)
+    sub = p.add_subparsers(dest="command", required=True)
+
+    q = sub.add_parser("params", help="parameters and GFLOPs of every variant")
+    q.add_argument("--json", action="store_true")
+    q.add_argument("--height", type=int, default=544)
+    q.add_argument("--width", type=int, default=960)
+    q.set_defaults(func=_cmd_params)
+
+    q = sub.add_parser("export", help="ONNX file + manifest")
+    q.add_argument("--variant", choices=["tiny", "s", "m", "l"])
+    q.add_argument("--checkpoint")
+    q.add_argument("--random-init", action="store_true", help="export untrained weights (tests only)")
+    q.add_argument("--output", required=True)
+    q.add_argument("--name")
+    q.add_argument("--version", default="0.1.0")
+    q.add_argument("--card", help="JSON with 'training' and 'metrics' for the model card")
+    q.add_argument("--seed", type=int, default=0)
+    q.set_defaults(func=_cmd_export)
+
+    d = TrainConfig()
+    q = sub.add_parser("train", help="train a variant (torchrun for several GPUs)")
+    q.add_argument("--variant", default=d.variant, choices=["tiny", "s", "m", "l"])
+    q.add_argument("--data", default=d.data, help="synthetic | sceneflow:PATH | kitti:PATH | middlebury:PATH | "
+                                                  "eth3d:PATH, comma-separated to mix")
+    q.add_argument("--steps", type=int, default=d.steps)
+    q.add_argument("--batch", type=int, default=d.batch, help="per process")
+    q.add_argument("--crop", default=d.crop, help="HxW, or a schedule such as 192x384,256x512@3000")
+    q.add_argument("--out", default=d.out)
+    q.add_argument("--resume", action="store_true")
+    q.add_argument("--lr", type=float, default=d.lr)
+    q.add_argument("--weight-decay", dest="weight_decay", type=float, default=d.weight_decay)
+    q.add_argument("--distribution-weight", dest="distribution_weight", type=float, default=d.distribution_weight)
+    q.add_argument("--max-disparity", dest="max_disparity", type=int, default=d.max_disparity)
+    q.add_argument("--workers", type=int, default=d.workers)
+    q.add_argument("--threads", type=int, default=d.threads)
+    q.add_argument("--seed", type=int, default=d.seed)
+    q.add_argument("--log-every", dest="log_every", type=int, default=d.log_every)
+    q.add_argument("--ckpt-every", dest="ckpt_every", type=int, default=d.ckpt_every)
+    q.add_argument("--no-amp", dest="amp", action="store_false")
+    q.add_argument("--init", default=d.init, help="start from this checkpoint's weights")
+    q.add_argument("--imagenet", default=d.imagenet, help="local MobileNetV2 ImageNet state dict")
+    q.add_argument("--no-progress", action="store_true")
+    q.set_defaults(func=_cmd_train)
+
+    for name, func, helptext in (("evaluate", _cmd_evaluate, "dense metrics (+ SGBM)"),
+                                 ("preview", _cmd_preview, "side-by-side picture")):
+        q = sub.add_parser(name, help=helptext)
+        q.add_argument("--model", required=name == "preview", help="checkpoint .pt, model.onnx or model dir")
+        q.add_argument("--data", default="synthetic")
+        q.add_argument("--split", default="test", choices=["train", "val", "test"])
+        q.add_argument("--count", type=int, default=200, help="synthetic pairs")
+        q.add_argument("--height", type=int, default=384)
+        q.add_argument("--width", type=int, default=768)
+        q.add_argument("--max-disparity", dest="max_disparity", type=int, default=192)
+        if name == "evaluate":
+            q.add_argument("--baseline", choices=["sgbm"])
+            q.add_argument("--threads", type=int, default=0)
+            q.add_argument("--json", help="write summary + per-image results here")
+        else:
+            q.add_argument("--output", required=True)
+            q.add_argument("--pairs", type=int, default=3)
+        q.set_defaults(func=func)
+
+    q = sub.add_parser("serve", help="HTTP service (one uvicorn worker)")
+    q.add_argument("--host")
+    q.add_argument("--port", type=int)
+    q.add_argument("--model-store", dest="model_store")
+    q.set_defaults(func=_cmd_serve)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.func(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

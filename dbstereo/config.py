@@ -1,0 +1,93 @@
+"""Variant configurations: tiny/S/M/L differ only in these numbers, never in code."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+
+@dataclass(frozen=True)
+class VariantConfig:
+    """Every knob that distinguishes one DBStereo variant from another."""
+
+    name: str
+    # MobileNetV2 width multiplier (1.0 = mobilenetv2_100: 24/32/96/160 at 1/4../1/32).
+    backbone_width: float = 1.0
+    # Channels of the upsampling path at 1/16, 1/8 and 1/4 (the 1/4 map feeds the cost volume).
+    feature_channels: tuple[int, int, int] = (96, 64, 48)
+    # Group-wise correlation: number of groups G (feature_channels[2] must divide by it).
+    groups: int = 8
+    max_disparity: int = 192
+    # BGA encoder-decoder: channels and blocks per scale (1/4, 1/8, 1/16).
+    agg_channels: tuple[int, int, int] = (48, 96, 192)
+    agg_blocks: tuple[int, int, int] = (1, 2, 4)
+    # Expansion of the disparity-aggregation (1x1) MLP inside a BGA block.
+    agg_expansion: int = 2
+    # Hidden channels of the context upsampler.
+    upsample_channels: int = 32
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def num_candidates(self) -> int:
+        """D: disparity candidates at 1/4 resolution."""
+        return self.max_disparity // 4
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def with_overrides(self, **kw) -> VariantConfig:
+        return replace(self, **kw)
+
+
+VARIANTS: dict[str, VariantConfig] = {
+    "tiny": VariantConfig(
+        name="tiny",
+        backbone_width=0.5,
+        feature_channels=(64, 48, 32),
+        groups=4,
+        agg_channels=(32, 64, 96),
+        agg_blocks=(1, 1, 2),
+        agg_expansion=2,
+        upsample_channels=24,
+    ),
+    "s": VariantConfig(
+        name="s",
+        backbone_width=1.0,
+        feature_channels=(96, 64, 48),
+        groups=8,
+        agg_channels=(48, 96, 152),
+        agg_blocks=(1, 2, 4),
+        agg_expansion=2,
+        upsample_channels=32,
+    ),
+    "m": VariantConfig(
+        name="m",
+        backbone_width=1.0,
+        feature_channels=(128, 96, 64),
+        groups=16,
+        agg_channels=(128, 256, 384),
+        agg_blocks=(4, 8, 16),
+        agg_expansion=4,
+        upsample_channels=48,
+    ),
+    "l": VariantConfig(
+        name="l",
+        backbone_width=1.0,
+        feature_channels=(160, 128, 96),
+        groups=16,
+        agg_channels=(128, 288, 416),
+        agg_blocks=(8, 16, 32),
+        agg_expansion=4,
+        upsample_channels=64,
+    ),
+}
+
+# Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
+PAPER_PARAMS = {"s": 2.57e6, "m": 30.2e6, "l": 68.49e6}
+
+
+def get_variant(name: str, **overrides) -> VariantConfig:
+    try:
+        cfg = VARIANTS[name.lower()]
+    except KeyError:
+        raise ValueError(f"unknown variant {name!r}; choose from {sorted(VARIANTS)}") from None
+    return cfg.with_overrides(**overrides) if overrides else cfg

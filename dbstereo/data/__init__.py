@@ -1,0 +1,1 @@
+"""Stereo data: the procedural generator, loaders for datasets on disk, one dataset interface."""

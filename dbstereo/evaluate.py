@@ -1,0 +1,109 @@
+"""Dense evaluation of a checkpoint or an ONNX model, optionally next to SGBM on the same pairs."""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+
+from .data.datasets import parse_spec
+from .metrics import METRIC_NAMES, gt_valid, mean_metrics, stereo_metrics
+from .onnx_runner import OnnxStereo, pad_to, padded_size, to_float_rgb
+from .sgbm import fill_holes, sgbm_disparity
+
+Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def load_predictor(path: str | Path, threads: int = 0) -> tuple[Predictor, str]:
+    """An ONNX file/model directory runs through onnxruntime (as served); a .pt checkpoint
+    runs through PyTorch with the same padding."""
+    path = Path(path)
+    if path.suffix == ".onnx" or (path.is_dir() and (path / "model.json").exists()):
+        runner = OnnxStereo(path, intra_threads=threads)
+        return runner.predict, f"{runner.manifest.name} (onnx)"
+    import torch
+
+    from .model import DIVISOR
+    from .train import load_model_from_checkpoint
+
+    model = load_model_from_checkpoint(path).eval()
+    if threads:
+        torch.set_num_threads(threads)
+
+    def predict(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        lt, rt = to_float_rgb(left), to_float_rgb(right)
+        h, w = lt.shape[1:]
+        ph, pw = padded_size(h, w, DIVISOR)
+        with torch.no_grad():
+            out = model(torch.from_numpy(pad_to(lt, ph, pw))[None], torch.from_numpy(pad_to(rt, ph, pw))[None])
+        return out["disp_final"][0, :h, :w].numpy()
+
+    return predict, f"{path.name} (checkpoint)"
+
+
+def evaluate(
+    model: str | None,
+    data: str,
+    baseline: str | None = None,
+    count: int = 200,
+    height: int = 384,
+    width: int = 768,
+    max_disparity: int = 192,
+    threads: int = 0,
+    split: str = "test",
+) -> dict:
+    sources = parse_spec(data, split=split, count=count, height=height, width=width, max_disparity=max_disparity)
+    predict, label = load_predictor(model, threads) if model else (None, None)
+    rows: list[dict] = []
+    t_model = t_sgbm = 0.0
+    for src in sources:
+        for i in range(len(src)):
+            s = src[i]
+            gt, valid = s["disparity"], s["valid"]
+            row: dict = {"source": src.name, "index": i}
+            if predict:
+                t0 = time.perf_counter()
+                pred = predict(s["left"], s["right"])
+                t_model += time.perf_counter() - t0
+                row["model"] = stereo_metrics(pred, gt, max_disparity, valid)
+            if baseline == "sgbm":
+                ok = gt_valid(gt, max_disparity, valid)
+                nd = int(np.ceil(gt[ok].max() / 16) * 16) if ok.any() else 64
+                t0 = time.perf_counter()
+                raw = sgbm_disparity(s["left"], s["right"], nd)
+                t_sgbm += time.perf_counter() - t0
+                row["sgbm_holes"] = stereo_metrics(raw, gt, max_disparity, valid)
+                row["sgbm_filled"] = stereo_metrics(fill_holes(raw), gt, max_disparity, valid)
+                row["sgbm_density"] = float(np.isfinite(raw)[ok].mean() * 100)
+            rows.append(row)
+    n = len(rows)
+    summary: dict = {"pairs": n, "data": data, "split": split, "size": [height, width], "max_disparity": max_disparity}
+    if predict:
+        summary["model"] = {"name": label, **mean_metrics(r["model"] for r in rows), "seconds_per_pair": t_model / n}
+    if baseline == "sgbm":
+        summary["sgbm_holes"] = mean_metrics(r["sgbm_holes"] for r in rows)
+        summary["sgbm_filled"] = mean_metrics(r["sgbm_filled"] for r in rows)
+        summary["sgbm_density_percent"] = float(np.mean([r["sgbm_density"] for r in rows]))
+        summary["sgbm_seconds_per_pair"] = t_sgbm / n
+    return {"summary": summary, "per_image": rows}
+
+
+def format_table(summary: dict) -> str:
+    head = f"{'method':<34}" + "".join(f"{k:>9}" for k in METRIC_NAMES)
+    lines = [head, "-" * len(head)]
+    for key, title in (("model", None), ("sgbm_holes", "SGBM 3-way (holes = errors)"),
+                       ("sgbm_filled", "SGBM 3-way (holes filled)")):
+        if key in summary:
+            m = summary[key]
+            name = title or m.get("name", "model")
+            lines.append(f"{name:<34}" + "".join(f"{m[k]:>9.3f}" for k in METRIC_NAMES))
+    lines.append(f"pairs: {summary['pairs']}  data: {summary['data']} ({summary['split']})  "
+                 f"size: {summary['size'][0]}x{summary['size'][1]}  EPE in px, others in %")
+    return "\n".join(lines)
+
+
+def write_json(result: dict, path: str | Path) -> None:
+    Path(path).write_text(json.dumps(result, indent=1) + "\n")

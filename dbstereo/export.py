@@ -1,0 +1,93 @@
+"""ONNX export: a plain-tensor wrapper (left, right) -> disparity (B, H, W), one file, opset 18,
+dynamic batch/height/width, plus the manifest the service reads."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from .manifest import Manifest, sha256_of
+from .model import DIVISOR, IMAGENET_MEAN, IMAGENET_STD, DBStereo, count_parameters
+
+OPSET = 18
+
+
+class DisparityOnly(nn.Module):
+    """What the graph computes: the final disparity, nothing else (no dicts, no logits)."""
+
+    def __init__(self, model: DBStereo) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        return self.model(left, right)["disp_final"]
+
+
+def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 512)) -> float:
+    """Write ``path``; returns the export wall time in seconds."""
+    from torch.export import Dim
+
+    model = model.eval()
+    wrapper = DisparityOnly(model).eval()
+    h, w = sample_hw
+    x = torch.rand(2, 3, h, w)
+    batch = Dim("batch", min=1, max=64)
+    hq = Dim("hq", min=2, max=256)
+    wq = Dim("wq", min=2, max=256)
+    spec = {0: batch, 2: DIVISOR * hq, 3: DIVISOR * wq}
+    path.parent.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    with torch.no_grad():
+        torch.onnx.export(
+            wrapper,
+            (x, x.clone()),
+            str(path),
+            input_names=["left", "right"],
+            output_names=["disparity"],
+            dynamic_shapes={"left": spec, "right": spec},
+            opset_version=OPSET,
+            dynamo=True,
+            external_data=False,
+            verbose=False,
+        )
+    return time.perf_counter() - t0
+
+
+def build_manifest(
+    model: DBStereo,
+    onnx_path: Path,
+    name: str,
+    version: str,
+    training: dict | None = None,
+    metrics: dict | None = None,
+) -> Manifest:
+    cfg = model.cfg
+    return Manifest(
+        name=name,
+        version=version,
+        variant=cfg.name,
+        file=onnx_path.name,
+        sha256=sha256_of(onnx_path),
+        opset=OPSET,
+        parameters=count_parameters(model),
+        divisor=DIVISOR,
+        max_disparity=cfg.max_disparity,
+        inputs=[
+            {
+                "name": n,
+                "layout": "NCHW",
+                "dtype": "float32",
+                "color": "RGB",
+                "value_range": [0.0, 1.0],
+                "normalization": {"mean": list(IMAGENET_MEAN), "std": list(IMAGENET_STD), "applied": "in_graph"},
+            }
+            for n in ("left", "right")
+        ],
+        output={"name": "disparity", "layout": "NHW", "dtype": "float32", "unit": "pixel"},
+        config=cfg.to_dict(),
+        training=training or {"weights": "random-init"},
+        metrics=metrics or {},
+    )

@@ -1,0 +1,36 @@
+"""Training losses. The model's ``loss`` method combines these with the paper's weights."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+
+def valid_mask(gt: torch.Tensor, max_disparity: float) -> torch.Tensor:
+    """Pixels that supervise: finite and 0 < gt < max_disparity."""
+    return torch.isfinite(gt) & (gt > 0) & (gt < max_disparity)
+
+
+def masked_smooth_l1(pred: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    if not mask.any():
+        return pred.sum() * 0.0
+    return F.smooth_l1_loss(pred[mask], gt[mask], reduction="mean")
+
+
+def distribution_loss(logits: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
+    """Cross-entropy of the 1/4-resolution candidate distribution against a narrow Gaussian
+    around the ground truth (the unimodality prior): a direct signal that speeds convergence.
+
+    logits: (B, D, h, w); gt and mask at full resolution (B, H, W).
+    """
+    d = logits.shape[1]
+    h, w = logits.shape[-2:]
+    stride = gt.shape[-1] // w
+    gt4 = gt[:, stride // 2 :: stride, stride // 2 :: stride][:, :h, :w] / stride
+    m4 = mask[:, stride // 2 :: stride, stride // 2 :: stride][:, :h, :w]
+    if not m4.any():
+        return logits.sum() * 0.0
+    cand = torch.arange(d, dtype=logits.dtype, device=logits.device).view(1, d, 1, 1)
+    target = torch.softmax(-((cand - torch.nan_to_num(gt4, 0.0).unsqueeze(1)) ** 2) / (2 * sigma**2), dim=1)
+    nll = -(target * torch.log_softmax(logits, dim=1)).sum(dim=1)
+    return nll[m4].mean()

@@ -1,0 +1,59 @@
+"""The model contract between export and serving: one JSON file beside each ONNX file.
+
+Torch-free on purpose: the service validates manifests with this same class.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel, ConfigDict, Field
+
+MANIFEST_SCHEMA = 1
+
+
+class Manifest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    schema_version: int = MANIFEST_SCHEMA
+    name: str = Field(pattern=r"^[a-z0-9][a-z0-9._-]*$")
+    version: str
+    variant: str
+    file: str = "model.onnx"
+    sha256: str = Field(pattern=r"^[0-9a-f]{64}$")
+    opset: int
+    parameters: int
+    divisor: int = Field(gt=0)
+    max_disparity: int = Field(gt=0)
+    inputs: list[dict[str, Any]]
+    output: dict[str, Any]
+    config: dict[str, Any] = {}
+    training: dict[str, Any] = {}
+    metrics: dict[str, Any] = {}
+
+    @property
+    def input_names(self) -> list[str]:
+        return [i["name"] for i in self.inputs]
+
+    @property
+    def value_range(self) -> tuple[float, float]:
+        lo, hi = self.inputs[0].get("value_range", [0.0, 1.0])
+        return float(lo), float(hi)
+
+    def write(self, path: Path) -> None:
+        path.write_text(json.dumps(self.model_dump(), indent=2) + "\n")
+
+    @classmethod
+    def read(cls, path: Path) -> Manifest:
+        return cls.model_validate_json(Path(path).read_text())
+
+
+def sha256_of(path: Path, chunk: int = 1 << 20) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while block := f.read(chunk):
+            h.update(block)
+    return h.hexdigest()

@@ -1,0 +1,100 @@
+"""DBStereo: features -> group-wise cost volume -> Channel2Disp -> BGA -> soft-argmin ->
+bilinear (initial) and context (final) upsampling. Returns a dict and owns its loss."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .aggregation import BGAAggregation
+from .backbone import FeatureExtractor
+from .config import VariantConfig, get_variant
+from .cost_volume import channel2disp, groupwise_correlation
+from .loss import distribution_loss, masked_smooth_l1, valid_mask
+from .regression import soft_argmin
+from .upsampling import ContextUpsampler, bilinear_upsample
+
+# Inputs are RGB in [0, 1]; ImageNet normalisation happens inside the network (and the graph).
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+DIVISOR = 32
+
+
+class DBStereo(nn.Module):
+    def __init__(self, cfg: VariantConfig | str = "tiny") -> None:
+        super().__init__()
+        self.cfg = get_variant(cfg) if isinstance(cfg, str) else cfg
+        c = self.cfg
+        if c.max_disparity % 4:
+            raise ValueError("max_disparity must be a multiple of 4")
+        self.features = FeatureExtractor(c.backbone_width, c.feature_channels)
+        f4, f8, f16 = self.features.out_channels
+        if f4 % c.groups:
+            raise ValueError(f"feature_channels[2]={f4} is not divisible by groups={c.groups}")
+        self.aggregation = BGAAggregation(
+            in_channels=c.groups * c.num_candidates,
+            candidates=c.num_candidates,
+            channels=c.agg_channels,
+            blocks=c.agg_blocks,
+            expansion=c.agg_expansion,
+            feature_channels=(f4, f8, f16),
+        )
+        self.upsampler = ContextUpsampler(f4, c.upsample_channels)
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor]:
+        """left, right: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32.
+
+        Returns disparities in full-resolution pixels: ``disp_init`` and ``disp_final`` (B, H, W),
+        ``logits`` (B, D, H/4, W/4) for the distribution loss.
+        """
+        if not torch.compiler.is_exporting():
+            check_input_shapes(left, right)
+        b = left.shape[0]
+        images = (torch.cat([left, right], dim=0) - self.mean) / self.std
+        f4, f8, f16 = self.features(images)
+        volume = groupwise_correlation(f4[:b], f4[b:], self.cfg.groups, self.cfg.num_candidates)
+        logits = self.aggregation(channel2disp(volume), f4[:b], f8[:b], f16[:b])
+        disp4 = soft_argmin(logits)
+        size = (left.shape[-2], left.shape[-1])
+        init = bilinear_upsample(disp4, size)
+        final = self.upsampler(disp4, f4[:b], images[:b])
+        return {"disp_init": init.squeeze(1), "disp_final": final.squeeze(1), "logits": logits}
+
+    def loss(
+        self,
+        outputs: dict[str, torch.Tensor],
+        gt: torch.Tensor,
+        mask: torch.Tensor | None = None,
+        distribution_weight: float = 0.0,
+    ) -> dict[str, torch.Tensor]:
+        """0.3 * SmoothL1(init) + 1.0 * SmoothL1(final) on 0 < gt < max_disparity, plus an
+        optional cross-entropy on the 1/4 distribution (``distribution_weight``)."""
+        valid = valid_mask(gt, self.cfg.max_disparity)
+        if mask is not None:
+            valid = valid & mask
+        gt_safe = torch.nan_to_num(gt, nan=0.0, posinf=0.0, neginf=0.0)
+        l_init = masked_smooth_l1(outputs["disp_init"], gt_safe, valid)
+        l_final = masked_smooth_l1(outputs["disp_final"], gt_safe, valid)
+        total = 0.3 * l_init + 1.0 * l_final
+        terms = {"init": l_init.detach(), "final": l_final.detach()}
+        if distribution_weight > 0:
+            l_dist = distribution_loss(outputs["logits"], gt_safe, valid)
+            total = total + distribution_weight * l_dist
+            terms["distribution"] = l_dist.detach()
+        return {"loss": total, **terms}
+
+
+def check_input_shapes(left: torch.Tensor, right: torch.Tensor) -> None:
+    if left.dim() != 4 or left.shape[1] != 3:
+        raise ValueError(f"expected (B, 3, H, W) images, got {tuple(left.shape)}")
+    if left.shape != right.shape:
+        raise ValueError(f"left {tuple(left.shape)} and right {tuple(right.shape)} differ")
+    h, w = left.shape[-2:]
+    if h % DIVISOR or w % DIVISOR:
+        raise ValueError(f"height and width must be multiples of {DIVISOR}, got {h}x{w}; pad first")
+
+
+def count_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

@@ -1,0 +1,80 @@
+"""Run an exported model through onnxruntime exactly as the service does: images to float RGB
+in the manifest's value range, replicate-pad to the divisor, run, crop back. Torch-free."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .manifest import Manifest
+
+
+def to_float_rgb(img: np.ndarray) -> np.ndarray:
+    """(H, W), (H, W, 1|3|4) uint8/uint16/float -> (3, H, W) float32 in [0, 1] (RGB order kept)."""
+    if img.ndim == 2:
+        img = img[..., None]
+    if img.ndim != 3 or img.shape[2] not in (1, 3, 4):
+        raise ValueError(f"unsupported image shape {img.shape}")
+    if img.dtype == np.uint8:
+        scale = 1.0 / 255.0
+    elif img.dtype == np.uint16:
+        scale = 1.0 / 65535.0
+    elif np.issubdtype(img.dtype, np.floating):
+        scale = 1.0
+    else:
+        raise ValueError(f"unsupported image dtype {img.dtype}")
+    img = img[..., :3] if img.shape[2] == 4 else img
+    chw = np.transpose(img, (2, 0, 1)).astype(np.float32) * np.float32(scale)
+    if chw.shape[0] == 1:
+        chw = np.repeat(chw, 3, axis=0)
+    return np.ascontiguousarray(chw)
+
+
+def padded_size(height: int, width: int, divisor: int) -> tuple[int, int]:
+    return -(-height // divisor) * divisor, -(-width // divisor) * divisor
+
+
+def pad_to(chw: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Replicate-pad (C, h, w) at the bottom and right to (C, height, width)."""
+    _, h, w = chw.shape
+    if (h, w) == (height, width):
+        return chw
+    return np.pad(chw, ((0, 0), (0, height - h), (0, width - w)), mode="edge")
+
+
+def make_session(path: str | Path, providers: list[str] | None = None, intra_threads: int = 0):
+    import onnxruntime as ort
+
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = intra_threads
+    opts.inter_op_num_threads = 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    return ort.InferenceSession(str(path), sess_options=opts, providers=providers or ["CPUExecutionProvider"])
+
+
+class OnnxStereo:
+    """A model directory (model.onnx + model.json) ready to predict one pair at a time."""
+
+    def __init__(self, model_dir: str | Path, providers: list[str] | None = None, intra_threads: int = 0) -> None:
+        model_dir = Path(model_dir)
+        if model_dir.suffix == ".onnx":
+            model_dir = model_dir.parent
+        self.manifest = Manifest.read(model_dir / "model.json")
+        self.session = make_session(model_dir / self.manifest.file, providers, intra_threads)
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """left, right: (H, W[, C]) images -> (H, W) float32 disparity in pixels."""
+        lo, hi = self.manifest.value_range
+        lt, rt = to_float_rgb(left), to_float_rgb(right)
+        if lt.shape != rt.shape:
+            raise ValueError(f"left {lt.shape[1:]} and right {rt.shape[1:]} differ")
+        h, w = lt.shape[1:]
+        ph, pw = padded_size(h, w, self.manifest.divisor)
+        feed = {
+            name: (pad_to(x, ph, pw) * np.float32(hi - lo) + np.float32(lo))[None]
+            for name, x in zip(self.manifest.input_names, (lt, rt), strict=True)
+        }
+        out = self.session.run([self.manifest.output["name"]], feed)[0]
+        return out[0, :h, :w]

@@ -1,0 +1,259 @@
+"""Training: AdamW + OneCycle, gradient clipping, AMP on CUDA, checkpoints with exact resume,
+JSONL log, and DistributedDataParallel under torchrun (gloo on CPU, NCCL on GPU).
+
+Determinism: the sample at global index i depends only on (seed, i), and step s consumes the
+indices s*B*world .. (s+1)*B*world-1, so a resumed run sees exactly the batches it would have.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from .config import get_variant
+from .data.datasets import SyntheticSplit, parse_spec, random_crop
+from .data.synthetic import SceneSpec
+from .model import DBStereo
+
+
+@dataclass
+class TrainConfig:
+    variant: str = "tiny"
+    data: str = "synthetic"
+    steps: int = 1000
+    batch: int = 4
+    crop: str = "256x512"  # "HxW" or a schedule "192x384,256x512@3000"
+    out: str = "runs/tiny"
+    lr: float = 2e-3
+    weight_decay: float = 1e-5
+    pct_start: float = 0.05
+    clip: float = 1.0
+    distribution_weight: float = 0.5
+    max_disparity: int = 192
+    workers: int = 1
+    threads: int = 0
+    seed: int = 0
+    log_every: int = 10
+    ckpt_every: int = 200
+    amp: bool = True
+    init: str = ""  # optional checkpoint whose weights start the run (fine-tuning)
+    imagenet: str = ""  # optional local MobileNetV2 ImageNet state dict for the backbone
+
+
+def parse_crop_schedule(text: str) -> list[tuple[int, int, int]]:
+    """'192x384,256x512@3000' -> [(0, 192, 384), (3000, 256, 512)]."""
+    out = []
+    for i, part in enumerate(p.strip() for p in text.split(",")):
+        size, _, start = part.partition("@")
+        h, _, w = size.lower().partition("x")
+        step = int(start) if start else 0
+        if i == 0 and step:
+            raise ValueError("the first crop starts at step 0")
+        h, w = int(h), int(w)
+        if h % 32 or w % 32:
+            raise ValueError(f"crop {h}x{w}: height and width must be multiples of 32")
+        out.append((step, h, w))
+    return sorted(out)
+
+
+def crop_at(schedule: list[tuple[int, int, int]], step: int) -> tuple[int, int]:
+    h, w = schedule[0][1:]
+    for start, hh, ww in schedule:
+        if step >= start:
+            h, w = hh, ww
+    return h, w
+
+
+class TrainStream(Dataset):
+    """Global index -> training sample (tensors), reproducible from (seed, index)."""
+
+    def __init__(self, spec: str, schedule, global_batch: int, max_disparity: int, seed: int) -> None:
+        self.sources = parse_spec(spec, split="train", max_disparity=max_disparity)
+        self.schedule, self.global_batch = schedule, global_batch
+        self.max_disparity, self.seed = max_disparity, seed
+
+    def __len__(self) -> int:
+        return 2**62
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        h, w = crop_at(self.schedule, index // self.global_batch)
+        rng = np.random.default_rng([self.seed, index])
+        src = self.sources[int(rng.integers(len(self.sources)))]
+        if isinstance(src, SyntheticSplit):
+            s = src.sample(index, SceneSpec(h, w, self.max_disparity))
+        else:
+            s = random_crop(src[int(rng.integers(len(src)))], rng, h, w)
+        to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
+        return {
+            "left": to_t(s["left"]).permute(2, 0, 1).float() / 255.0,
+            "right": to_t(s["right"]).permute(2, 0, 1).float() / 255.0,
+            "disparity": to_t(np.nan_to_num(s["disparity"], nan=0.0, posinf=0.0, neginf=0.0)),
+            "valid": to_t(s["valid"]),
+        }
+
+
+class StepSampler(Sampler[int]):
+    """Indices for steps [start, steps) of this rank, in order."""
+
+    def __init__(self, start: int, steps: int, batch: int, rank: int, world: int) -> None:
+        self.start, self.steps, self.batch, self.rank, self.world = start, steps, batch, rank, world
+
+    def __len__(self) -> int:
+        return (self.steps - self.start) * self.batch
+
+    def __iter__(self):
+        gb = self.batch * self.world
+        for s in range(self.start, self.steps):
+            base = s * gb + self.rank * self.batch
+            yield from range(base, base + self.batch)
+
+
+def _save_atomic(obj: dict, path: Path) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def load_model_from_checkpoint(path: str | Path, map_location: str = "cpu") -> DBStereo:
+    ckpt = torch.load(path, map_location=map_location, weights_only=False)
+    saved = {k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"].items() if k != "name"}
+    cfg = get_variant(ckpt["config"]["name"], **saved)
+    model = DBStereo(cfg)
+    model.load_state_dict(ckpt["model"])
+    return model
+
+
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = torch.cuda.is_available()
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if use_cuda else "gloo")
+    device = torch.device(f"cuda:{local_rank}" if use_cuda else "cpu")
+    if use_cuda:
+        torch.cuda.set_device(device)
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+
+    out = Path(cfg.out)
+    ckpt_path = out / "checkpoint.pt"
+    state = None
+    if resume and ckpt_path.exists():
+        state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
+        saved = state["train_config"]
+        for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr"):
+            if saved[key] != getattr(cfg, key):
+                raise ValueError(f"--resume with a different {key}: checkpoint has {saved[key]!r}")
+    schedule = parse_crop_schedule(cfg.crop)
+    model = DBStereo(get_variant(cfg.variant, max_disparity=cfg.max_disparity))
+    if state is None and cfg.init:
+        init = torch.load(cfg.init, map_location="cpu", weights_only=False)
+        model.load_state_dict(init["model"])
+    if state is None and cfg.imagenet:
+        model.features.backbone.load_imagenet(cfg.imagenet)
+    model.to(device)
+    ddp = model
+    if world > 1:
+        ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if use_cuda else None)
+
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=cfg.pct_start, anneal_strategy="cos",
+        div_factor=10.0, final_div_factor=100.0,
+    )
+    amp = cfg.amp and use_cuda
+    scaler = torch.amp.GradScaler("cuda", enabled=amp)
+    start = 0
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        scaler.load_state_dict(state["scaler"])
+        start = state["step"]
+
+    stream = TrainStream(cfg.data, schedule, cfg.batch * world, cfg.max_disparity, cfg.seed)
+    loader = DataLoader(
+        stream, batch_size=cfg.batch, sampler=StepSampler(start, cfg.steps, cfg.batch, rank, world),
+        num_workers=cfg.workers, pin_memory=use_cuda, persistent_workers=False,
+        prefetch_factor=4 if cfg.workers else None,
+    )
+    is_main = rank == 0
+    if is_main:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / "train_config.json").write_text(json.dumps(asdict(cfg), indent=2))
+    log = open(out / "log.jsonl", "a") if is_main else None
+    bar = None
+    if is_main and progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=start, dynamic_ncols=True, mininterval=2.0)
+
+    def checkpoint(step: int, elapsed: float) -> None:
+        if is_main:
+            _save_atomic({
+                "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                "scaler": scaler.state_dict(), "step": step, "config": model.cfg.to_dict(),
+                "train_config": asdict(cfg), "elapsed_s": elapsed,
+            }, ckpt_path)
+
+    model.train()
+    step, last = start, {}
+    t_prev, wait = time.perf_counter(), 0.0
+    elapsed0 = state.get("elapsed_s", 0.0) if state else 0.0
+    t_start = time.perf_counter()
+    for batch in loader:
+        t_data = time.perf_counter()
+        wait += t_data - t_prev
+        left, right = batch["left"].to(device, non_blocking=True), batch["right"].to(device, non_blocking=True)
+        gt, valid = batch["disparity"].to(device), batch["valid"].to(device)
+        with torch.autocast(device.type, dtype=torch.bfloat16 if use_cuda else torch.float32, enabled=amp):
+            outputs = ddp(left, right)
+        outputs = {k: v.float() for k, v in outputs.items()}
+        losses = model.loss(outputs, gt, valid, distribution_weight=cfg.distribution_weight)
+        opt.zero_grad(set_to_none=True)
+        scaler.scale(losses["loss"]).backward()
+        scaler.unscale_(opt)
+        gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.clip)
+        scaler.step(opt)
+        scaler.update()
+        sched.step()
+        step += 1
+        t_prev = time.perf_counter()
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            with torch.no_grad():
+                m = (gt > 0) & (gt < cfg.max_disparity) & valid
+                epe = (outputs["disp_final"] - gt).abs()[m].mean().item() if m.any() else math.nan
+            last = {
+                "step": step, "loss": round(losses["loss"].item(), 5), "epe": round(epe, 4),
+                "lr": sched.get_last_lr()[0], "grad_norm": round(float(gnorm), 4),
+                "crop": list(crop_at(schedule, step - 1)),
+                "elapsed_s": round(elapsed0 + t_prev - t_start, 1), "data_wait_s": round(wait, 2),
+            }
+            if log:
+                log.write(json.dumps(last) + "\n")
+                log.flush()
+            if bar:
+                bar.set_postfix(loss=last["loss"], epe=last["epe"])
+        if bar:
+            bar.update(1)
+        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+            checkpoint(step, elapsed0 + time.perf_counter() - t_start)
+    if bar:
+        bar.close()
+    if log:
+        log.close()
+    if world > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return last

@@ -1,0 +1,146 @@
+"""The network, its variants, and the ONNX export (issue: DBStereo network in PyTorch)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+
+from dbstereo.config import PAPER_PARAMS, VARIANTS
+from dbstereo.cost_volume import channel2disp, groupwise_correlation
+from dbstereo.model import DBStereo, count_parameters
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_parameter_counts(name):
+    with torch.device("meta"):
+        n = count_parameters(DBStereo(name))
+    if name == "tiny":
+        assert n < 1_000_000
+    else:
+        assert abs(n - PAPER_PARAMS[name]) / PAPER_PARAMS[name] <= 0.10, n
+
+
+def test_params_cli_json(capsys):
+    from dbstereo.cli import main
+
+    assert main(["params", "--json"]) == 0
+    table = json.loads(capsys.readouterr().out)
+    assert set(table) == {"tiny", "s", "m", "l"}
+    assert table["tiny"]["params"] < table["s"]["params"] < table["m"]["params"] < table["l"]["params"]
+    assert all(row["gflops"] > 0 for row in table.values())
+    assert table["l"]["gflops"] > table["s"]["gflops"]
+
+
+def test_groupwise_correlation_matches_definition():
+    torch.manual_seed(0)
+    left, right = torch.randn(1, 8, 4, 12), torch.randn(1, 8, 4, 12)
+    vol = groupwise_correlation(left, right, groups=2, candidates=5)
+    assert vol.shape == (1, 2, 5, 4, 12)
+    for d in (0, 3):
+        for x in (0, 2, 7, 11):
+            for g in range(2):
+                ch = slice(4 * g, 4 * g + 4)
+                want = (left[0, ch, :, x] * right[0, ch, :, x - d]).mean(0) if x - d >= 0 else torch.zeros(4)
+                torch.testing.assert_close(vol[0, g, d, :, x], want)
+    flat = channel2disp(vol)
+    assert flat.shape == (1, 10, 4, 12)
+    torch.testing.assert_close(flat[:, 5 + 3], vol[:, 1, 3])
+
+
+def test_forward_shapes_and_divisor_error():
+    model = DBStereo("tiny").eval()
+    x = torch.rand(2, 3, 64, 96)
+    with torch.no_grad():
+        out = model(x, x)
+    assert out["disp_final"].shape == (2, 64, 96)
+    assert out["disp_init"].shape == (2, 64, 96)
+    assert out["logits"].shape == (2, 48, 16, 24)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        model(torch.rand(1, 3, 60, 96), torch.rand(1, 3, 60, 96))
+    with pytest.raises(ValueError, match="differ"):
+        model(torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 128))
+
+
+def test_loss_weights_and_mask():
+    model = DBStereo("tiny")
+    gt = torch.full((1, 8, 8), 10.0)
+    gt[0, 0, 0] = 0.0  # invalid: must not count
+    gt[0, 0, 1] = 500.0  # beyond max disparity: must not count
+    outputs = {"disp_init": torch.full((1, 8, 8), 12.0), "disp_final": torch.full((1, 8, 8), 10.5),
+               "logits": torch.zeros(1, 48, 2, 2)}
+    losses = model.loss(outputs, gt)
+    assert losses["init"].item() == pytest.approx(1.5)  # smooth L1 of 2
+    assert losses["final"].item() == pytest.approx(0.125)  # 0.5 * 0.5^2
+    assert losses["loss"].item() == pytest.approx(0.3 * 1.5 + 0.125)
+
+
+def test_onnx_graph_is_clean_and_dynamic(tiny_export):
+    _, out = tiny_export
+    graph = onnx.load(str(out / "model.onnx")).graph
+    ops = {n.op_type for n in graph.node}
+    assert not ops & {"ScatterND", "NonZero", "Loop", "TopK"}, ops
+    assert [i.name for i in graph.input] == ["left", "right"]
+    assert [o.name for o in graph.output] == ["disparity"]
+    dims = graph.input[0].type.tensor_type.shape.dim
+    assert dims[0].dim_param and dims[2].dim_param and dims[3].dim_param
+    assert dims[1].dim_value == 3
+    odims = graph.output[0].type.tensor_type.shape.dim
+    assert len(odims) == 3 and all(d.dim_param for d in odims)
+    model = onnx.load(str(out / "model.onnx"))
+    assert any(o.domain in ("", "ai.onnx") and o.version == 18 for o in model.opset_import)
+
+
+@pytest.mark.parametrize("hw", [(128, 256), (192, 320)])
+def test_onnx_parity(tiny_export, hw):
+    model, out = tiny_export
+    sess = ort.InferenceSession(str(out / "model.onnx"), providers=["CPUExecutionProvider"])
+    g = torch.Generator().manual_seed(hw[0])
+    left = torch.rand(2, 3, *hw, generator=g)
+    right = torch.roll(left, shifts=-7, dims=3) * 0.9 + 0.05 * torch.rand(2, 3, *hw, generator=g)
+    with torch.no_grad():
+        ref = model(left, right)["disp_final"].numpy()
+    got = sess.run(None, {"left": left.numpy(), "right": right.numpy()})[0]
+    assert got.shape == (2, *hw)
+    assert ref.std() > 0.5, "weights without spread would make this comparison vacuous"
+    assert np.abs(got - ref).max() < 1e-3
+
+
+def test_manifest_matches_file(tiny_export):
+    from dbstereo.manifest import Manifest, sha256_of
+
+    _, out = tiny_export
+    m = Manifest.read(out / "model.json")
+    assert m.sha256 == sha256_of(out / "model.onnx")
+    assert m.divisor == 32 and m.max_disparity == 192 and m.opset == 18
+    assert m.input_names == ["left", "right"] and m.output["unit"] == "pixel"
+    assert m.inputs[0]["value_range"] == [0.0, 1.0]
+    assert m.parameters == count_parameters(DBStereo("tiny"))
+
+
+def test_export_refuses_random_weights_by_default(tmp_path, capsys):
+    from dbstereo.cli import main
+
+    assert main(["export", "--variant", "tiny", "--output", str(tmp_path)]) == 2
+    assert "--random-init" in capsys.readouterr().err
+    assert not (tmp_path / "model.onnx").exists()
+
+
+def test_imagenet_state_dict_loads_into_backbone(tmp_path):
+    from dbstereo.backbone import MobileNetV2
+
+    src = MobileNetV2(1.0)
+    state = {f"features.{k.removeprefix('features.')}": v + 1.0 for k, v in src.state_dict().items()
+             if v.dtype.is_floating_point}
+    state["classifier.1.weight"] = torch.zeros(1000, 1280)  # a classifier head is ignored
+    path = tmp_path / "mobilenet_v2.pth"
+    torch.save(state, path)
+    dst = MobileNetV2(1.0)
+    assert dst.load_imagenet(path) == len(state) - 1
+    torch.testing.assert_close(dst.features[3].conv[1][0].weight, state["features.3.conv.1.0.weight"])
+    with pytest.raises(ValueError, match="checkpoint"):
+        MobileNetV2(0.5).load_imagenet(path)
