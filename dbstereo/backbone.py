@@ -100,11 +100,13 @@ class MobileNetV2(nn.Module):
 
 
 class UpBlock(nn.Module):
-    """Upsample the coarse map x2, concatenate the skip, fuse with two 3x3 convs."""
+    """Upsample the coarse map x2, concatenate the skip, fuse with two 3x3 convs. ``linear``
+    leaves the last conv without activation: signed features correlate far better than
+    ReLU6-clipped ones, which are all positive."""
 
-    def __init__(self, cin: int, cskip: int, cout: int) -> None:
+    def __init__(self, cin: int, cskip: int, cout: int, linear: bool = False) -> None:
         super().__init__()
-        self.fuse = nn.Sequential(ConvBNAct(cin + cskip, cout), ConvBNAct(cout, cout))
+        self.fuse = nn.Sequential(ConvBNAct(cin + cskip, cout), ConvBNAct(cout, cout, act=not linear))
 
     def forward(self, coarse: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
         up = F.interpolate(coarse, size=skip.shape[-2:], mode="bilinear", align_corners=False)
@@ -121,7 +123,7 @@ class FeatureExtractor(nn.Module):
         f16, f8, f4 = channels
         self.up16 = UpBlock(c32, c16, f16)
         self.up8 = UpBlock(f16, c8, f8)
-        self.up4 = UpBlock(f8, c4, f4)
+        self.up4 = UpBlock(f8, c4, f4, linear=True)
         self.out_channels = (f4, f8, f16)
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:

@@ -22,6 +22,8 @@ class VariantConfig:
     agg_blocks: tuple[int, int, int] = (1, 2, 4)
     # Expansion of the disparity-aggregation (1x1) MLP inside a BGA block.
     agg_expansion: int = 2
+    # L2-normalise each feature group before correlating (cosine similarity per group).
+    normalize_features: bool = True
     # Hidden channels of the context upsampler.
     upsample_channels: int = 32
     extra: dict = field(default_factory=dict)

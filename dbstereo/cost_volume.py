@@ -10,6 +10,15 @@ import torch
 import torch.nn.functional as F
 
 
+def normalize_groups(x: torch.Tensor, groups: int, eps: float = 1e-6) -> torch.Tensor:
+    """Unit L2 norm within each channel group, so correlation measures similarity rather than
+    feature magnitude (then the group mean of products is cosine / (C/G))."""
+    b, c, h, w = x.shape
+    g = x.reshape(b, groups, c // groups, h, w)
+    g = g / torch.sqrt((g * g).sum(dim=2, keepdim=True) + eps)
+    return g.reshape(b, c, h, w)
+
+
 def groupwise_correlation(left: torch.Tensor, right: torch.Tensor, groups: int, candidates: int) -> torch.Tensor:
     """C(b, g, d, y, x) = mean over the channels of group g of left(x) * right(x - d).
 

@@ -9,7 +9,7 @@ from torch import nn
 from .aggregation import BGAAggregation
 from .backbone import FeatureExtractor
 from .config import VariantConfig, get_variant
-from .cost_volume import channel2disp, groupwise_correlation
+from .cost_volume import channel2disp, groupwise_correlation, normalize_groups
 from .loss import distribution_loss, masked_smooth_l1, valid_mask
 from .regression import soft_argmin
 from .upsampling import ContextUpsampler, bilinear_upsample
@@ -54,7 +54,8 @@ class DBStereo(nn.Module):
         b = left.shape[0]
         images = (torch.cat([left, right], dim=0) - self.mean) / self.std
         f4, f8, f16 = self.features(images)
-        volume = groupwise_correlation(f4[:b], f4[b:], self.cfg.groups, self.cfg.num_candidates)
+        g = normalize_groups(f4, self.cfg.groups) if self.cfg.normalize_features else f4
+        volume = groupwise_correlation(g[:b], g[b:], self.cfg.groups, self.cfg.num_candidates)
         logits = self.aggregation(channel2disp(volume), f4[:b], f8[:b], f16[:b])
         disp4 = soft_argmin(logits)
         size = (left.shape[-2], left.shape[-1])

@@ -32,7 +32,8 @@ def to_float_rgb(img: np.ndarray) -> np.ndarray:
 
 
 def padded_size(height: int, width: int, divisor: int) -> tuple[int, int]:
-    return -(-height // divisor) * divisor, -(-width // divisor) * divisor
+    """Next multiples of the divisor, and at least two of them (the export's smallest shape)."""
+    return max(2 * divisor, -(-height // divisor) * divisor), max(2 * divisor, -(-width // divisor) * divisor)
 
 
 def pad_to(chw: np.ndarray, height: int, width: int) -> np.ndarray:

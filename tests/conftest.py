@@ -42,3 +42,65 @@ def tiny_export(tmp_path_factory):
     export_onnx(model, out / "model.onnx")
     build_manifest(model, out / "model.onnx", "dbstereo-test", "0.0.0").write(out / "model.json")
     return model, out
+
+
+def png_bytes(img) -> bytes:
+    """RGB (or gray, RGBA, 16-bit) numpy image -> PNG bytes."""
+    import cv2
+    import numpy as np
+
+    if img.ndim == 3 and img.shape[2] == 3:
+        img = img[..., ::-1]
+    elif img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., [2, 1, 0, 3]]
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(img))
+    assert ok
+    return buf.tobytes()
+
+
+def stereo_pair(height: int = 96, width: int = 160, shift: int = 6, seed: int = 0):
+    """A textured pair whose right view is the left shifted by ``shift`` px (uint8 RGB)."""
+    import cv2
+    import numpy as np
+
+    rng = np.random.default_rng(seed)
+    small = rng.integers(0, 255, (height // 4 + 2, (width + shift) // 4 + 2, 3), dtype=np.uint8)
+    big = cv2.resize(small, ((width + shift) // 4 * 4 + 8, height + 8), interpolation=cv2.INTER_CUBIC)[:height]
+    left = np.ascontiguousarray(big[:, shift : shift + width])
+    right = np.ascontiguousarray(big[:, :width])
+    return left, right
+
+
+@pytest.fixture(scope="session")
+def model_store(tmp_path_factory):
+    """A model store holding the shipped default model if it is there, else the test export."""
+    import shutil
+
+    shipped = ROOT / "model_store" / "dbstereo-tiny"
+    store = tmp_path_factory.mktemp("store")
+    if (shipped / "model.json").exists():
+        shutil.copytree(shipped, store / "dbstereo-tiny")
+    else:
+        raise RuntimeError("model_store/dbstereo-tiny is missing")
+    return store
+
+
+@pytest.fixture(scope="session")
+def settings_factory(model_store):
+    from service.settings import Settings
+
+    def make(**kw):
+        base = {"model_store": model_store, "warmup_shapes": ["64x96"], "intra_op_threads": 2}
+        return Settings(**{**base, **kw})
+
+    return make
+
+
+@pytest.fixture(scope="module")
+def client(settings_factory):
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+
+    with TestClient(create_app(settings_factory())) as c:
+        yield c

@@ -1,0 +1,1 @@
+"""dbstereo HTTP service: FastAPI + onnxruntime, no torch."""

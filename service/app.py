@@ -1,0 +1,306 @@
+"""The FastAPI application: factory, lifespan, routes. Policies live in their own modules:
+limits in ``guard``/``codecs``, batching in ``batcher``, request work in ``pipeline``."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from contextlib import asynccontextmanager
+from typing import Annotated, Literal
+
+from fastapi import FastAPI, File, Form, Header, Request, UploadFile
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse, Response
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from dbstereo import __version__
+
+from .batcher import DeadlineExceeded, Job, QueueFull
+from .codecs import depth_from_disparity, encode_depth_png, encode_disparity_png, encode_npy
+from .engine import Engine
+from .guard import RequestGuard
+from .metrics import Metrics
+from .negotiation import choose_format
+from .pipeline import prepare, restore
+from .problems import PROBLEM_MEDIA_TYPE, PROBLEMS, Problem, problem_handler, problem_response, problem_type
+from .settings import Settings
+
+log = logging.getLogger("dbstereo.service")
+
+MEDIA = {"png16": "image/png", "npy": "application/x-npy"}
+_BINARY = {"schema": {"type": "string", "format": "binary"}}
+_PROBLEM = {"content": {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}}
+INFER_RESPONSES = {
+    200: {"content": {"image/png": _BINARY, "application/x-npy": _BINARY},
+          "description": "PNG: uint16, value = disparity x 256 (KITTI), 0 = invalid. NPY: float32 H x W pixels.",
+          "headers": {"Server-Timing": {"schema": {"type": "string"}},
+                      "X-Request-ID": {"schema": {"type": "string"}},
+                      "X-Model-Name": {"schema": {"type": "string"}},
+                      "X-Model-Version": {"schema": {"type": "string"}}}},
+    **{status: {**_PROBLEM, "description": title} for status, title in
+       ((400, "invalid-image"), (404, "unknown-model"), (406, "not-acceptable"),
+        (413, "payload-too-large / image-too-large"), (415, "unsupported-media-type"),
+        (422, "missing-field / invalid-parameter / shape-mismatch"), (503, "not-ready / queue-full"),
+        (504, "deadline-exceeded"))},
+}
+
+ModelField = Annotated[str | None, Form(description="Model name; the default model if omitted")]
+FormatField = Annotated[Literal["png16", "npy"] | None, Form(description="Response format; overrides Accept")]
+MaxSideField = Annotated[int | None, Form(ge=32, description="Downsample so the longer side is at most this; "
+                                                            "the result comes back at the input resolution")]
+ScaleField = Annotated[float | None, Form(gt=0, le=1, description="Downsample by this factor (0 < scale <= 1)")]
+TimeoutHeader = Annotated[str | None, Header(alias="X-Request-Timeout-Ms",
+                                             description="Shortens the request deadline (milliseconds)")]
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or Settings()
+    metrics = Metrics()
+    engine = Engine(settings, metrics)
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        await engine.start()
+        for name, why in engine.failures.items():
+            log.error("model %s unavailable: %s", name, why)
+        try:
+            yield
+        finally:
+            await engine.stop()
+
+    app = FastAPI(
+        title="dbstereo-service", version=__version__, lifespan=lifespan,
+        description="Dense disparity and metric depth from rectified stereo pairs (DBStereo on onnxruntime). "
+                    "Errors are RFC 9457 application/problem+json with a stable `type`.",
+    )
+    app.state.engine, app.state.settings, app.state.metrics = engine, settings, metrics
+    app.add_middleware(RequestGuard, metrics=metrics, max_body_bytes=settings.max_body_bytes)
+    _install_error_handlers(app, metrics)
+
+    # -- inference ---------------------------------------------------------------------------
+    async def run_inference(request: Request, left: UploadFile, right: UploadFile, model_name: str | None,
+                            max_side: int | None, scale: float | None, timeout_ms: str | None):
+        t_start = time.perf_counter()
+        if not engine.ready:
+            raise Problem("not-ready", engine.not_ready_reason(), headers={"Retry-After": "1"})
+        name = model_name or settings.default_model
+        model = engine.models.get(name)
+        if model is None or not model.warmed:
+            raise Problem("unknown-model", f"no model {name!r}; available: {sorted(engine.models)}")
+        request.state.model = name
+        budget = settings.request_timeout_ms
+        if timeout_ms is not None:
+            try:
+                asked = float(timeout_ms)
+            except ValueError:
+                raise Problem("invalid-parameter", f"X-Request-Timeout-Ms {timeout_ms!r} is not a number") from None
+            if not asked > 0:
+                raise Problem("invalid-parameter", "X-Request-Timeout-Ms must be positive")
+            budget = min(budget, asked)
+        deadline = time.monotonic() + budget / 1000.0
+        left_bytes, right_bytes = await left.read(), await right.read()
+        loop = asyncio.get_running_loop()
+        m = model.manifest
+        prep = await loop.run_in_executor(engine.codec_pool, lambda: prepare(
+            left_bytes, right_bytes, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
+            divisor=m.divisor, value_range=m.value_range, max_side=max_side, scale=scale))
+        job = Job(prep.left, prep.right, deadline, loop.create_future())
+        try:
+            engine.batchers[name].submit(job)
+        except QueueFull as e:
+            metrics.rejections.labels("queue-full").inc()
+            raise Problem("queue-full", str(e), headers={"Retry-After": str(settings.retry_after_s)}) from None
+        disp_padded = await _await_job(request, job, deadline, metrics)
+        disp = await loop.run_in_executor(engine.codec_pool, restore, disp_padded, prep)
+        timings = {"decode": prep.decode_s, "queue": (job.started or job.enqueued) - job.enqueued,
+                   "infer": job.infer_seconds}
+        return model, disp, timings, t_start, loop
+
+    def finish(model, body: bytes, media: str, timings: dict, t_start: float, extra: dict) -> Response:
+        timings["total"] = time.perf_counter() - t_start
+        header = ", ".join(f"{k};dur={v * 1000:.1f}" for k, v in timings.items())
+        headers = {"Server-Timing": header, "X-Model-Name": model.name,
+                   "X-Model-Version": model.manifest.version, **extra}
+        return Response(body, media_type=media, headers=headers)
+
+    @app.post("/v1/disparity", response_class=Response, responses=INFER_RESPONSES, tags=["inference"],
+              summary="Dense disparity of a rectified pair (left view, pixels)")
+    async def disparity(request: Request, left: Annotated[UploadFile, File(description="Left image")],
+                        right: Annotated[UploadFile, File(description="Right image, same size")],
+                        model: ModelField = None, format: FormatField = None, max_side: MaxSideField = None,
+                        scale: ScaleField = None, timeout_ms: TimeoutHeader = None) -> Response:
+        fmt = choose_format(format, request.headers.get("accept"))
+        lm, disp, timings, t_start, loop = await run_inference(request, left, right, model, max_side, scale,
+                                                               timeout_ms)
+        t0 = time.perf_counter()
+        body = await loop.run_in_executor(engine.codec_pool, encode_disparity_png if fmt == "png16" else encode_npy,
+                                          disp)
+        timings["encode"] = time.perf_counter() - t0
+        extra = {"X-Disparity-Scale": "256"} if fmt == "png16" else {"X-Disparity-Unit": "pixel"}
+        return finish(lm, body, MEDIA[fmt], timings, t_start, extra)
+
+    @app.post("/v1/depth", response_class=Response, responses=INFER_RESPONSES, tags=["inference"],
+              summary="Metric depth of a rectified pair: Z = fx * baseline / (d + doffs)")
+    async def depth(request: Request, left: Annotated[UploadFile, File(description="Left image")],
+                    right: Annotated[UploadFile, File(description="Right image, same size")],
+                    fx: Annotated[float, Form(gt=0, description="Focal length in pixels (at the input size)")],
+                    baseline: Annotated[float, Form(gt=0, description="Baseline in metres")],
+                    doffs: Annotated[float, Form(description="x-difference of principal points (px)")] = 0.0,
+                    model: ModelField = None, format: FormatField = None, max_side: MaxSideField = None,
+                    scale: ScaleField = None, timeout_ms: TimeoutHeader = None) -> Response:
+        fmt = choose_format(format, request.headers.get("accept"))
+        lm, disp, timings, t_start, loop = await run_inference(request, left, right, model, max_side, scale,
+                                                               timeout_ms)
+        t0 = time.perf_counter()
+
+        def encode() -> bytes:
+            z = depth_from_disparity(disp, fx, baseline, doffs, settings.min_depth_disparity)
+            return encode_depth_png(z) if fmt == "png16" else encode_npy(z)
+
+        body = await loop.run_in_executor(engine.codec_pool, encode)
+        timings["encode"] = time.perf_counter() - t0
+        extra = {"X-Depth-Unit": "millimetre", "X-Depth-Scale": "0.001"} if fmt == "png16" else {"X-Depth-Unit": "metre"}
+        extra["X-Min-Disparity"] = str(settings.min_depth_disparity)
+        return finish(lm, body, MEDIA[fmt], timings, t_start, extra)
+
+    # -- models, health, metrics -------------------------------------------------------------
+    @app.get("/v1/models", tags=["models"], summary="Loaded models, their providers and model cards")
+    async def list_models() -> dict:
+        return {"default": settings.default_model,
+                "models": [m.describe() for m in engine.models.values()],
+                "unavailable": engine.failures}
+
+    @app.get("/healthz", tags=["health"], summary="Liveness: the process and its event loop answer")
+    async def healthz() -> dict:
+        return {"status": "alive"}
+
+    @app.get("/readyz", tags=["health"], summary="Readiness: default model loaded and warm, not draining",
+             responses={503: _PROBLEM})
+    async def readyz():
+        if engine.ready:
+            return {"status": "ready", "models": sorted(n for n, m in engine.models.items() if m.warmed)}
+        return problem_response("not-ready", engine.not_ready_reason(), instance="/readyz")
+
+    @app.get("/v2/health/live", tags=["open-inference-protocol"])
+    async def oip_live() -> dict:
+        return {"live": True}
+
+    @app.get("/v2/health/ready", tags=["open-inference-protocol"], responses={503: _PROBLEM})
+    async def oip_ready():
+        if engine.ready:
+            return {"ready": True}
+        return problem_response("not-ready", engine.not_ready_reason(), instance="/v2/health/ready")
+
+    def _model_or_404(name: str):
+        m = engine.models.get(name)
+        if m is None:
+            raise Problem("unknown-model", f"no model {name!r}; available: {sorted(engine.models)}")
+        return m
+
+    @app.get("/v2/models/{name}", tags=["open-inference-protocol"], responses={404: _PROBLEM})
+    async def oip_model(name: str) -> dict:
+        m = _model_or_404(name)
+        man = m.manifest
+        return {
+            "name": man.name, "versions": [man.version], "platform": "onnxruntime_onnx",
+            "inputs": [{"name": i["name"], "datatype": "FP32", "shape": [-1, 3, -1, -1]} for i in man.inputs],
+            "outputs": [{"name": man.output["name"], "datatype": "FP32", "shape": [-1, -1, -1]}],
+            "parameters": {"providers": m.providers_active, "providers_requested": m.providers_requested,
+                           "provider_fallback": m.fallback, "divisor": man.divisor,
+                           "max_disparity": man.max_disparity, "variant": man.variant},
+        }
+
+    @app.get("/v2/models/{name}/ready", tags=["open-inference-protocol"], responses={404: _PROBLEM, 503: _PROBLEM})
+    async def oip_model_ready(name: str):
+        m = _model_or_404(name)
+        if m.warmed and not engine.draining:
+            return {"name": name, "ready": True}
+        return problem_response("not-ready", engine.not_ready_reason(), instance=f"/v2/models/{name}/ready")
+
+    @app.get("/metrics", tags=["health"], summary="Prometheus metrics", response_class=Response,
+             responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}})
+    async def prometheus() -> Response:
+        return Response(generate_latest(metrics.registry), media_type=CONTENT_TYPE_LATEST)
+
+    @app.get("/problems/{slug}", tags=["errors"], summary="What a problem type means", responses={404: _PROBLEM})
+    async def problem_doc(slug: str) -> dict:
+        if slug not in PROBLEMS:
+            raise Problem("not-found", f"no problem type {slug!r}")
+        status, title = PROBLEMS[slug]
+        return {"type": problem_type(slug), "status": status, "title": title}
+
+    _add_problem_schema(app)
+    return app
+
+
+async def _await_job(request: Request, job: Job, deadline: float, metrics: Metrics):
+    """The job's result, or 504 at the deadline; a client that hangs up abandons its job."""
+    async def client_gone() -> None:
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+
+    watcher = asyncio.ensure_future(client_gone())
+    try:
+        done, _ = await asyncio.wait({job.future, watcher}, timeout=max(0.0, deadline - time.monotonic()),
+                                     return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        watcher.cancel()
+    if job.future in done:
+        try:
+            return job.future.result()
+        except DeadlineExceeded:
+            raise Problem("deadline-exceeded", "the request's deadline passed before inference started") from None
+    job.abandoned = True
+    if watcher in done:
+        metrics.rejections.labels("client-gone").inc()
+        raise Problem("deadline-exceeded", "client disconnected")
+    metrics.rejections.labels("deadline").inc()
+    raise Problem("deadline-exceeded", "the request's deadline passed")
+
+
+def _install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
+    app.add_exception_handler(Problem, problem_handler)
+
+    @app.exception_handler(RequestValidationError)
+    async def validation(request: Request, exc: RequestValidationError) -> JSONResponse:
+        errors = exc.errors()
+        missing = [".".join(str(p) for p in e["loc"][1:]) for e in errors if e["type"] == "missing"]
+        if missing:
+            metrics.rejections.labels("missing-field").inc()
+            return await problem_handler(request, Problem("missing-field", f"missing: {', '.join(missing)}"))
+        parts = [f"{'.'.join(str(p) for p in e['loc'][1:])}: {e['msg']}" for e in errors]
+        metrics.rejections.labels("invalid-parameter").inc()
+        return await problem_handler(request, Problem("invalid-parameter", "; ".join(parts)))
+
+    @app.exception_handler(StarletteHTTPException)
+    async def http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        slug = {404: "not-found", 405: "method-not-allowed", 413: "payload-too-large"}.get(exc.status_code,
+                                                                                           "invalid-parameter")
+        return await problem_handler(request, Problem(slug, str(exc.detail)))
+
+    @app.exception_handler(Exception)
+    async def unexpected(request: Request, exc: Exception) -> JSONResponse:
+        log.exception("unhandled error on %s", request.url.path)
+        return await problem_handler(request, Problem("internal-error", f"{type(exc).__name__}"))
+
+
+def _add_problem_schema(app: FastAPI) -> None:
+    original = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema:
+            return app.openapi_schema
+        schema = original()
+        schema.setdefault("components", {}).setdefault("schemas", {})["Problem"] = {
+            "type": "object", "description": "RFC 9457 problem details",
+            "required": ["type", "title", "status"],
+            "properties": {"type": {"type": "string", "enum": [problem_type(s) for s in PROBLEMS]},
+                           "title": {"type": "string"}, "status": {"type": "integer"},
+                           "detail": {"type": "string"}, "instance": {"type": "string"}},
+        }
+        app.openapi_schema = schema
+        return schema
+
+    app.openapi = openapi

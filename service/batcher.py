@@ -1,0 +1,207 @@
+"""Micro-batching policy, one batcher per model.
+
+Requests queue by padded shape. When the engine has a free slot the batcher takes the shape
+whose oldest request waited longest, with every queued request of that shape up to
+``max_batch`` pairs and ``max_batch_pixels``: on an idle engine that is at once; while another
+batch runs (``engine_slots`` > 1) it waits at most ``max_wait_ms`` for the batch to fill. The
+queue is bounded (full -> QueueFull), and a request past its deadline or whose client has
+gone is dropped before it reaches the session.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import time
+from collections import deque
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+class QueueFull(Exception):
+    pass
+
+
+class DeadlineExceeded(Exception):
+    pass
+
+
+@dataclass
+class Job:
+    left: np.ndarray  # (3, H, W) float32, already padded to the divisor
+    right: np.ndarray
+    deadline: float  # time.monotonic() seconds
+    future: asyncio.Future
+    enqueued: float = field(default_factory=time.monotonic)
+    started: float | None = None
+    abandoned: bool = False  # the caller stopped waiting (deadline or disconnect)
+    infer_seconds: float = 0.0
+    batch_size: int = 0
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.left.shape[1], self.left.shape[2]
+
+
+RunBatch = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+class MicroBatcher:
+    def __init__(self, name: str, run: RunBatch, executor: ThreadPoolExecutor, *, max_batch: int,
+                 max_batch_pixels: int, max_wait_ms: float, queue_size: int, slots: int = 1,
+                 on_batch: Callable[[int, float, list[float]], None] | None = None,
+                 on_drop: Callable[[str], None] | None = None,
+                 on_depth: Callable[[int], None] | None = None) -> None:
+        self.name, self._run_batch, self._executor = name, run, executor
+        self.max_batch, self.max_batch_pixels = max_batch, max_batch_pixels
+        self.max_wait = max_wait_ms / 1000.0
+        self.queue_size, self.slots = queue_size, slots
+        self._on_batch, self._on_drop, self._on_depth = on_batch, on_drop, on_depth
+        self._queues: dict[tuple[int, int], deque[Job]] = {}
+        self._count = 0
+        self._in_flight = 0
+        self._wakeup: asyncio.Event | None = None
+        self._slot_sem: asyncio.Semaphore | None = None
+        self._task: asyncio.Task | None = None
+        self._running: set[asyncio.Task] = set()
+        self.batches_run = 0
+
+    # -- lifecycle -------------------------------------------------------------------------
+    def start(self) -> None:
+        self._wakeup = asyncio.Event()
+        self._slot_sem = asyncio.Semaphore(self.slots)
+        self._task = asyncio.create_task(self._loop(), name=f"batcher-{self.name}")
+
+    async def stop(self) -> None:
+        """Finish running batches; fail anything still queued."""
+        if self._running:
+            await asyncio.gather(*self._running, return_exceptions=True)
+        if self._task:
+            self._task.cancel()
+            await asyncio.gather(self._task, return_exceptions=True)
+        for q in self._queues.values():
+            for job in q:
+                if not job.future.done():
+                    job.future.set_exception(RuntimeError("service shutting down"))
+        self._queues.clear()
+        self._set_count(0)
+
+    @property
+    def depth(self) -> int:
+        return self._count
+
+    @property
+    def idle(self) -> bool:
+        return self._count == 0 and self._in_flight == 0
+
+    # -- submission ------------------------------------------------------------------------
+    def submit(self, job: Job) -> asyncio.Future:
+        if self._count >= self.queue_size:
+            raise QueueFull(f"{self._count} pairs already queued for {self.name}")
+        self._queues.setdefault(job.shape, deque()).append(job)
+        self._set_count(self._count + 1)
+        assert self._wakeup is not None, "batcher not started"
+        self._wakeup.set()
+        return job.future
+
+    def _set_count(self, n: int) -> None:
+        self._count = n
+        if self._on_depth:
+            self._on_depth(n)
+
+    # -- policy ----------------------------------------------------------------------------
+    def _oldest_shape(self) -> tuple[int, int] | None:
+        heads = [(q[0].enqueued, shape) for shape, q in self._queues.items() if q]
+        return min(heads)[1] if heads else None
+
+    def _full(self, shape: tuple[int, int]) -> bool:
+        q = self._queues.get(shape, ())
+        return len(q) >= self.max_batch or len(q) * shape[0] * shape[1] >= self.max_batch_pixels
+
+    def _take(self) -> list[Job]:
+        shape = self._oldest_shape()
+        if shape is None:
+            return []
+        q = self._queues[shape]
+        now = time.monotonic()
+        batch: list[Job] = []
+        taken = 0
+        while q and len(batch) < self.max_batch:
+            job = q[0]
+            if job.abandoned or job.future.done() or now >= job.deadline:
+                q.popleft()
+                taken += 1
+                if not job.future.done():
+                    job.future.set_exception(DeadlineExceeded("deadline passed while queued"))
+                if self._on_drop:
+                    self._on_drop("client-gone" if job.abandoned and now < job.deadline else "deadline")
+                continue
+            if batch and (len(batch) + 1) * shape[0] * shape[1] > self.max_batch_pixels:
+                break
+            batch.append(q.popleft())
+            taken += 1
+        if not q:
+            del self._queues[shape]
+        self._set_count(self._count - taken)
+        return batch
+
+    async def _loop(self) -> None:
+        assert self._wakeup is not None and self._slot_sem is not None
+        while True:
+            await self._slot_sem.acquire()
+            try:
+                while self._count == 0:
+                    self._wakeup.clear()
+                    await self._wakeup.wait()
+                if self._in_flight > 0 and self.max_wait > 0:
+                    shape = self._oldest_shape()
+                    until = self._queues[shape][0].enqueued + self.max_wait if shape else 0
+                    while shape and not self._full(shape) and (left := until - time.monotonic()) > 0:
+                        self._wakeup.clear()
+                        try:
+                            await asyncio.wait_for(self._wakeup.wait(), left)
+                        except TimeoutError:
+                            break
+                batch = self._take()
+            except BaseException:
+                self._slot_sem.release()
+                raise
+            if not batch:
+                self._slot_sem.release()
+                continue
+            self._in_flight += 1
+            task = asyncio.create_task(self._execute(batch))
+            self._running.add(task)
+            task.add_done_callback(self._running.discard)
+
+    async def _execute(self, batch: list[Job]) -> None:
+        assert self._slot_sem is not None
+        try:
+            start = time.monotonic()
+            for job in batch:
+                job.started = start
+            loop = asyncio.get_running_loop()
+            out, seconds = await loop.run_in_executor(self._executor, self._infer, batch)
+            self.batches_run += 1
+            if self._on_batch:
+                self._on_batch(len(batch), seconds, [start - j.enqueued for j in batch])
+            for job, disp in zip(batch, out, strict=True):
+                job.infer_seconds, job.batch_size = seconds, len(batch)
+                if not job.future.done():
+                    job.future.set_result(disp)
+        except Exception as e:  # noqa: BLE001 - handed to every caller of the batch
+            for job in batch:
+                if not job.future.done():
+                    job.future.set_exception(e)
+        finally:
+            self._in_flight -= 1
+            self._slot_sem.release()
+
+    def _infer(self, batch: list[Job]) -> tuple[np.ndarray, float]:
+        left = np.stack([j.left for j in batch])
+        right = np.stack([j.right for j in batch])
+        t0 = time.perf_counter()
+        out = self._run_batch(left, right)
+        return out, time.perf_counter() - t0

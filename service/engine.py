@@ -1,0 +1,109 @@
+"""The inference engine: loaded models, one micro-batcher and one dedicated inference thread
+pool per model, a small codec pool for decode/encode, warm-up and readiness."""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from dbstereo.onnx_runner import padded_size
+
+from .batcher import MicroBatcher
+from .cpu import available_cpus
+from .metrics import Metrics
+from .model_store import LoadedModel, load_store
+from .settings import Settings, parse_shape
+
+log = logging.getLogger("dbstereo.service")
+
+
+class Engine:
+    def __init__(self, settings: Settings, metrics: Metrics) -> None:
+        self.settings, self.metrics = settings, metrics
+        self.threads = settings.intra_op_threads or available_cpus()
+        self.models: dict[str, LoadedModel] = {}
+        self.failures: dict[str, str] = {}
+        self.batchers: dict[str, MicroBatcher] = {}
+        self._executors: dict[str, ThreadPoolExecutor] = {}
+        self.codec_pool = ThreadPoolExecutor(settings.codec_threads, thread_name_prefix="codec")
+        self.draining = False
+        self.started = False
+
+    async def start(self) -> None:
+        s = self.settings
+        self.models, self.failures = await asyncio.to_thread(
+            load_store, s.model_store, s.providers, self.threads, s.tensorrt_cache_dir
+        )
+        for name, model in self.models.items():
+            ex = ThreadPoolExecutor(s.engine_slots, thread_name_prefix=f"infer-{name}")
+            self._executors[name] = ex
+            b = MicroBatcher(
+                name, model.run, ex, max_batch=s.max_batch, max_batch_pixels=s.max_batch_pixels,
+                max_wait_ms=s.max_wait_ms, queue_size=s.queue_size, slots=s.engine_slots,
+                on_batch=self._observer(name),
+                on_drop=lambda reason: self.metrics.rejections.labels(reason).inc(),
+                on_depth=self.metrics.queue_depth.labels(name).set,
+            )
+            b.start()
+            self.batchers[name] = b
+            for provider in model.providers_active:
+                self.metrics.provider.labels(name, provider, str(int(model.fallback))).set(1)
+            if model.fallback:
+                log.warning("%s: requested %s, running on %s", name, model.providers_requested,
+                            model.providers_active)
+        for name, model in self.models.items():
+            try:
+                await asyncio.get_running_loop().run_in_executor(self._executors[name], self._warm_up, model)
+                model.warmed = True
+            except Exception as e:  # noqa: BLE001
+                self.failures[name] = f"warm-up failed: {e}"
+                log.error("%s warm-up failed: %s", name, e)
+        self.started = True
+        self.metrics.ready.set(int(self.ready))
+
+    def _warm_up(self, model: LoadedModel) -> None:
+        d = model.manifest.divisor
+        for text in self.settings.warmup_shapes:
+            h, w = padded_size(*parse_shape(text), d)
+            x = np.zeros((1, 3, h, w), np.float32)
+            model.run(x, x)
+
+    def _observer(self, name: str):
+        def observe(size: int, seconds: float, waits: list[float]) -> None:
+            self.metrics.batch_size.labels(name).observe(size)
+            self.metrics.inference_seconds.labels(name).observe(seconds)
+            for w in waits:
+                self.metrics.queue_seconds.labels(name).observe(w)
+        return observe
+
+    @property
+    def ready(self) -> bool:
+        m = self.models.get(self.settings.default_model)
+        return self.started and not self.draining and m is not None and m.warmed
+
+    def not_ready_reason(self) -> str:
+        if self.draining:
+            return "draining: the service is shutting down"
+        if not self.started:
+            return "models are still loading"
+        name = self.settings.default_model
+        if name in self.failures:
+            return f"default model {name!r} failed: {self.failures[name]}"
+        if name not in self.models:
+            return f"default model {name!r} is not in the model store {self.settings.model_store}"
+        return f"default model {name!r} is not warmed up"
+
+    def start_draining(self) -> None:
+        self.draining = True
+        self.metrics.ready.set(0)
+
+    async def stop(self) -> None:
+        self.start_draining()
+        for b in self.batchers.values():
+            await b.stop()
+        for ex in self._executors.values():
+            ex.shutdown(wait=True)
+        self.codec_pool.shutdown(wait=True)

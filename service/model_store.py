@@ -1,0 +1,105 @@
+"""The model store: every ``NAME/model.onnx`` + ``NAME/model.json`` under one folder, each
+checked against its manifest (schema, sha256, inputs) before it is served."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from dbstereo.manifest import Manifest, sha256_of
+from dbstereo.onnx_runner import make_session
+
+log = logging.getLogger("dbstereo.service")
+
+
+@dataclass
+class LoadedModel:
+    manifest: Manifest
+    session: object
+    providers_requested: list[str]
+    providers_active: list[str]
+    warmed: bool = False
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.manifest.name
+
+    @property
+    def fallback(self) -> bool:
+        """A requested accelerator is not what runs (onnxruntime falls back to CPU silently)."""
+        return self.providers_active[:1] != self.providers_requested[:1]
+
+    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """(B, 3, H, W) float32 pairs -> (B, H, W) disparity. Called from the inference thread."""
+        names = self.manifest.input_names
+        return self.session.run([self.manifest.output["name"]], {names[0]: left, names[1]: right})[0]
+
+    def describe(self) -> dict:
+        m = self.manifest
+        return {
+            "name": m.name, "version": m.version, "variant": m.variant, "max_disparity": m.max_disparity,
+            "divisor": m.divisor, "parameters": m.parameters, "opset": m.opset,
+            "providers": self.providers_active, "providers_requested": self.providers_requested,
+            "provider_fallback": self.fallback, "ready": self.warmed, "metrics": m.metrics,
+            "training": m.training,
+        }
+
+
+def provider_options(providers: list[str], trt_cache: Path) -> list:
+    import onnxruntime as ort
+
+    available = set(ort.get_available_providers())
+    chosen = []
+    for p in providers:
+        if p not in available:
+            log.warning("execution provider %s is not available in this onnxruntime build", p)
+            continue
+        if p == "TensorrtExecutionProvider":
+            trt_cache.mkdir(parents=True, exist_ok=True)
+            chosen.append((p, {"trt_engine_cache_enable": "True", "trt_engine_cache_path": str(trt_cache)}))
+        else:
+            chosen.append(p)
+    return chosen or ["CPUExecutionProvider"]
+
+
+def load_model(folder: Path, providers: list[str], threads: int, trt_cache: Path) -> LoadedModel:
+    manifest = Manifest.read(folder / "model.json")
+    if manifest.name != folder.name:
+        raise ValueError(f"manifest name {manifest.name!r} differs from its folder {folder.name!r}")
+    onnx_path = folder / manifest.file
+    digest = sha256_of(onnx_path)
+    if digest != manifest.sha256:
+        raise ValueError(f"{onnx_path.name}: sha256 {digest[:12]}... does not match the manifest's "
+                         f"{manifest.sha256[:12]}...")
+    session = make_session(onnx_path, provider_options(providers, trt_cache), threads)
+    names = [i.name for i in session.get_inputs()]
+    if names != manifest.input_names:
+        raise ValueError(f"graph inputs {names} differ from the manifest's {manifest.input_names}")
+    outs = [o.name for o in session.get_outputs()]
+    if manifest.output["name"] not in outs:
+        raise ValueError(f"graph has no output {manifest.output['name']!r} (has {outs})")
+    return LoadedModel(manifest, session, list(providers), list(session.get_providers()))
+
+
+def load_store(root: Path, providers: list[str], threads: int, trt_cache: Path
+               ) -> tuple[dict[str, LoadedModel], dict[str, str]]:
+    """(loaded models by name, load failures by folder name). A bad model never stops the rest."""
+    models: dict[str, LoadedModel] = {}
+    failures: dict[str, str] = {}
+    if not root.is_dir():
+        return models, {"<store>": f"model store {root} does not exist"}
+    for folder in sorted(p for p in root.iterdir() if p.is_dir()):
+        if not (folder / "model.json").exists():
+            continue
+        try:
+            model = load_model(folder, providers, threads, trt_cache)
+            models[model.name] = model
+            log.info("loaded %s %s on %s", model.name, model.manifest.version, model.providers_active)
+        except Exception as e:  # noqa: BLE001 - reported and left out, by design
+            failures[folder.name] = f"{type(e).__name__}: {e}"
+            log.error("model %s failed to load: %s", folder.name, failures[folder.name])
+    return models, failures

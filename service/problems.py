@@ -1,0 +1,61 @@
+"""RFC 9457 problem details. Every error the service returns is one of these stable types."""
+
+from __future__ import annotations
+
+from fastapi import Request
+from fastapi.responses import JSONResponse
+
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+
+# slug -> (status, title). The type URI is "/problems/<slug>"; GET it for the description.
+PROBLEMS: dict[str, tuple[int, str]] = {
+    "invalid-image": (400, "The image could not be decoded"),
+    "not-found": (404, "No such resource"),
+    "unknown-model": (404, "No such model"),
+    "method-not-allowed": (405, "Method not allowed"),
+    "not-acceptable": (406, "No acceptable response format"),
+    "payload-too-large": (413, "Request body too large"),
+    "image-too-large": (413, "Image has too many pixels"),
+    "unsupported-media-type": (415, "Unsupported media type"),
+    "missing-field": (422, "A required field is missing"),
+    "invalid-parameter": (422, "A parameter is invalid"),
+    "shape-mismatch": (422, "Left and right images differ in size"),
+    "internal-error": (500, "Internal error"),
+    "not-ready": (503, "Service not ready"),
+    "queue-full": (503, "Too many queued requests"),
+    "deadline-exceeded": (504, "Request deadline exceeded"),
+}
+
+
+def problem_type(slug: str) -> str:
+    return f"/problems/{slug}"
+
+
+class Problem(Exception):
+    def __init__(self, slug: str, detail: str, headers: dict[str, str] | None = None, **extra) -> None:
+        if slug not in PROBLEMS:
+            raise KeyError(slug)
+        super().__init__(detail)
+        self.slug, self.detail, self.headers, self.extra = slug, detail, headers or {}, extra
+
+    @property
+    def status(self) -> int:
+        return PROBLEMS[self.slug][0]
+
+
+def problem_response(slug: str, detail: str, instance: str | None = None, headers: dict | None = None,
+                     **extra) -> JSONResponse:
+    status, title = PROBLEMS[slug]
+    body = {"type": problem_type(slug), "title": title, "status": status, "detail": detail}
+    if instance:
+        body["instance"] = instance
+    body.update(extra)
+    return JSONResponse(body, status_code=status, headers=headers, media_type=PROBLEM_MEDIA_TYPE)
+
+
+async def problem_handler(request: Request, exc: Problem) -> JSONResponse:
+    headers = dict(exc.headers)
+    rid = getattr(request.state, "request_id", None)
+    if rid:
+        headers["X-Request-ID"] = rid
+    return problem_response(exc.slug, exc.detail, instance=request.url.path, headers=headers, **exc.extra)

@@ -1,0 +1,60 @@
+"""All configuration, from the environment (prefix ``DBSTEREO_``). The README table is
+generated from this class's fields: one source of truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field, field_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+DEFAULT_STORE = Path(__file__).resolve().parent.parent / "model_store"
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="DBSTEREO_", env_file=None, extra="ignore")
+
+    model_store: Path = Field(DEFAULT_STORE, description="Folder of models: NAME/model.onnx + NAME/model.json")
+    default_model: str = Field("dbstereo-tiny", description="Model used when a request names none")
+    providers: list[str] = Field(
+        ["CPUExecutionProvider"],
+        description="onnxruntime execution providers in order of preference (JSON list), e.g. "
+        '["TensorrtExecutionProvider","CUDAExecutionProvider","CPUExecutionProvider"]',
+    )
+    tensorrt_cache_dir: Path = Field(Path("/tmp/dbstereo-trt-cache"), description="TensorRT engine cache")
+    intra_op_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads; 0 = from CPU quota/affinity")
+    host: str = Field("0.0.0.0", description="Bind address of `dbstereo serve`")
+    port: int = Field(8000, ge=1, le=65535, description="Port of `dbstereo serve`")
+
+    max_body_bytes: int = Field(64 * 1024 * 1024, gt=0, description="Request body cap, enforced while it streams in")
+    max_pixels: int = Field(4096 * 3072, gt=0, description="Per-image pixel cap, read from the header before decoding")
+    max_side_limit: int = Field(8192, gt=0, description="Largest accepted image side in pixels")
+
+    max_batch: int = Field(4, ge=1, description="Most pairs in one inference batch")
+    max_batch_pixels: int = Field(4 * 640 * 480, gt=0, description="Most padded pixels in one batch")
+    max_wait_ms: float = Field(2.0, ge=0, description="Longest a batch waits to fill while the engine is busy")
+    engine_slots: int = Field(1, ge=1, description="Batches in flight at once per model (1 on CPU)")
+    queue_size: int = Field(32, ge=1, description="Queued pairs per model; beyond it: 503 queue-full")
+    retry_after_s: int = Field(1, ge=1, description="Retry-After on 503 queue-full")
+    request_timeout_ms: float = Field(30000, gt=0, description="Default deadline; X-Request-Timeout-Ms may shorten it")
+    codec_threads: int = Field(2, ge=1, description="Threads decoding and encoding images beside inference")
+    warmup_shapes: list[str] = Field(["480x640"], description="HxW shapes run once per model before ready")
+
+    min_depth_disparity: float = Field(0.5, gt=0, description="Disparity (px) under which depth is invalid")
+    keep_alive_s: int = Field(75, ge=1, description="HTTP keep-alive; keep it above the load balancer's idle timeout")
+    drain_delay_s: float = Field(2.0, ge=0, description="After SIGTERM: readiness 503 this long before closing")
+    graceful_timeout_s: int = Field(30, ge=1, description="After SIGTERM: most time to finish in-flight requests")
+
+    @field_validator("warmup_shapes")
+    @classmethod
+    def _shapes(cls, v: list[str]) -> list[str]:
+        for s in v:
+            h, _, w = s.lower().partition("x")
+            if not (h.isdigit() and w.isdigit()):
+                raise ValueError(f"warm-up shape {s!r} is not HxW")
+        return v
+
+
+def parse_shape(text: str) -> tuple[int, int]:
+    h, _, w = text.lower().partition("x")
+    return int(h), int(w)
