@@ -59,11 +59,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from .train import TrainConfig, train
+    from .train import train
+    from .train_config import TrainConfig
 
     fields = TrainConfig.__dataclass_fields__
     cfg = TrainConfig(**{k: getattr(args, k) for k in fields if getattr(args, k, None) is not None})
-    last = train(cfg, resume=args.resume, progress=not args.no_progress)
+    last = train(cfg, resume=args.resume, progress=not args.no_progress, stop_at=args.stop_at)
     print(json.dumps(last))
     return 0
 
@@ -94,7 +95,7 @@ def _cmd_serve(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from .train import TrainConfig
+    from .train_config import TrainConfig
 
     p = argparse.ArgumentParser(prog="dbstereo", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -139,6 +140,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--init", default=d.init, help="start from this checkpoint's weights")
     q.add_argument("--imagenet", default=d.imagenet, help="local MobileNetV2 ImageNet state dict")
     q.add_argument("--no-progress", action="store_true")
+    q.add_argument("--stop-at", dest="stop_at", type=int, default=0, help="end this run at that step (checkpointed)")
     q.set_defaults(func=_cmd_train)
 
     for name, func, helptext in (("evaluate", _cmd_evaluate, "dense metrics (+ SGBM)"),

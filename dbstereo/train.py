@@ -11,7 +11,7 @@ import json
 import math
 import os
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -23,54 +23,7 @@ from .config import get_variant
 from .data.datasets import SyntheticSplit, parse_spec, random_crop
 from .data.synthetic import SceneSpec
 from .model import DBStereo
-
-
-@dataclass
-class TrainConfig:
-    variant: str = "tiny"
-    data: str = "synthetic"
-    steps: int = 1000
-    batch: int = 4
-    crop: str = "256x512"  # "HxW" or a schedule "192x384,256x512@3000"
-    out: str = "runs/tiny"
-    lr: float = 2e-3
-    weight_decay: float = 1e-5
-    pct_start: float = 0.05
-    clip: float = 1.0
-    distribution_weight: float = 0.5
-    max_disparity: int = 192
-    workers: int = 1
-    threads: int = 0
-    seed: int = 0
-    log_every: int = 10
-    ckpt_every: int = 200
-    amp: bool = True
-    init: str = ""  # optional checkpoint whose weights start the run (fine-tuning)
-    imagenet: str = ""  # optional local MobileNetV2 ImageNet state dict for the backbone
-
-
-def parse_crop_schedule(text: str) -> list[tuple[int, int, int]]:
-    """'192x384,256x512@3000' -> [(0, 192, 384), (3000, 256, 512)]."""
-    out = []
-    for i, part in enumerate(p.strip() for p in text.split(",")):
-        size, _, start = part.partition("@")
-        h, _, w = size.lower().partition("x")
-        step = int(start) if start else 0
-        if i == 0 and step:
-            raise ValueError("the first crop starts at step 0")
-        h, w = int(h), int(w)
-        if h % 32 or w % 32:
-            raise ValueError(f"crop {h}x{w}: height and width must be multiples of 32")
-        out.append((step, h, w))
-    return sorted(out)
-
-
-def crop_at(schedule: list[tuple[int, int, int]], step: int) -> tuple[int, int]:
-    h, w = schedule[0][1:]
-    for start, hh, ww in schedule:
-        if step >= start:
-            h, w = hh, ww
-    return h, w
+from .train_config import TrainConfig, crop_at, parse_crop_schedule
 
 
 class TrainStream(Dataset):
@@ -132,7 +85,9 @@ def load_model_from_checkpoint(path: str | Path, map_location: str = "cpu") -> D
     return model
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict:
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at: int = 0) -> dict:
+    """Run (or resume) ``cfg``; ``stop_at`` ends this process early at that step, with a
+    checkpoint, so a time-boxed session can continue later with ``resume``."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -247,8 +202,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True) -> dict
                 bar.set_postfix(loss=last["loss"], epe=last["epe"])
         if bar:
             bar.update(1)
-        if step % cfg.ckpt_every == 0 or step == cfg.steps:
+        if step % cfg.ckpt_every == 0 or step == cfg.steps or step == stop_at:
             checkpoint(step, elapsed0 + time.perf_counter() - t_start)
+        if step == stop_at:
+            break
     if bar:
         bar.close()
     if log:

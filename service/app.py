@@ -83,7 +83,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def run_inference(request: Request, left: UploadFile, right: UploadFile, model_name: str | None,
                             max_side: int | None, scale: float | None, timeout_ms: str | None):
         t_start = time.perf_counter()
-        if not engine.ready:
+        if not engine.serving:
             raise Problem("not-ready", engine.not_ready_reason(), headers={"Retry-After": "1"})
         name = model_name or settings.default_model
         model = engine.models.get(name)

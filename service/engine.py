@@ -80,9 +80,16 @@ class Engine:
         return observe
 
     @property
-    def ready(self) -> bool:
+    def serving(self) -> bool:
+        """Inference is possible: the default model is loaded and warm. While draining the
+        service still serves (nothing a load balancer sends in the drain window is lost)."""
         m = self.models.get(self.settings.default_model)
-        return self.started and not self.draining and m is not None and m.warmed
+        return self.started and m is not None and m.warmed
+
+    @property
+    def ready(self) -> bool:
+        """Readiness for the load balancer: serving and not draining."""
+        return self.serving and not self.draining
 
     def not_ready_reason(self) -> str:
         if self.draining:

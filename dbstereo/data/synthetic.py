@@ -206,9 +206,10 @@ def generate_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec()) -> di
     """One stereo pair: ``left``/``right`` (H, W, 3) uint8 RGB, ``disparity`` (H, W) float32 on
     the left view (dense, every pixel valid), ``nonocc`` (H, W) bool."""
     h, w = spec.height, spec.width
-    d_cap = min(spec.max_disparity - 1.0, 0.75 * w)
-    d_max = rng.uniform(0.1, 1.0) ** 0.7 * d_cap
-    d_max = max(d_max, 8.0)
+    # Scene depth range: log-uniform, so most scenes have moderate disparities (as real rigs
+    # and FlyingThings do) and a tail reaches the maximum.
+    d_cap = max(9.0, min(spec.max_disparity - 1.0, 0.5 * w))
+    d_max = float(np.exp(rng.uniform(np.log(8.0), np.log(d_cap))))
     pad = int(np.ceil(d_max)) + 2
     wp = w + pad
     layers: list[_Layer] = []

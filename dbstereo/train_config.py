@@ -1,0 +1,54 @@
+"""Training configuration and the crop schedule: torch-free, so the CLI (and the service
+image, which has no torch) can build its parser without importing the trainer."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class TrainConfig:
+    variant: str = "tiny"
+    data: str = "synthetic"
+    steps: int = 1000
+    batch: int = 4
+    crop: str = "256x512"  # "HxW" or a schedule "192x384,256x512@3000"
+    out: str = "runs/tiny"
+    lr: float = 2e-3
+    weight_decay: float = 1e-5
+    pct_start: float = 0.05
+    clip: float = 1.0
+    distribution_weight: float = 0.5
+    max_disparity: int = 192
+    workers: int = 1
+    threads: int = 0
+    seed: int = 0
+    log_every: int = 10
+    ckpt_every: int = 200
+    amp: bool = True
+    init: str = ""  # optional checkpoint whose weights start the run (fine-tuning)
+    imagenet: str = ""  # optional local MobileNetV2 ImageNet state dict for the backbone
+
+
+def parse_crop_schedule(text: str) -> list[tuple[int, int, int]]:
+    """'192x384,256x512@3000' -> [(0, 192, 384), (3000, 256, 512)]."""
+    out = []
+    for i, part in enumerate(p.strip() for p in text.split(",")):
+        size, _, start = part.partition("@")
+        h, _, w = size.lower().partition("x")
+        step = int(start) if start else 0
+        if i == 0 and step:
+            raise ValueError("the first crop starts at step 0")
+        h, w = int(h), int(w)
+        if h % 32 or w % 32:
+            raise ValueError(f"crop {h}x{w}: height and width must be multiples of 32")
+        out.append((step, h, w))
+    return sorted(out)
+
+
+def crop_at(schedule: list[tuple[int, int, int]], step: int) -> tuple[int, int]:
+    h, w = schedule[0][1:]
+    for start, hh, ww in schedule:
+        if step >= start:
+            h, w = hh, ww
+    return h, w

@@ -1,0 +1,51 @@
+"""``dbstereo serve``: one uvicorn worker, with a drain on SIGTERM.
+
+First SIGTERM/SIGINT: readiness turns 503 at once (requests are still served), after
+``drain_delay_s`` uvicorn stops accepting and finishes in-flight requests within
+``graceful_timeout_s``, then the lifespan stops the engine. A second signal exits at once.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import uvicorn
+
+from .app import create_app
+from .settings import Settings
+
+log = logging.getLogger("dbstereo.service")
+
+
+class DrainingServer(uvicorn.Server):
+    def __init__(self, config: uvicorn.Config, on_drain, drain_delay_s: float) -> None:
+        super().__init__(config)
+        self._on_drain, self._delay = on_drain, drain_delay_s
+        self._draining = False
+
+    def handle_exit(self, sig, frame) -> None:
+        if self._draining:
+            super().handle_exit(sig, frame)  # a second signal: uvicorn's own (forced) path
+            return
+        self._draining = True
+        self._on_drain()
+        log.info("signal %s: draining, readiness is now 503; closing in %.1fs", sig, self._delay)
+        timer = threading.Timer(self._delay, lambda: setattr(self, "should_exit", True))
+        timer.daemon = True
+        timer.start()
+
+
+def serve(host: str | None = None, port: int | None = None, model_store: str | None = None) -> int:
+    overrides = {k: v for k, v in {"host": host, "port": port, "model_store": model_store}.items() if v is not None}
+    settings = Settings(**overrides)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    app = create_app(settings)
+    config = uvicorn.Config(
+        app, host=settings.host, port=settings.port, workers=1, lifespan="on",
+        timeout_keep_alive=settings.keep_alive_s, timeout_graceful_shutdown=settings.graceful_timeout_s,
+        log_level="info",
+    )
+    server = DrainingServer(config, app.state.engine.start_draining, settings.drain_delay_s)
+    server.run()
+    return 0

@@ -1,0 +1,199 @@
+"""Generator invariants, loaders on fixture files, training (steps, exact resume, gloo DDP),
+evaluation and preview (issue: synthetic data, training and evaluation)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from dbstereo.data.datasets import eth3d, kitti, middlebury, parse_spec, random_crop, sceneflow
+from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
+from dbstereo.formats import write_kitti_png, write_middlebury_disparity, write_pfm
+from dbstereo.train import TrainConfig, train
+
+SPEC = SceneSpec(96, 192, max_disparity=64, augment=False)
+
+
+def warp_right_to_left(right: np.ndarray, disp: np.ndarray) -> np.ndarray:
+    h, w = disp.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    return cv2.remap(right.astype(np.float32), xx - disp, yy, cv2.INTER_LINEAR)
+
+
+def test_right_view_is_left_warped_by_ground_truth():
+    errs_visible, errs_occluded = [], []
+    for i in range(6):
+        p = generate_pair(pair_rng("val", i), SPEC)
+        d, nonocc = p["disparity"], p["nonocc"]
+        assert d.dtype == np.float32 and np.isfinite(d).all() and (d > 0).all() and d.max() < 64
+        err = np.abs(warp_right_to_left(p["right"], d) - p["left"]).mean(-1)
+        errs_visible.append(np.median(err[nonocc]))
+        if (~nonocc).sum() > 50:
+            errs_occluded.append(np.median(err[~nonocc]))
+    assert np.median(errs_visible) < 3.0, errs_visible  # 0-255 scale: interpolation only
+    assert errs_occluded and np.median(errs_occluded) > 3 * np.median(errs_visible)
+
+
+def test_occlusion_mask_marks_left_border_and_hidden_pixels():
+    p = generate_pair(pair_rng("val", 1), SPEC)
+    d, nonocc = p["disparity"], p["nonocc"]
+    xx = np.arange(d.shape[1])[None, :].repeat(d.shape[0], 0)
+    assert not nonocc[(xx - d) < -1].any(), "pixels that leave the right image must be masked"
+    assert 0.3 < nonocc.mean() < 1.0
+
+
+def test_seeded_and_splits_disjoint():
+    a = generate_pair(pair_rng("test", 5), SPEC)
+    b = generate_pair(pair_rng("test", 5), SPEC)
+    c = generate_pair(pair_rng("val", 5), SPEC)
+    for k in a:
+        np.testing.assert_array_equal(a[k], b[k])
+    assert not np.array_equal(a["left"], c["left"])
+
+
+def test_augmentation_changes_views_differently():
+    spec = SceneSpec(96, 192, max_disparity=64, augment=True)
+    p = generate_pair(pair_rng("train", 3), spec)
+    q = generate_pair(pair_rng("train", 3), SPEC)
+    np.testing.assert_array_equal(p["disparity"], q["disparity"])  # photometrics never touch geometry
+    assert np.abs(p["left"].astype(int) - q["left"]).mean() > 1
+
+
+def _img(path: Path, rng, h=40, w=64):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), rng.integers(0, 255, (h, w, 3), dtype=np.uint8))
+
+
+def test_loaders_read_each_layout(tmp_path):
+    rng = np.random.default_rng(0)
+    disp = rng.uniform(1, 30, (40, 64)).astype(np.float32)
+    # SceneFlow (FlyingThings3D layout)
+    for side in ("left", "right"):
+        _img(tmp_path / "sf/frames_cleanpass/TRAIN/A/0000" / side / "0006.png", rng)
+    (tmp_path / "sf/disparity/TRAIN/A/0000/left").mkdir(parents=True)
+    write_pfm(tmp_path / "sf/disparity/TRAIN/A/0000/left/0006.pfm", disp)
+    s = sceneflow(str(tmp_path / "sf"))[0]
+    np.testing.assert_allclose(s["disparity"], disp)
+    assert s["valid"].all() and s["left"].shape == (40, 64, 3)
+    with pytest.raises(FileNotFoundError):
+        sceneflow(str(tmp_path / "sf"), split="test")
+    # KITTI 2015
+    sparse = disp.copy()
+    sparse[::2] = 0
+    _img(tmp_path / "kitti/training/image_2/000000_10.png", rng)
+    _img(tmp_path / "kitti/training/image_3/000000_10.png", rng)
+    (tmp_path / "kitti/training/disp_occ_0").mkdir(parents=True)
+    write_kitti_png(tmp_path / "kitti/training/disp_occ_0/000000_10.png", sparse, sparse > 0)
+    k = kitti(str(tmp_path / "kitti"))[0]
+    assert not k["valid"][::2].any() and k["valid"][1::2].all()
+    np.testing.assert_allclose(k["disparity"][k["valid"]], sparse[sparse > 0], atol=1 / 256)
+    # Middlebury 2014 and ETH3D
+    valid = rng.random((40, 64)) > 0.2
+    for name, dfile, loader in (("mb/Adirondack", "disp0.pfm", middlebury), ("eth/delivery", "disp0GT.pfm", eth3d)):
+        _img(tmp_path / name / "im0.png", rng)
+        _img(tmp_path / name / "im1.png", rng)
+        write_middlebury_disparity(tmp_path / name / dfile, disp, valid)
+        m = loader(str(tmp_path / name.split("/")[0]))[0]
+        np.testing.assert_array_equal(m["valid"], valid)
+    # One interface: a comma-separated mix
+    mixed = parse_spec(f"sceneflow:{tmp_path / 'sf'},kitti:{tmp_path / 'kitti'},synthetic:3")
+    assert [len(x) for x in mixed] == [1, 1, 3]
+    crop = random_crop(k, np.random.default_rng(0), 32, 32)
+    assert crop["left"].shape == (32, 32, 3) and crop["valid"].shape == (32, 32)
+    with pytest.raises(ValueError, match="unknown data source"):
+        parse_spec("flickr:/x")
+
+
+def test_a_few_steps_reduce_the_loss_on_a_fixed_batch():
+    from dbstereo.model import DBStereo
+
+    torch.manual_seed(0)
+    ps = [generate_pair(pair_rng("train", 100 + i), SceneSpec(64, 128, max_disparity=48)) for i in range(2)]
+    left = torch.stack([torch.from_numpy(p["left"]).permute(2, 0, 1).float() / 255 for p in ps])
+    right = torch.stack([torch.from_numpy(p["right"]).permute(2, 0, 1).float() / 255 for p in ps])
+    gt = torch.stack([torch.from_numpy(p["disparity"]) for p in ps])
+    model = DBStereo("tiny")
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(25):
+        loss = model.loss(model(left, right), gt)["loss"]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert losses[-1] < 0.5 * losses[0], losses
+
+
+def _cfg(out: Path, **kw) -> TrainConfig:
+    base = dict(variant="tiny", steps=4, batch=2, crop="64x128", out=str(out), workers=0, log_every=1, ckpt_every=100,
+                max_disparity=64, threads=1)
+    return TrainConfig(**{**base, **kw})
+
+
+def _losses(out: Path) -> dict[int, float]:
+    return {r["step"]: r["loss"] for r in map(json.loads, (out / "log.jsonl").read_text().splitlines())}
+
+
+def test_resume_continues_bit_for_bit(tmp_path):
+    train(_cfg(tmp_path / "a"), progress=False)
+    train(_cfg(tmp_path / "b"), progress=False, stop_at=2)
+    assert torch.load(tmp_path / "b/checkpoint.pt", weights_only=False)["step"] == 2
+    train(_cfg(tmp_path / "b"), resume=True, progress=False)
+    a, b = _losses(tmp_path / "a"), _losses(tmp_path / "b")
+    assert set(a) == set(b) == {1, 2, 3, 4}
+    assert a == b
+    with pytest.raises(ValueError, match="different batch"):
+        train(_cfg(tmp_path / "b", batch=3), resume=True, progress=False)
+
+
+def test_two_process_gloo_training(tmp_path):
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = str(sock.getsockname()[1])
+    out = tmp_path / "ddp"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2", "--master-addr", "127.0.0.1",
+           "--master-port", port,
+           "-m", "dbstereo.cli", "train", "--variant", "tiny", "--steps", "2", "--batch", "1", "--crop", "64x128",
+           "--max-disparity", "64", "--workers", "0", "--threads", "1", "--log-every", "1", "--out", str(out),
+           "--no-progress"]
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=180, env=env)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert sorted(_losses(out)) == [1, 2]
+    ckpt = torch.load(out / "checkpoint.pt", weights_only=False)
+    assert ckpt["step"] == 2 and not any(k.startswith("module.") for k in ckpt["model"])
+
+
+def test_evaluate_and_preview(tmp_path, model_store):
+    from dbstereo.evaluate import evaluate, format_table
+    from dbstereo.preview import preview
+
+    result = evaluate(str(model_store / "dbstereo-tiny"), "synthetic", baseline="sgbm", count=2, height=128, width=256,
+                      max_disparity=192, threads=2)
+    s = result["summary"]
+    assert s["pairs"] == 2 and len(result["per_image"]) == 2
+    for key in ("model", "sgbm_holes", "sgbm_filled"):
+        assert set(s[key]) >= {"epe", "bad1", "bad2", "bad3", "d1"}
+    assert s["sgbm_holes"]["bad2"] >= s["sgbm_filled"]["bad2"]  # holes only ever add errors
+    assert "SGBM 3-way (holes filled)" in format_table(s)
+    out = preview(str(model_store / "dbstereo-tiny"), "synthetic", tmp_path / "p.png", pairs=2, height=96, width=160)
+    img = cv2.imread(str(out))
+    assert img.shape == (2 * 96, 5 * 160, 3)
+
+
+def test_sgbm_fill_holes():
+    from dbstereo.sgbm import fill_holes
+
+    d = np.array([[np.nan, 5.0, np.nan, np.nan, 9.0, np.nan]], np.float32)
+    np.testing.assert_array_equal(fill_holes(d), [[5.0, 5.0, 5.0, 5.0, 9.0, 9.0]])
+    assert (fill_holes(np.full((2, 3), np.nan, np.float32)) == 0).all()

@@ -1,0 +1,114 @@
+"""Micro-batching, backpressure, deadlines and thread sizing, through the real app."""
+
+from __future__ import annotations
+
+import asyncio
+import io
+
+import httpx
+import numpy as np
+import pytest
+from conftest import png_bytes, stereo_pair
+
+from dbstereo.onnx_runner import OnnxStereo
+from service.app import create_app
+from service.cpu import available_cpus, quota_from_cpu_max
+
+
+@pytest.fixture
+def anyio_backend():
+    return "asyncio"
+
+
+def files_for(left, right):
+    return {"left": ("l.png", png_bytes(left), "image/png"), "right": ("r.png", png_bytes(right), "image/png")}
+
+
+async def _with_app(settings, fn):
+    app = create_app(settings)
+    async with app.router.lifespan_context(app):
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test", timeout=60) as client:
+            return await fn(app, client)
+
+
+@pytest.mark.anyio
+async def test_concurrent_mixed_shapes_each_get_their_own_answer(settings_factory, model_store):
+    shapes = [(64, 96), (64, 96), (96, 128), (64, 96), (96, 128), (70, 90), (64, 96), (96, 128)] * 2
+    pairs = [stereo_pair(h, w, shift=2 + i % 5, seed=i) for i, (h, w) in enumerate(shapes)]
+    reference = OnnxStereo(model_store / "dbstereo-tiny", intra_threads=2)
+    expected = [reference.predict(left, right) for left, right in pairs]
+
+    async def run(app, client):
+        async def one(i):
+            r = await client.post("/v1/disparity", files=files_for(*pairs[i]), data={"format": "npy"})
+            assert r.status_code == 200, r.text
+            return i, np.load(io.BytesIO(r.content))
+        results = await asyncio.gather(*(one(i) for i in range(len(pairs))))
+        return results, app.state.engine.batchers["dbstereo-tiny"].batches_run
+
+    results, batches = await _with_app(settings_factory(max_batch=4, max_batch_pixels=4 * 96 * 128), run)
+    for i, disp in results:
+        assert disp.shape == shapes[i]
+        assert np.abs(disp - expected[i]).max() < 1e-3, f"request {i} got someone else's answer"
+    assert batches < len(pairs), "concurrent same-shape requests should have shared batches"
+
+
+@pytest.mark.anyio
+async def test_queue_full_is_503_with_retry_after(settings_factory):
+    left, right = stereo_pair(192, 256)
+
+    async def run(app, client):
+        rs = await asyncio.gather(*(client.post("/v1/disparity", files=files_for(left, right)) for _ in range(12)))
+        metrics = (await client.get("/metrics")).text
+        return rs, metrics
+
+    rs, metrics = await _with_app(settings_factory(queue_size=1, max_batch=1), run)
+    codes = [r.status_code for r in rs]
+    assert set(codes) <= {200, 503} and 503 in codes and 200 in codes, codes
+    for r in rs:
+        if r.status_code == 503:
+            assert r.json()["type"] == "/problems/queue-full"
+            assert r.headers["retry-after"] == "1"
+    assert 'dbstereo_rejections_total{reason="queue-full"}' in metrics
+
+
+@pytest.mark.anyio
+async def test_expired_request_is_504_and_never_reaches_the_session(settings_factory):
+    left, right = stereo_pair(64, 96)
+
+    async def run(app, client):
+        batcher = app.state.engine.batchers["dbstereo-tiny"]
+        before = batcher.batches_run
+        r = await client.post("/v1/disparity", files=files_for(left, right), headers={"X-Request-Timeout-Ms": "0.001"})
+        await asyncio.sleep(0.2)  # give the batcher every chance to (wrongly) run it
+        after = batcher.batches_run
+        ok = await client.post("/v1/disparity", files=files_for(left, right))
+        return r, before, after, ok, batcher
+
+    r, before, after, ok, batcher = await _with_app(settings_factory(), run)
+    assert r.status_code == 504 and r.json()["type"] == "/problems/deadline-exceeded"
+    assert after == before, "an expired request reached the session"
+    assert ok.status_code == 200
+    assert batcher.depth == 0
+
+
+@pytest.mark.anyio
+async def test_header_can_only_shorten_the_deadline(settings_factory):
+    left, right = stereo_pair(64, 96)
+
+    async def run(app, client):
+        return await client.post("/v1/disparity", files=files_for(left, right), headers={"X-Request-Timeout-Ms": "600000"})
+
+    r = await _with_app(settings_factory(request_timeout_ms=0.001), run)
+    assert r.status_code == 504
+
+
+def test_thread_count_from_affinity_and_quota():
+    assert quota_from_cpu_max("max 100000") is None
+    assert quota_from_cpu_max("150000 100000") == 1.5
+    assert available_cpus(affinity={0, 1, 2, 3}, quota=None, use_system=False) == 4
+    assert available_cpus(affinity={0, 1, 2, 3}, quota=1.5, use_system=False) == 2
+    assert available_cpus(affinity={5}, quota=8.0, use_system=False) == 1
+    assert available_cpus(affinity={0, 1, 2, 3, 4, 5, 6, 7}, quota=0.2, use_system=False) == 1
+    assert available_cpus() >= 1
