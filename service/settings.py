@@ -32,7 +32,8 @@ class Settings(BaseSettings):
 
     max_batch: int = Field(4, ge=1, description="Most pairs in one inference batch")
     max_batch_pixels: int = Field(4 * 640 * 480, gt=0, description="Most padded pixels in one batch")
-    max_wait_ms: float = Field(2.0, ge=0, description="Longest a batch waits to fill while the engine is busy")
+    max_wait_ms: float = Field(
+        2.0, ge=0, description="Longest a batch waits to fill while another batch is in flight (engine_slots > 1)")
     engine_slots: int = Field(1, ge=1, description="Batches in flight at once per model (1 on CPU)")
     queue_size: int = Field(32, ge=1, description="Queued pairs per model; beyond it: 503 queue-full")
     retry_after_s: int = Field(1, ge=1, description="Retry-After on 503 queue-full")
@@ -58,3 +59,24 @@ class Settings(BaseSettings):
 def parse_shape(text: str) -> tuple[int, int]:
     h, _, w = text.lower().partition("x")
     return int(h), int(w)
+
+
+def settings_table() -> str:
+    """The README's configuration table, generated from the fields above."""
+    import json
+
+    rows = ["| variable | default | meaning |", "| --- | --- | --- |"]
+    for name, f in Settings.model_fields.items():
+        default = f.default
+        if isinstance(default, Path):
+            shown = "`<repo>/model_store`" if default == DEFAULT_STORE else f"`{default}`"
+        elif isinstance(default, list):
+            shown = f"`{json.dumps(default)}`"
+        else:
+            shown = f"`{default}`"
+        rows.append(f"| `DBSTEREO_{name.upper()}` | {shown} | {f.description} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(settings_table())

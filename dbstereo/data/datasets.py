@@ -105,10 +105,10 @@ class SyntheticSplit:
     open-ended ``train`` stream (any index is a new, reproducible pair)."""
 
     def __init__(self, split: str = "test", count: int = 200, height: int = 384, width: int = 768,
-                 max_disparity: int = 192, seed: int = 0) -> None:
-        self.name = f"synthetic-{split}"
+                 max_disparity: int = 192, seed: int = 0, textures: str = "mixed") -> None:
+        self.name = f"synthetic-{split}" if textures == "mixed" else f"{textures}-{split}"
         self.split, self.count, self.seed = split, count, seed
-        self.spec = SceneSpec(height, width, max_disparity)
+        self.spec = SceneSpec(height, width, max_disparity, textures=textures)
 
     def __len__(self) -> int:
         return self.count
@@ -129,19 +129,21 @@ _LOADERS = {"sceneflow": sceneflow, "kitti": kitti, "middlebury": middlebury, "e
 
 def parse_spec(spec: str, split: str = "train", count: int = 200, height: int = 384, width: int = 768,
                max_disparity: int = 192) -> list:
-    """``synthetic``, ``synthetic:N``, ``sceneflow:PATH``, ``kitti:PATH``... comma-separated."""
+    """``synthetic[:N]``, ``photos[:N]`` (scenes built only from photographs), ``sceneflow:PATH``,
+    ``kitti:PATH``, ``middlebury:PATH``, ``eth3d:PATH``; comma-separated to mix."""
     sources = []
     for part in filter(None, (p.strip() for p in spec.split(","))):
         kind, _, arg = part.partition(":")
-        if kind == "synthetic":
+        if kind in ("synthetic", "photos"):
             n = int(arg) if arg else count
-            sources.append(SyntheticSplit(split, n, height, width, max_disparity))
+            textures = "mixed" if kind == "synthetic" else "photos"
+            sources.append(SyntheticSplit(split, n, height, width, max_disparity, textures=textures))
         elif kind in _LOADERS:
             if not arg:
                 raise ValueError(f"{kind} needs a path: {kind}:PATH")
             sources.append(_LOADERS[kind](arg, split))
         else:
-            raise ValueError(f"unknown data source {kind!r}; use synthetic or one of {sorted(_LOADERS)}")
+            raise ValueError(f"unknown data source {kind!r}; use synthetic, photos or one of {sorted(_LOADERS)}")
     if not sources:
         raise ValueError("empty data spec")
     return sources

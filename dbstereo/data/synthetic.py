@@ -27,6 +27,9 @@ class SceneSpec:
     min_objects: int = 4
     max_objects: int = 18
     augment: bool = True
+    # "photos": every surface is a crop of an ordinary photograph (for looking at real-image
+    # behaviour); the default mixes procedural textures and photos.
+    textures: str = "mixed"
 
 
 @dataclass
@@ -119,8 +122,8 @@ def _shape_mask(rng: np.random.Generator, h: int, wp: int, scale: float) -> np.n
     return mask.astype(np.float32)
 
 
-def _shaded_texture(rng: np.random.Generator, h: int, wp: int) -> np.ndarray:
-    tex = textures.random_texture(rng, h, wp)
+def _shaded_texture(rng: np.random.Generator, h: int, wp: int, photos: bool = False) -> np.ndarray:
+    tex = textures.photo_crop(rng, h, wp) if photos else textures.random_texture(rng, h, wp)
     if rng.random() < 0.7:  # illumination lives on the surface, so it is the same in both views
         shade = 0.55 + 0.45 * textures.fractal_noise(rng, h, wp, 1)
         tex = tex * shade
@@ -215,7 +218,9 @@ def generate_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec()) -> di
     layers: list[_Layer] = []
     # Background: far, gently slanted (a floor or wall), textured, covering the whole canvas.
     bd0, bgx, bgy = _plane(rng, 0.5, max(1.0, 0.3 * d_max), h, w, slant=0.15)
-    layers.append(_Layer(bd0, bgx, bgy, w / 2, h / 2, 0, 0, np.ones((h, wp), np.float32), _shaded_texture(rng, h, wp)))
+    photos = spec.textures == "photos"
+    background = _shaded_texture(rng, h, wp, photos)
+    layers.append(_Layer(bd0, bgx, bgy, w / 2, h / 2, 0, 0, np.ones((h, wp), np.float32), background))
     for _ in range(int(rng.integers(spec.min_objects, spec.max_objects + 1))):
         mask = _shape_mask(rng, h, wp, scale=min(h, w))
         ys, xs = np.nonzero(mask)
@@ -224,7 +229,7 @@ def generate_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec()) -> di
         y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
         cx, cy = float(xs.mean()), float(ys.mean())
         d0, gx, gy = _plane(rng, 0.5, d_max, h, w, slant=rng.choice([0.0, 0.05, 0.3]))
-        tex = _shaded_texture(rng, int(y1 - y0), int(x1 - x0))
+        tex = _shaded_texture(rng, int(y1 - y0), int(x1 - x0), photos)
         layers.append(_Layer(d0, gx, gy, cx, cy, int(x0), int(y0), mask[y0:y1, x0:x1].copy(), tex))
     left, right, disp, nonocc = _render(layers, h, w)
     if spec.augment:

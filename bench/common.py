@@ -1,0 +1,46 @@
+"""Shared by the benchmarks: a textured test pair and percentile helpers."""
+
+from __future__ import annotations
+
+import json
+import platform
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def textured_pair(height: int = 480, width: int = 640, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
+    """A generated scene (the project's own generator, test split) at the benchmark size."""
+    from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
+
+    p = generate_pair(pair_rng("test", 10_000 + seed), SceneSpec(height, width, 192))
+    return p["left"], p["right"]
+
+
+def png(img: np.ndarray) -> bytes:
+    return cv2.imencode(".png", img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])[1].tobytes()
+
+
+def percentiles(values: list[float]) -> dict[str, float]:
+    a = np.asarray(values) * 1000.0
+    return {"p50_ms": float(np.percentile(a, 50)), "p95_ms": float(np.percentile(a, 95)),
+            "p99_ms": float(np.percentile(a, 99)), "mean_ms": float(a.mean())}
+
+
+def machine() -> dict:
+    import os
+
+    from service.cpu import available_cpus
+
+    return {"cpu": platform.processor() or platform.machine(), "cores_usable": available_cpus(),
+            "cores_host": os.cpu_count(), "python": platform.python_version()}
+
+
+def write(name: str, data: dict) -> Path:
+    RESULTS.mkdir(exist_ok=True)
+    path = RESULTS / f"{name}.json"
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    return path

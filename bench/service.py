@@ -1,0 +1,149 @@
+"""Raw onnxruntime vs the whole service over HTTP (real uvicorn on loopback, async httpx
+clients) at concurrency 1, 4 and 16, for the default model at 640x480.
+``python -m bench.service``; prints the table and the ratios, writes bench/results/service.json."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+
+from dbstereo.manifest import Manifest
+from dbstereo.onnx_runner import make_session, pad_to, padded_size, to_float_rgb
+from service.codecs import decode_image, encode_disparity_png
+from service.cpu import available_cpus
+
+from .common import machine, percentiles, png, textured_pair, write
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def raw_baseline(model_dir: Path, left: np.ndarray, right: np.ndarray, threads: int, n: int) -> dict:
+    man = Manifest.read(model_dir / "model.json")
+    sess = make_session(model_dir / man.file, intra_threads=threads)
+    h, w = left.shape[:2]
+    ph, pw = padded_size(h, w, man.divisor)
+    feed = {"left": pad_to(to_float_rgb(left), ph, pw)[None], "right": pad_to(to_float_rgb(right), ph, pw)[None]}
+    sess.run(None, feed)
+    infer = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        out = sess.run(None, feed)[0][0, :h, :w]
+        infer.append(time.perf_counter() - t0)
+    lb, rb = png(left), png(right)
+    codec = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        decode_image(lb, "left", 1 << 30, 1 << 16)
+        decode_image(rb, "right", 1 << 30, 1 << 16)
+        encode_disparity_png(out)
+        codec.append(time.perf_counter() - t0)
+    return {"infer": percentiles(infer), "codec": percentiles(codec),
+            "throughput_rps": 1.0 / float(np.median(infer))}
+
+
+async def load(port: int, files: dict, concurrency: int, requests: int) -> dict:
+    latencies: list[float] = []
+    errors: dict[str, int] = {}
+    counter = iter(range(requests))
+
+    async def worker(client: httpx.AsyncClient) -> None:
+        for _ in counter:
+            t0 = time.perf_counter()
+            try:
+                r = await client.post("/v1/disparity", files=files)
+                key = str(r.status_code)
+            except httpx.HTTPError as e:
+                key = type(e).__name__
+            if key == "200":
+                latencies.append(time.perf_counter() - t0)
+            else:
+                errors[key] = errors.get(key, 0) + 1
+
+    limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
+    async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", timeout=120, limits=limits) as client:
+        t0 = time.perf_counter()
+        await asyncio.gather(*(worker(client) for _ in range(concurrency)))
+        wall = time.perf_counter() - t0
+    return {"concurrency": concurrency, "requests": requests, "ok": len(latencies), "errors": errors,
+            "wall_s": wall, "throughput_rps": len(latencies) / wall, **percentiles(latencies or [0.0])}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--store", default=str(ROOT / "model_store"))
+    ap.add_argument("--model", default="dbstereo-tiny")
+    ap.add_argument("--requests", type=int, default=24, help="per concurrency level (bounded)")
+    ap.add_argument("--raw-repeats", type=int, default=15)
+    args = ap.parse_args()
+    threads = available_cpus()
+    left, right = textured_pair()
+    raw = raw_baseline(Path(args.store) / args.model, left, right, threads, args.raw_repeats)
+    port = free_port()
+    env = {**os.environ, "DBSTEREO_PORT": str(port), "DBSTEREO_HOST": "127.0.0.1", "DBSTEREO_MODEL_STORE": args.store,
+           "DBSTEREO_DEFAULT_MODEL": args.model}
+    server = subprocess.Popen([sys.executable, "-m", "dbstereo.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        t_end = time.monotonic() + 120
+        while time.monotonic() < t_end:
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                time.sleep(0.3)
+        else:
+            raise SystemExit("service did not become ready")
+        files = {"left": ("l.png", png(left), "image/png"), "right": ("r.png", png(right), "image/png")}
+        asyncio.run(load(port, files, 1, 3))  # warm connections and caches
+        levels = [asyncio.run(load(port, files, c, max(args.requests, 2 * c))) for c in (1, 4, 16)]
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(timeout=60)
+
+    raw_ms = raw["infer"]["p50_ms"]
+    codec_ms = raw["codec"]["p50_ms"]
+    print(f"model {args.model}, 640x480, {threads} intra-op threads; raw session.run p50 {raw_ms:.1f} ms, "
+          f"codec (2 PNG decodes + 16-bit PNG encode) p50 {codec_ms:.1f} ms, raw throughput "
+          f"{raw['throughput_rps']:.2f} pairs/s")
+    print(f"{'conc':>5}{'ok':>5}{'err':>5}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}{'pairs/s':>9}"
+          f"{'p50/(raw+codec)':>17}{'thr/raw':>9}{'p99/p50':>9}")
+    for lv in levels:
+        lv["p50_over_raw_plus_codec"] = lv["p50_ms"] / (raw_ms + codec_ms)
+        lv["throughput_over_raw"] = lv["throughput_rps"] / raw["throughput_rps"]
+        lv["p99_over_p50"] = lv["p99_ms"] / lv["p50_ms"] if lv["p50_ms"] else float("nan")
+        print(f"{lv['concurrency']:>5}{lv['ok']:>5}{sum(lv['errors'].values()):>5}{lv['p50_ms']:>9.1f}"
+              f"{lv['p95_ms']:>9.1f}{lv['p99_ms']:>9.1f}{lv['throughput_rps']:>9.2f}"
+              f"{lv['p50_over_raw_plus_codec']:>17.2f}{lv['throughput_over_raw']:>9.2f}{lv['p99_over_p50']:>9.2f}")
+    c1, c4, c16 = levels
+    targets = {
+        "c1_p50_le_1.15x_raw_plus_codec": c1["p50_over_raw_plus_codec"] <= 1.15,
+        "c4_throughput_ge_0.85x_raw": c4["throughput_over_raw"] >= 0.85,
+        "c16_throughput_ge_0.85x_raw": c16["throughput_over_raw"] >= 0.85,
+        "no_errors_except_503": all(set(lv["errors"]) <= {"503"} for lv in levels),
+        "c16_p99_le_3x_p50": c16["p99_over_p50"] <= 3.0,
+    }
+    for k, v in targets.items():
+        print(f"  {'PASS' if v else 'MISS'}  {k}")
+    path = write("service", {"model": args.model, "size": [480, 640], "threads": threads, "machine": machine(),
+                             "raw": raw, "levels": levels, "targets": targets})
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,33 @@
+"""Generated documents stay in step with the code that generates them."""
+
+from __future__ import annotations
+
+from conftest import ROOT
+
+
+def test_openapi_yaml_is_current():
+    from service.openapi import render
+
+    assert (ROOT / "openapi.yaml").read_text() == render(), "openapi.yaml is stale: run `make openapi`"
+
+
+def test_openapi_documents_binary_media_types():
+    import yaml
+
+    spec = yaml.safe_load((ROOT / "openapi.yaml").read_text())
+    content = spec["paths"]["/v1/disparity"]["post"]["responses"]["200"]["content"]
+    assert content["image/png"]["schema"]["format"] == "binary"
+    assert content["application/x-npy"]["schema"]["format"] == "binary"
+    body = spec["paths"]["/v1/depth"]["post"]["requestBody"]["content"]
+    assert "multipart/form-data" in body
+
+
+def test_readme_settings_table_is_current():
+    from service.settings import settings_table
+
+    assert settings_table() in (ROOT / "README.md").read_text(), "README settings table is stale"
+
+
+def test_readme_starts_with_the_two_commands():
+    head = (ROOT / "README.md").read_text().split("\n\n", 3)[:3]
+    assert any("make serve" in part and "make test" in part for part in head)
