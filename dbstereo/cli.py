@@ -37,7 +37,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
         if args.variant and args.variant != model.cfg.name:
             print(f"error: checkpoint is variant {model.cfg.name!r}, not {args.variant!r}", file=sys.stderr)
             return 2
-        training = {"weights": "trained", "checkpoint": Path(args.checkpoint).name}
+        ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
+        training = {"weights": "trained", "steps": ckpt.get("step"), "wall_time_s": round(ckpt.get("elapsed_s", 0.0)),
+                    "recipe": ckpt.get("train_config", {})}
     else:
         if not args.variant:
             print("error: --random-init needs --variant", file=sys.stderr)
@@ -46,12 +48,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
         model = DBStereo(args.variant)
         training = {"weights": "random-init (not trained: not for serving)"}
     card = json.loads(Path(args.card).read_text()) if args.card else {}
+    training.update(card.get("training", {}))
     out = Path(args.output)
     onnx_path = out / "model.onnx"
     seconds = export_onnx(model, onnx_path)
     name = args.name or f"dbstereo-{model.cfg.name}"
-    manifest = build_manifest(model, onnx_path, name, args.version, training=card.get("training", training),
-                              metrics=card.get("metrics", {}))
+    manifest = build_manifest(model, onnx_path, name, args.version, training=training, metrics=card.get("metrics", {}))
     manifest.write(out / "model.json")
     print(json.dumps({"onnx": str(onnx_path), "bytes": onnx_path.stat().st_size, "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256, "parameters": manifest.parameters}))
@@ -77,7 +79,36 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     print(format_table(result["summary"]))
     if args.json:
         write_json(result, args.json)
+    if args.card:
+        command = (f"dbstereo evaluate --model {args.model} --data {args.data} --split {args.split} --count {args.count} "
+                   f"--height {args.height} --width {args.width} --max-disparity {args.max_disparity}"
+                   + (f" --baseline {args.baseline}" if args.baseline else "") + f" --threads {args.threads} --card")
+        record_in_card(args.model, result["summary"], command)
     return 0
+
+
+def record_in_card(model_dir: str, summary: dict, command: str) -> None:
+    """Write evaluation results into the model's manifest (its model card). The ONNX file is
+    untouched, so its sha256 stays valid."""
+    import platform
+
+    from .manifest import Manifest
+
+    path = Path(model_dir)
+    path = path.parent if path.suffix == ".onnx" else path
+    manifest = Manifest.read(path / "model.json")
+    key = f"{summary['data']}-{summary['split']}-{summary['size'][0]}x{summary['size'][1]}"
+    manifest.metrics[key] = {
+        "command": command, "pairs": summary["pairs"], "machine": f"{platform.machine()}, {os_cpus()} CPUs",
+        **{k: summary[k] for k in ("model", "sgbm_holes", "sgbm_filled", "sgbm_density_percent") if k in summary},
+    }
+    manifest.write(path / "model.json")
+
+
+def os_cpus() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def _cmd_preview(args: argparse.Namespace) -> int:
@@ -157,6 +188,7 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--baseline", choices=["sgbm"])
             q.add_argument("--threads", type=int, default=0)
             q.add_argument("--json", help="write summary + per-image results here")
+            q.add_argument("--card", action="store_true", help="record the results in the model's manifest")
         else:
             q.add_argument("--output", required=True)
             q.add_argument("--pairs", type=int, default=3)

@@ -16,6 +16,21 @@ _RID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 UPLOAD_PATHS = ("/v1/disparity", "/v1/depth")
 
 
+_FIXED_ROUTES = {*UPLOAD_PATHS, "/v1/models", "/healthz", "/readyz", "/metrics", "/v2/health/live", "/v2/health/ready",
+                 "/openapi.json", "/docs"}
+
+
+def route_label(path: str) -> str:
+    """A bounded label for metrics: unknown paths must not create new time series."""
+    if path in _FIXED_ROUTES:
+        return path
+    if path.startswith("/v2/models/"):
+        return "/v2/models/{name}/ready" if path.endswith("/ready") else "/v2/models/{name}"
+    if path.startswith("/problems/"):
+        return "/problems/{type}"
+    return "other"
+
+
 class _TooLarge(Exception):
     pass
 
@@ -33,7 +48,7 @@ class RequestGuard:
         rid = rid if _RID.match(rid) else uuid.uuid4().hex
         scope.setdefault("state", {})["request_id"] = rid
         path = scope["path"]
-        route = path if path in UPLOAD_PATHS or not path.startswith("/v2/models/") else "/v2/models/{name}"
+        route = route_label(path)
         status_box = {"status": 500}
         t0 = time.perf_counter()
 

@@ -256,6 +256,8 @@ def test_metrics_endpoint_moves(client):
         return sum(float(line.rsplit(" ", 1)[1]) for line in text.splitlines()
                    if line.startswith('dbstereo_requests_total{route="/v1/disparity",status="200"}'))
     assert count(after) == count(before) + 1
+    client.get("/random-scan-path-123")
+    assert "random-scan-path-123" not in client.get("/metrics").text  # labels stay bounded
     for name in ("dbstereo_inference_seconds_bucket", "dbstereo_queue_wait_seconds_bucket", "dbstereo_batch_size_bucket",
                  "dbstereo_queue_depth", "dbstereo_provider_info", "dbstereo_request_seconds_bucket"):
         assert name in after
