@@ -1,0 +1,24 @@
+"""Weights with spread for export parity checks: a fresh init gives a near-constant disparity
+map, so an ONNX-vs-PyTorch comparison on it proves nothing (DESIGN section 2)."""
+
+from __future__ import annotations
+
+import torch
+
+from .model import DBStereo
+
+
+def spread_weights(model: DBStereo, seed: int = 0) -> DBStereo:
+    """Randomise BatchNorm statistics and affine terms and sharpen the disparity head, so the
+    output varies across the image. Returns the model in eval mode."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for m in model.modules():
+            if isinstance(m, torch.nn.BatchNorm2d):
+                n = m.num_features
+                m.running_mean.copy_(torch.randn(n, generator=g) * 0.2)
+                m.running_var.copy_(torch.rand(n, generator=g) * 1.5 + 0.5)
+                m.weight.copy_(torch.rand(n, generator=g) + 0.5)
+                m.bias.copy_(torch.randn(n, generator=g) * 0.2)
+        model.aggregation.head.weight.mul_(8.0)
+    return model.eval()
