@@ -6,9 +6,11 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections.abc import Callable
 from contextlib import asynccontextmanager
 from typing import Annotated, Literal
 
+import numpy as np
 from fastapi import FastAPI, File, Form, Header, Request, UploadFile
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
@@ -118,12 +120,20 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                    "infer": job.infer_seconds}
         return model, disp, timings, t_start, loop
 
-    def finish(model, body: bytes, media: str, timings: dict, t_start: float, extra: dict) -> Response:
+    async def serve_pair(request: Request, left: UploadFile, right: UploadFile, model_name: str | None,
+                         format_field: str | None, max_side: int | None, scale: float | None, timeout_ms: str | None,
+                         encode: Callable[[np.ndarray, str], bytes], headers_for: Callable[[str], dict]) -> Response:
+        """Negotiate, infer, encode on the codec pool, and attach the timing/identity headers."""
+        fmt = choose_format(format_field, request.headers.get("accept"))
+        lm, disp, timings, t_start, loop = await run_inference(request, left, right, model_name, max_side, scale,
+                                                               timeout_ms)
+        t0 = time.perf_counter()
+        body = await loop.run_in_executor(engine.codec_pool, encode, disp, fmt)
+        timings["encode"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
-        header = ", ".join(f"{k};dur={v * 1000:.1f}" for k, v in timings.items())
-        headers = {"Server-Timing": header, "X-Model-Name": model.name,
-                   "X-Model-Version": model.manifest.version, **extra}
-        return Response(body, media_type=media, headers=headers)
+        headers = {"Server-Timing": ", ".join(f"{k};dur={v * 1000:.1f}" for k, v in timings.items()),
+                   "X-Model-Name": lm.name, "X-Model-Version": lm.manifest.version, **headers_for(fmt)}
+        return Response(body, media_type=MEDIA[fmt], headers=headers)
 
     @app.post("/v1/disparity", response_class=Response, responses=INFER_RESPONSES, tags=["inference"],
               summary="Dense disparity of a rectified pair (left view, pixels)")
@@ -131,15 +141,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                         right: Annotated[UploadFile, File(description="Right image, same size")],
                         model: ModelField = None, format: FormatField = None, max_side: MaxSideField = None,
                         scale: ScaleField = None, timeout_ms: TimeoutHeader = None) -> Response:
-        fmt = choose_format(format, request.headers.get("accept"))
-        lm, disp, timings, t_start, loop = await run_inference(request, left, right, model, max_side, scale,
-                                                               timeout_ms)
-        t0 = time.perf_counter()
-        body = await loop.run_in_executor(engine.codec_pool, encode_disparity_png if fmt == "png16" else encode_npy,
-                                          disp)
-        timings["encode"] = time.perf_counter() - t0
-        extra = {"X-Disparity-Scale": "256"} if fmt == "png16" else {"X-Disparity-Unit": "pixel"}
-        return finish(lm, body, MEDIA[fmt], timings, t_start, extra)
+        def encode(disp: np.ndarray, fmt: str) -> bytes:
+            return encode_disparity_png(disp) if fmt == "png16" else encode_npy(disp)
+
+        def headers_for(fmt: str) -> dict:
+            return {"X-Disparity-Scale": "256"} if fmt == "png16" else {"X-Disparity-Unit": "pixel"}
+
+        return await serve_pair(request, left, right, model, format, max_side, scale, timeout_ms, encode, headers_for)
 
     @app.post("/v1/depth", response_class=Response, responses=INFER_RESPONSES, tags=["inference"],
               summary="Metric depth of a rectified pair: Z = fx * baseline / (d + doffs)")
@@ -150,20 +158,15 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     doffs: Annotated[float, Form(description="x-difference of principal points (px)")] = 0.0,
                     model: ModelField = None, format: FormatField = None, max_side: MaxSideField = None,
                     scale: ScaleField = None, timeout_ms: TimeoutHeader = None) -> Response:
-        fmt = choose_format(format, request.headers.get("accept"))
-        lm, disp, timings, t_start, loop = await run_inference(request, left, right, model, max_side, scale,
-                                                               timeout_ms)
-        t0 = time.perf_counter()
-
-        def encode() -> bytes:
+        def encode(disp: np.ndarray, fmt: str) -> bytes:
             z = depth_from_disparity(disp, fx, baseline, doffs, settings.min_depth_disparity)
             return encode_depth_png(z) if fmt == "png16" else encode_npy(z)
 
-        body = await loop.run_in_executor(engine.codec_pool, encode)
-        timings["encode"] = time.perf_counter() - t0
-        extra = {"X-Depth-Unit": "millimetre", "X-Depth-Scale": "0.001"} if fmt == "png16" else {"X-Depth-Unit": "metre"}
-        extra["X-Min-Disparity"] = str(settings.min_depth_disparity)
-        return finish(lm, body, MEDIA[fmt], timings, t_start, extra)
+        def headers_for(fmt: str) -> dict:
+            unit = {"X-Depth-Unit": "millimetre", "X-Depth-Scale": "0.001"} if fmt == "png16" else {"X-Depth-Unit": "metre"}
+            return {**unit, "X-Min-Disparity": str(settings.min_depth_disparity)}
+
+        return await serve_pair(request, left, right, model, format, max_side, scale, timeout_ms, encode, headers_for)
 
     # -- models, health, metrics -------------------------------------------------------------
     @app.get("/v1/models", tags=["models"], summary="Loaded models, their providers and model cards")

@@ -80,24 +80,23 @@ def kitti(root: str, split: str = "train") -> PairList:
     return PairList("kitti", triples, read_kitti_png)
 
 
+def _scene_folders(root: str, left: str, right: str, disp: str) -> list[tuple[str, str, str]]:
+    """Every folder under root holding the three files (Middlebury / ETH3D layout)."""
+    return [
+        (os.path.join(d, left), os.path.join(d, right), os.path.join(d, disp))
+        for d in sorted(glob.glob(os.path.join(root, "**", ""), recursive=True))
+        if all(os.path.exists(os.path.join(d, f)) for f in (left, right, disp))
+    ]
+
+
 def middlebury(root: str, split: str = "train") -> PairList:
     """Middlebury 2014 scene folders: im0.png, im1.png, disp0.pfm (+inf = unknown)."""
-    triples = [
-        (os.path.join(d, "im0.png"), os.path.join(d, "im1.png"), os.path.join(d, "disp0.pfm"))
-        for d in sorted(glob.glob(os.path.join(root, "**", ""), recursive=True))
-        if all(os.path.exists(os.path.join(d, f)) for f in ("im0.png", "im1.png", "disp0.pfm"))
-    ]
-    return PairList("middlebury", triples, read_middlebury_disparity)
+    return PairList("middlebury", _scene_folders(root, "im0.png", "im1.png", "disp0.pfm"), read_middlebury_disparity)
 
 
 def eth3d(root: str, split: str = "train") -> PairList:
     """ETH3D two-view: im0.png, im1.png, disp0GT.pfm (inf = unknown)."""
-    triples = [
-        (os.path.join(d, "im0.png"), os.path.join(d, "im1.png"), os.path.join(d, "disp0GT.pfm"))
-        for d in sorted(glob.glob(os.path.join(root, "**", ""), recursive=True))
-        if all(os.path.exists(os.path.join(d, f)) for f in ("im0.png", "im1.png", "disp0GT.pfm"))
-    ]
-    return PairList("eth3d", triples, read_middlebury_disparity)
+    return PairList("eth3d", _scene_folders(root, "im0.png", "im1.png", "disp0GT.pfm"), read_middlebury_disparity)
 
 
 class SyntheticSplit:
