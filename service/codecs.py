@@ -76,7 +76,7 @@ def decode_image(data: bytes, field: str, max_pixels: int, max_side: int) -> np.
             img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
         elif img.shape[2] == 3:
             img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-        elif img.shape[2] == 1:
+        elif img.shape[2] in (1, 2):  # gray, gray + alpha
             img = img[..., 0]
         else:
             raise Problem("invalid-image", f"'{field}': {img.shape[2]} channels are not supported")

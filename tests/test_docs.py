@@ -31,3 +31,9 @@ def test_readme_settings_table_is_current():
 def test_readme_starts_with_the_two_commands():
     head = (ROOT / "README.md").read_text().split("\n\n", 3)[:3]
     assert any("make serve" in part and "make test" in part for part in head)
+
+
+def test_readme_results_match_their_sources():
+    from bench.report import render
+
+    assert render() in (ROOT / "README.md").read_text(), "README results are stale: python -m bench.report --write-readme"

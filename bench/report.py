@@ -1,0 +1,112 @@
+"""Render the README's results section from what the commands wrote: the model cards in
+model_store/*/model.json and bench/results/*.json. ``python -m bench.report --write-readme``
+replaces the block between the results markers; a test keeps README and sources in step."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from dbstereo.manifest import Manifest
+
+ROOT = Path(__file__).resolve().parent.parent
+START, END = "<!-- results -->", "<!-- /results -->"
+
+
+def _fmt(m: dict) -> str:
+    return f"{m['epe']:.2f} | {m['bad1']:.1f} | {m['bad2']:.1f} | {m['bad3']:.1f} | {m['d1']:.1f}"
+
+
+def accuracy_section() -> list[str]:
+    out = []
+    for path in sorted((ROOT / "model_store").glob("*/model.json")):
+        man = Manifest.read(path)
+        for key, res in man.metrics.items():
+            if "model" not in res:
+                continue
+            out += [f"**{man.name}** on `{key}` ({res['pairs']} pairs; {res['machine']}):", "",
+                    f"`{res['command']}`", "",
+                    "| method | EPE px | bad-1 % | bad-2 % | bad-3 % | D1 % |", "| --- | --- | --- | --- | --- | --- |",
+                    f"| {man.name} | {_fmt(res['model'])} |"]
+            if "sgbm_holes" in res:
+                out += [f"| OpenCV SGBM 3-way, holes counted as errors | {_fmt(res['sgbm_holes'])} |",
+                        f"| OpenCV SGBM 3-way, holes filled | {_fmt(res['sgbm_filled'])} |"]
+                r_bad2 = res["model"]["bad2"] / res["sgbm_holes"]["bad2"]
+                r_epe = res["model"]["epe"] / res["sgbm_filled"]["epe"]
+                out += ["", f"Ratios: bad-2 {r_bad2:.2f}x SGBM (holes as errors), EPE {r_epe:.2f}x SGBM (holes filled); "
+                            f"SGBM density {res.get('sgbm_density_percent', float('nan')):.1f} %."]
+            tr = man.training
+            if tr.get("weights") == "trained":
+                out += ["", f"Trained {tr.get('steps')} steps in {tr.get('wall_time_s', 0) / 60:.0f} min on "
+                            f"{tr.get('hardware', 'unknown hardware')}; recipe in the card (`model.json`)."]
+            out.append("")
+    return out
+
+
+def latency_section() -> list[str]:
+    path = ROOT / "bench/results/latency.json"
+    if not path.exists():
+        return []
+    d = json.loads(path.read_text())
+    out = [f"Latency, `python -m bench.latency` ({d['size'][1]}x{d['size'][0]}, onnxruntime CPU, {d['threads']} threads, "
+           f"median of {d['repeats']}; {d['machine']['cores_usable']} usable cores):", "",
+           "| method | ms per pair | x SGBM 3-way |", "| --- | --- | --- |"]
+    for name, r in d["results"].items():
+        out.append(f"| {name} | {r['median_ms']:.1f} | {r['ratio_to_sgbm']:.2f} |")
+    return out + [""]
+
+
+def service_section() -> list[str]:
+    path = ROOT / "bench/results/service.json"
+    if not path.exists():
+        return []
+    d = json.loads(path.read_text())
+    raw = d["raw"]
+    out = [f"Service vs raw onnxruntime, `make bench` / `python -m bench.service` ({d['model']}, 640x480, "
+           f"{d['threads']} threads): raw `session.run` p50 {raw['infer']['p50_ms']:.1f} ms, codec (two PNG decodes + "
+           f"16-bit PNG encode) p50 {raw['codec']['p50_ms']:.1f} ms, raw sequential throughput "
+           f"{raw['throughput_rps']:.2f} pairs/s.", "",
+           "| concurrency | ok | errors | p50 ms | p95 ms | p99 ms | pairs/s | p50 / (raw + codec) | throughput / raw "
+           "| p99 / p50 |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for lv in d["levels"]:
+        out.append(f"| {lv['concurrency']} | {lv['ok']} | {sum(lv['errors'].values())} | {lv['p50_ms']:.1f} | "
+                   f"{lv['p95_ms']:.1f} | {lv['p99_ms']:.1f} | {lv['throughput_rps']:.2f} | "
+                   f"{lv['p50_over_raw_plus_codec']:.2f} | {lv['throughput_over_raw']:.2f} | {lv['p99_over_p50']:.2f} |")
+    out += ["", "Targets: " + ", ".join(f"{k} {'holds' if v else 'MISSED'}" for k, v in d["targets"].items()) + "."]
+    return out + [""]
+
+
+def render() -> str:
+    body = ["## Results", "", "Measured on the 2-core development machine; every number below is read from the "
+            "file the quoted command wrote (`python -m bench.report` renders this section).", ""]
+    body += accuracy_section() + latency_section() + service_section()
+    if (ROOT / "docs/preview.png").exists():
+        body += ["Preview (`dbstereo preview --model model_store/dbstereo-tiny --data synthetic --output docs/preview.png`):"
+                 " left | ground truth | dbstereo-tiny | SGBM 3-way | error (0-8 px, green to red).", "",
+                 "![preview](docs/preview.png)", ""]
+    if (ROOT / "docs/preview-photos.png").exists():
+        body += ["On scenes built only from ordinary photographs (`--data photos`):", "",
+                 "![photos](docs/preview-photos.png)", ""]
+    return "\n".join([START, *body, END])
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--write-readme", action="store_true")
+    args = ap.parse_args()
+    text = render()
+    if not args.write_readme:
+        print(text)
+        return
+    readme = ROOT / "README.md"
+    cur = readme.read_text()
+    if START in cur and END in cur:
+        cur = cur[: cur.index(START)] + text + cur[cur.index(END) + len(END):]
+    else:
+        cur = cur.replace(START, text, 1)
+    readme.write_text(cur)
+
+
+if __name__ == "__main__":
+    main()
