@@ -38,8 +38,9 @@ def accuracy_section() -> list[str]:
                             f"SGBM density {res.get('sgbm_density_percent', float('nan')):.1f} %."]
             tr = man.training
             if tr.get("weights") == "trained":
-                out += ["", f"Trained {tr.get('steps')} steps in {tr.get('wall_time_s', 0) / 60:.0f} min on "
-                            f"{tr.get('hardware', 'unknown hardware')}; recipe in the card (`model.json`)."]
+                out += ["", f"Trained {tr.get('steps')} steps ({len(tr.get('phases', []))} phase(s)) in "
+                            f"{tr.get('wall_time_s', 0) / 60:.0f} min on {tr.get('hardware', 'unknown hardware')}; "
+                            f"commands and recipe in the card (`model.json`)."]
             out.append("")
     return out
 

@@ -37,9 +37,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
         if args.variant and args.variant != model.cfg.name:
             print(f"error: checkpoint is variant {model.cfg.name!r}, not {args.variant!r}", file=sys.stderr)
             return 2
-        ckpt = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
-        training = {"weights": "trained", "steps": ckpt.get("step"), "wall_time_s": round(ckpt.get("elapsed_s", 0.0)),
-                    "recipe": ckpt.get("train_config", {})}
+        phases = training_phases(Path(args.checkpoint))
+        training = {"weights": "trained", "steps": sum(p["steps"] for p in phases),
+                    "wall_time_s": round(sum(p["wall_time_s"] for p in phases)), "phases": phases}
     else:
         if not args.variant:
             print("error: --random-init needs --variant", file=sys.stderr)
@@ -58,6 +58,24 @@ def _cmd_export(args: argparse.Namespace) -> int:
     print(json.dumps({"onnx": str(onnx_path), "bytes": onnx_path.stat().st_size, "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256, "parameters": manifest.parameters}))
     return 0
+
+
+def training_phases(checkpoint: Path) -> list[dict]:
+    """The checkpoint's training history, oldest first: a run started with ``--init`` from
+    another checkpoint is a later phase of that run."""
+    import torch
+
+    phases: list[dict] = []
+    seen: set[Path] = set()
+    path: Path | None = checkpoint
+    while path is not None and path.exists() and path.resolve() not in seen:
+        seen.add(path.resolve())
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+        recipe = ckpt.get("train_config", {})
+        phases.insert(0, {"steps": int(ckpt.get("step", 0)), "wall_time_s": round(float(ckpt.get("elapsed_s", 0.0))),
+                          "recipe": recipe})
+        path = Path(recipe["init"]) if recipe.get("init") else None
+    return phases
 
 
 def _cmd_train(args: argparse.Namespace) -> int:

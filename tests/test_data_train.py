@@ -197,3 +197,13 @@ def test_sgbm_fill_holes():
     d = np.array([[np.nan, 5.0, np.nan, np.nan, 9.0, np.nan]], np.float32)
     np.testing.assert_array_equal(fill_holes(d), [[5.0, 5.0, 5.0, 5.0, 9.0, 9.0]])
     assert (fill_holes(np.full((2, 3), np.nan, np.float32)) == 0).all()
+
+
+def test_fine_tune_phase_is_recorded(tmp_path):
+    from dbstereo.cli import training_phases
+
+    train(_cfg(tmp_path / "p1", steps=2), progress=False)
+    train(_cfg(tmp_path / "p2", steps=3, init=str(tmp_path / "p1/checkpoint.pt"), seed=1), progress=False)
+    phases = training_phases(tmp_path / "p2/checkpoint.pt")
+    assert [p["steps"] for p in phases] == [2, 3]
+    assert phases[1]["recipe"]["init"].endswith("p1/checkpoint.pt")
