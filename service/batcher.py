@@ -38,7 +38,6 @@ class Job:
     started: float | None = None
     abandoned: bool = False  # the caller stopped waiting (deadline or disconnect)
     infer_seconds: float = 0.0
-    batch_size: int = 0
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -188,7 +187,7 @@ class MicroBatcher:
             if self._on_batch:
                 self._on_batch(len(batch), seconds, [start - j.enqueued for j in batch])
             for job, disp in zip(batch, out, strict=True):
-                job.infer_seconds, job.batch_size = seconds, len(batch)
+                job.infer_seconds = seconds
                 if not job.future.done():
                     job.future.set_result(disp)
         except Exception as e:  # noqa: BLE001 - handed to every caller of the batch
