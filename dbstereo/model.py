@@ -1,5 +1,6 @@
 """DBStereo: features -> group-wise cost volume -> Channel2Disp -> BGA -> soft-argmin ->
-bilinear (initial) and context (final) upsampling. Returns a dict and owns its loss."""
+bilinear (initial) and context upsampling -> residual refinement (final). Returns a dict and
+owns its loss."""
 
 from __future__ import annotations
 
@@ -11,7 +12,8 @@ from .backbone import FeatureExtractor
 from .config import VariantConfig, get_variant
 from .cost_volume import channel2disp, groupwise_correlation, normalize_groups
 from .loss import distribution_loss, masked_smooth_l1, valid_mask
-from .regression import soft_argmin
+from .refinement import ResidualRefinement
+from .regression import mode_soft_argmin, soft_argmin
 from .upsampling import ContextUpsampler, bilinear_upsample
 
 # Inputs are RGB in [0, 1]; ImageNet normalisation happens inside the network (and the graph).
@@ -40,14 +42,18 @@ class DBStereo(nn.Module):
             feature_channels=(f4, f8, f16),
         )
         self.upsampler = ContextUpsampler(f4, c.upsample_channels)
+        self.refinement = (
+            ResidualRefinement(c.refine_channels, c.refine_dilations) if c.refine_channels > 0 else None
+        )
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
     def forward(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, torch.Tensor]:
         """left, right: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32.
 
-        Returns disparities in full-resolution pixels: ``disp_init`` and ``disp_final`` (B, H, W),
-        ``logits`` (B, D, H/4, W/4) for the distribution loss.
+        Returns disparities in full-resolution pixels (B, H, W): ``disp_init`` (bilinear),
+        ``disp_up`` (context upsampling) and ``disp_final`` (refined), and ``logits``
+        (B, D, H/4, W/4) for the distribution loss.
         """
         if not torch.compiler.is_exporting():
             check_input_shapes(left, right)
@@ -57,11 +63,18 @@ class DBStereo(nn.Module):
         g = normalize_groups(f4, self.cfg.groups) if self.cfg.normalize_features else f4
         volume = groupwise_correlation(g[:b], g[b:], self.cfg.groups, self.cfg.num_candidates)
         logits = self.aggregation(channel2disp(volume), f4[:b], f8[:b], f16[:b])
-        disp4 = soft_argmin(logits)
+        radius = self.cfg.inference_radius
+        disp4 = soft_argmin(logits) if self.training or radius <= 0 else mode_soft_argmin(logits, radius)
         size = (left.shape[-2], left.shape[-1])
         init = bilinear_upsample(disp4, size)
-        final = self.upsampler(disp4, f4[:b], images[:b])
-        return {"disp_init": init.squeeze(1), "disp_final": final.squeeze(1), "logits": logits}
+        up = self.upsampler(disp4, f4[:b], images[:b])
+        final = self.refinement(up, images[:b], images[b:]) if self.refinement is not None else up
+        return {
+            "disp_init": init.squeeze(1),
+            "disp_up": up.squeeze(1),
+            "disp_final": final.squeeze(1),
+            "logits": logits,
+        }
 
     def loss(
         self,
@@ -70,8 +83,9 @@ class DBStereo(nn.Module):
         mask: torch.Tensor | None = None,
         distribution_weight: float = 0.0,
     ) -> dict[str, torch.Tensor]:
-        """0.3 * SmoothL1(init) + 1.0 * SmoothL1(final) on 0 < gt < max_disparity, plus an
-        optional cross-entropy on the 1/4 distribution (``distribution_weight``)."""
+        """0.3 * SmoothL1(init) + 1.0 * SmoothL1(final) on 0 < gt < max_disparity, plus
+        0.5 * SmoothL1(up) when a refinement stage follows the upsampler, plus an optional
+        cross-entropy on the 1/4 distribution (``distribution_weight``)."""
         valid = valid_mask(gt, self.cfg.max_disparity)
         if mask is not None:
             valid = valid & mask
@@ -80,6 +94,10 @@ class DBStereo(nn.Module):
         l_final = masked_smooth_l1(outputs["disp_final"], gt_safe, valid)
         total = 0.3 * l_init + 1.0 * l_final
         terms = {"init": l_init.detach(), "final": l_final.detach()}
+        if self.refinement is not None and "disp_up" in outputs:
+            l_up = masked_smooth_l1(outputs["disp_up"], gt_safe, valid)
+            total = total + 0.5 * l_up
+            terms["up"] = l_up.detach()
         if distribution_weight > 0:
             l_dist = distribution_loss(outputs["logits"], gt_safe, valid)
             total = total + distribution_weight * l_dist

@@ -9,8 +9,9 @@ from .model import DBStereo
 
 
 def spread_weights(model: DBStereo, seed: int = 0) -> DBStereo:
-    """Randomise BatchNorm statistics and affine terms and sharpen the disparity head, so the
-    output varies across the image. Returns the model in eval mode."""
+    """Randomise BatchNorm statistics and affine terms, sharpen the disparity head and give the
+    refinement's zero-initialised head weights (else that stage would add exactly nothing and
+    go untested), so the output varies across the image. Returns the model in eval mode."""
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         for m in model.modules():
@@ -21,4 +22,7 @@ def spread_weights(model: DBStereo, seed: int = 0) -> DBStereo:
                 m.weight.copy_(torch.rand(n, generator=g) + 0.5)
                 m.bias.copy_(torch.randn(n, generator=g) * 0.2)
         model.aggregation.head.weight.mul_(8.0)
+        if model.refinement is not None:
+            head = model.refinement.head
+            head.weight.copy_(torch.randn(head.weight.shape, generator=g) * 0.05)
     return model.eval()

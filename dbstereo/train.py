@@ -85,6 +85,23 @@ def load_model_from_checkpoint(path: str | Path, map_location: str = "cpu") -> D
     return model
 
 
+# Stages a checkpoint may lack when it initialises a run: they start from their own init (the
+# refinement's zero head leaves the network's output unchanged).
+NEW_STAGES = ("refinement.",)
+
+
+def load_init_weights(model: DBStereo, state: dict) -> list[str]:
+    """Load ``state`` for ``--init``; only keys of a stage in NEW_STAGES may be missing.
+    Returns the keys that kept their fresh initialisation."""
+    result = model.load_state_dict(state, strict=False)
+    unknown = [k for k in result.missing_keys if not k.startswith(NEW_STAGES)]
+    if unknown or result.unexpected_keys:
+        raise ValueError(f"--init checkpoint does not fit: missing {unknown}, unexpected {result.unexpected_keys}")
+    if result.missing_keys:
+        print(f"--init: {len(result.missing_keys)} tensors of new stages start fresh", flush=True)
+    return list(result.missing_keys)
+
+
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at: int = 0) -> dict:
     """Run (or resume) ``cfg``; ``stop_at`` ends this process early at that step, with a
     checkpoint, so a time-boxed session can continue later with ``resume``."""
@@ -114,7 +131,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
     model = DBStereo(get_variant(cfg.variant, max_disparity=cfg.max_disparity))
     if state is None and cfg.init:
         init = torch.load(cfg.init, map_location="cpu", weights_only=False)
-        model.load_state_dict(init["model"])
+        load_init_weights(model, init["model"])
     if state is None and cfg.imagenet:
         model.features.backbone.load_imagenet(cfg.imagenet)
     model.to(device)

@@ -10,9 +10,12 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from dbstereo.config import PAPER_PARAMS, VARIANTS
+from dbstereo.config import PAPER_PARAMS, VARIANTS, get_variant
 from dbstereo.cost_volume import channel2disp, groupwise_correlation
 from dbstereo.model import DBStereo, count_parameters
+from dbstereo.refinement import warp_right_to_left
+from dbstereo.regression import mode_soft_argmin, soft_argmin
+from dbstereo.train import load_init_weights
 
 
 @pytest.mark.parametrize("name", list(VARIANTS))
@@ -59,6 +62,7 @@ def test_forward_shapes_and_divisor_error():
         out = model(x, x)
     assert out["disp_final"].shape == (2, 64, 96)
     assert out["disp_init"].shape == (2, 64, 96)
+    assert out["disp_up"].shape == (2, 64, 96)
     assert out["logits"].shape == (2, 48, 16, 24)
     with pytest.raises(ValueError, match="multiples of 32"):
         model(torch.rand(1, 3, 60, 96), torch.rand(1, 3, 60, 96))
@@ -77,6 +81,69 @@ def test_loss_weights_and_mask():
     assert losses["init"].item() == pytest.approx(1.5)  # smooth L1 of 2
     assert losses["final"].item() == pytest.approx(0.125)  # 0.5 * 0.5^2
     assert losses["loss"].item() == pytest.approx(0.3 * 1.5 + 0.125)
+
+
+def test_loss_adds_the_upsampler_term_when_a_refinement_follows():
+    model = DBStereo("tiny")
+    gt = torch.full((1, 8, 8), 10.0)
+    outputs = {"disp_init": torch.full((1, 8, 8), 10.0), "disp_up": torch.full((1, 8, 8), 13.0),
+               "disp_final": torch.full((1, 8, 8), 10.0), "logits": torch.zeros(1, 48, 2, 2)}
+    losses = model.loss(outputs, gt)
+    assert losses["up"].item() == pytest.approx(2.5)
+    assert losses["loss"].item() == pytest.approx(0.5 * 2.5)
+
+
+def test_mode_soft_argmin_picks_a_surface_where_soft_argmin_averages_two():
+    logits = torch.full((1, 48, 1, 1), -20.0)
+    logits[0, 10], logits[0, 30] = 5.0, 4.9  # an edge: foreground at 10, background at 30
+    logits[0, 11] = 4.0
+    full = soft_argmin(logits).item()
+    mode = mode_soft_argmin(logits, 4).item()
+    assert 18 < full < 22  # on neither surface
+    assert 10.0 < mode < 10.5  # on the foreground, with its sub-candidate offset
+    unimodal = torch.randn(2, 48, 3, 4) * 0.1
+    unimodal[:, 20] += 10.0
+    assert torch.allclose(soft_argmin(unimodal), mode_soft_argmin(unimodal, 4), atol=1e-2)
+
+
+def test_eval_uses_the_windowed_regression_and_training_the_full_one():
+    torch.manual_seed(0)
+    model = DBStereo(get_variant("tiny", inference_radius=2))
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        model.train()
+        train_out = model(x, x.roll(-3, dims=3))
+        model.eval()
+        eval_out = model(x, x.roll(-3, dims=3))
+        model.cfg = model.cfg.with_overrides(inference_radius=0)
+        plain_out = model(x, x.roll(-3, dims=3))
+    assert not torch.allclose(eval_out["disp_init"], plain_out["disp_init"])
+    assert train_out["disp_init"].shape == eval_out["disp_init"].shape
+
+
+def test_warp_right_to_left_undoes_a_known_shift():
+    left = torch.rand(1, 3, 16, 40)
+    right = torch.zeros_like(left)
+    right[..., :-5] = left[..., 5:]  # every left pixel x is at x - 5 in the right view
+    warped = warp_right_to_left(right, torch.full((1, 1, 16, 40), 5.0))
+    assert torch.allclose(warped[..., 5:], left[..., 5:], atol=1e-5)
+    assert not torch.allclose(warp_right_to_left(right, torch.zeros(1, 1, 16, 40))[..., 5:], left[..., 5:])
+
+
+def test_init_from_a_checkpoint_without_refinement_starts_where_it_was():
+    torch.manual_seed(0)
+    old = DBStereo(get_variant("tiny", refine_channels=0)).eval()
+    new = DBStereo("tiny")
+    fresh = load_init_weights(new, old.state_dict())
+    assert fresh and all(k.startswith("refinement.") for k in fresh)
+    x = torch.rand(1, 3, 64, 96)
+    with torch.no_grad():
+        a, b = old(x, x.roll(-2, dims=3)), new.eval()(x, x.roll(-2, dims=3))
+    assert torch.equal(a["disp_final"], b["disp_final"])  # the zero head adds nothing yet
+    broken = dict(old.state_dict())
+    broken.pop("upsampler.from_image.0.weight")
+    with pytest.raises(ValueError, match="does not fit"):
+        load_init_weights(DBStereo("tiny"), broken)
 
 
 def test_onnx_graph_is_clean_and_dynamic(tiny_export):
