@@ -177,6 +177,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--out", default=d.out)
     q.add_argument("--resume", action="store_true")
     q.add_argument("--lr", type=float, default=d.lr)
+    q.add_argument("--refine-lr-scale", dest="refine_lr_scale", type=float, default=d.refine_lr_scale,
+                   help="learning-rate multiplier of the refinement stage")
     q.add_argument("--weight-decay", dest="weight_decay", type=float, default=d.weight_decay)
     q.add_argument("--distribution-weight", dest="distribution_weight", type=float, default=d.distribution_weight)
     q.add_argument("--max-disparity", dest="max_disparity", type=int, default=d.max_disparity)

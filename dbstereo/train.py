@@ -90,9 +90,24 @@ def load_model_from_checkpoint(path: str | Path, map_location: str = "cpu") -> D
 NEW_STAGES = ("refinement.",)
 
 
+def param_groups(model: DBStereo, lr: float, refine_lr_scale: float) -> list[dict]:
+    """One optimizer group for the network, one (``refine_lr_scale`` x ``lr``) for the refinement."""
+    refine = [p for n, p in model.named_parameters() if n.startswith("refinement.")]
+    rest = [p for n, p in model.named_parameters() if not n.startswith("refinement.")]
+    groups = [{"params": rest, "lr": lr}]
+    if refine:
+        groups.append({"params": refine, "lr": lr * refine_lr_scale})
+    return groups
+
+
 def load_init_weights(model: DBStereo, state: dict) -> list[str]:
     """Load ``state`` for ``--init``; only keys of a stage in NEW_STAGES may be missing.
     Returns the keys that kept their fresh initialisation."""
+    own = model.state_dict()
+    # A new stage whose shapes changed since the checkpoint was written starts fresh as a whole.
+    for stage in NEW_STAGES:
+        if any(k.startswith(stage) and k in own and own[k].shape != v.shape for k, v in state.items()):
+            state = {k: v for k, v in state.items() if not k.startswith(stage)}
     result = model.load_state_dict(state, strict=False)
     unknown = [k for k in result.missing_keys if not k.startswith(NEW_STAGES)]
     if unknown or result.unexpected_keys:
@@ -124,9 +139,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
     if resume and ckpt_path.exists():
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         saved = state["train_config"]
-        for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr"):
-            if saved[key] != getattr(cfg, key):
-                raise ValueError(f"--resume with a different {key}: checkpoint has {saved[key]!r}")
+        for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale"):
+            was = saved.get(key, getattr(TrainConfig, key))
+            if was != getattr(cfg, key):
+                raise ValueError(f"--resume with a different {key}: checkpoint has {was!r}")
     schedule = parse_crop_schedule(cfg.crop)
     model = DBStereo(get_variant(cfg.variant, max_disparity=cfg.max_disparity))
     if state is None and cfg.init:
@@ -139,9 +155,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
     if world > 1:
         ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if use_cuda else None)
 
-    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    groups = param_groups(model, cfg.lr, cfg.refine_lr_scale)
+    opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=cfg.pct_start, anneal_strategy="cos",
+        opt, max_lr=[g["lr"] for g in groups], total_steps=cfg.steps, pct_start=cfg.pct_start, anneal_strategy="cos",
         div_factor=10.0, final_div_factor=100.0,
     )
     amp = cfg.amp and use_cuda

@@ -15,6 +15,9 @@ class TrainConfig:
     crop: str = "256x512"  # "HxW" or a schedule "192x384,256x512@3000"
     out: str = "runs/tiny"
     lr: float = 2e-3
+    # Learning-rate multiplier of the refinement stage: it joins fine-tuning runs fresh, next to
+    # an already trained network, and would barely move at the network's fine-tuning rate.
+    refine_lr_scale: float = 1.0
     weight_decay: float = 1e-5
     pct_start: float = 0.05
     clip: float = 1.0

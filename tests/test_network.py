@@ -15,7 +15,7 @@ from dbstereo.cost_volume import channel2disp, groupwise_correlation
 from dbstereo.model import DBStereo, count_parameters
 from dbstereo.refinement import warp_right_to_left
 from dbstereo.regression import mode_soft_argmin, soft_argmin
-from dbstereo.train import load_init_weights
+from dbstereo.train import load_init_weights, param_groups
 
 
 @pytest.mark.parametrize("name", list(VARIANTS))
@@ -144,6 +144,18 @@ def test_init_from_a_checkpoint_without_refinement_starts_where_it_was():
     broken.pop("upsampler.from_image.0.weight")
     with pytest.raises(ValueError, match="does not fit"):
         load_init_weights(DBStereo("tiny"), broken)
+
+
+def test_a_refinement_of_another_shape_starts_fresh_with_its_own_learning_rate():
+    torch.manual_seed(0)
+    trained = DBStereo(get_variant("tiny", refine_channels=8)).state_dict()
+    model = DBStereo("tiny")  # 16 refinement channels
+    fresh = load_init_weights(model, trained)
+    assert sorted(fresh) == sorted(k for k in model.state_dict() if k.startswith("refinement."))
+    assert torch.equal(model.refinement.head.weight, torch.zeros_like(model.refinement.head.weight))
+    groups = param_groups(model, 1e-3, 5.0)
+    assert [g["lr"] for g in groups] == [1e-3, 5e-3]
+    assert sum(p.numel() for g in groups for p in g["params"]) == count_parameters(model)
 
 
 def test_onnx_graph_is_clean_and_dynamic(tiny_export):
