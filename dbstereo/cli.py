@@ -40,6 +40,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
         phases = training_phases(Path(args.checkpoint))
         training = {"weights": "trained", "steps": sum(p["steps"] for p in phases),
                     "wall_time_s": round(sum(p["wall_time_s"] for p in phases)), "phases": phases}
+        if args.without_refinement and model.refinement is not None:
+            model = without_refinement(model)
+            training["exported_without"] = "refinement (trained, left out of the graph by --without-refinement)"
     else:
         if not args.variant:
             print("error: --random-init needs --variant", file=sys.stderr)
@@ -58,6 +61,14 @@ def _cmd_export(args: argparse.Namespace) -> int:
     print(json.dumps({"onnx": str(onnx_path), "bytes": onnx_path.stat().st_size, "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256, "parameters": manifest.parameters}))
     return 0
+
+
+def without_refinement(model):
+    """The same weights with the refinement stage removed: ``disp_final`` becomes the context
+    upsampler's output, which training supervises on its own (the ``up`` loss term)."""
+    model.refinement = None
+    model.cfg = model.cfg.with_overrides(refine_channels=0)
+    return model
 
 
 def training_phases(checkpoint: Path) -> list[dict]:
@@ -164,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--version", default="0.1.0")
     q.add_argument("--card", help="JSON with 'training' and 'metrics' for the model card")
     q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--without-refinement", action="store_true",
+                   help="leave the refinement stage out of the graph (the context-upsampled disparity is the output)")
     q.set_defaults(func=_cmd_export)
 
     d = TrainConfig()
