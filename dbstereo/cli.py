@@ -7,6 +7,10 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .model import DBStereo
 
 
 def _cmd_params(args: argparse.Namespace) -> int:
@@ -63,7 +67,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def without_refinement(model):
+def without_refinement(model: DBStereo) -> DBStereo:
     """The same weights with the refinement stage removed: ``disp_final`` becomes the context
     upsampler's output, which training supervises on its own (the ``up`` loss term)."""
     model.refinement = None

@@ -29,8 +29,8 @@ class VariantConfig:
     # Inference only: regress within +-this many 1/4-resolution candidates of the most likely
     # one (0 = plain soft-argmin over all D). Training always uses the plain soft-argmin.
     inference_radius: int = 4
-    # Full-resolution residual refinement (refinement.py): channels (0 = none) and the dilations
-    # of its depthwise-separable blocks. Same for every variant: it only sees disparity + images.
+    # 1/2-resolution residual refinement (refinement.py): channels (0 = none) and the dilations
+    # of its 3x3 convs. The same for every variant: it only sees the disparity and the images.
     refine_channels: int = 16
     refine_dilations: tuple[int, ...] = (1, 2, 4, 8)
     extra: dict = field(default_factory=dict)

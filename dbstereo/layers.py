@@ -16,11 +16,9 @@ class ConvBNAct(nn.Sequential):
         stride: int = 1,
         groups: int = 1,
         act: bool = True,
-        dilation: int = 1,
     ) -> None:
-        pad = dilation * (kernel // 2)
         layers: list[nn.Module] = [
-            nn.Conv2d(cin, cout, kernel, stride, pad, dilation=dilation, groups=groups, bias=False),
+            nn.Conv2d(cin, cout, kernel, stride, kernel // 2, groups=groups, bias=False),
             nn.BatchNorm2d(cout),
         ]
         if act:

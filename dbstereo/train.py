@@ -87,13 +87,14 @@ def load_model_from_checkpoint(path: str | Path, map_location: str = "cpu") -> D
 
 # Stages a checkpoint may lack when it initialises a run: they start from their own init (the
 # refinement's zero head leaves the network's output unchanged).
-NEW_STAGES = ("refinement.",)
+REFINEMENT = "refinement."
+NEW_STAGES = (REFINEMENT,)
 
 
 def param_groups(model: DBStereo, lr: float, refine_lr_scale: float) -> list[dict]:
     """One optimizer group for the network, one (``refine_lr_scale`` x ``lr``) for the refinement."""
-    refine = [p for n, p in model.named_parameters() if n.startswith("refinement.")]
-    rest = [p for n, p in model.named_parameters() if not n.startswith("refinement.")]
+    refine = [p for n, p in model.named_parameters() if n.startswith(REFINEMENT)]
+    rest = [p for n, p in model.named_parameters() if not n.startswith(REFINEMENT)]
     groups = [{"params": rest, "lr": lr}]
     if refine:
         groups.append({"params": refine, "lr": lr * refine_lr_scale})
