@@ -107,18 +107,23 @@ def test_mode_soft_argmin_picks_a_surface_where_soft_argmin_averages_two():
 
 
 def test_eval_uses_the_windowed_regression_and_training_the_full_one():
+    from dbstereo.upsampling import bilinear_upsample
+
     torch.manual_seed(0)
     model = DBStereo(get_variant("tiny", inference_radius=2))
     x = torch.rand(1, 3, 64, 96)
+    size = (64, 96)
     with torch.no_grad():
         model.train()
         train_out = model(x, x.roll(-3, dims=3))
         model.eval()
         eval_out = model(x, x.roll(-3, dims=3))
-        model.cfg = model.cfg.with_overrides(inference_radius=0)
-        plain_out = model(x, x.roll(-3, dims=3))
-    assert not torch.allclose(eval_out["disp_init"], plain_out["disp_init"])
-    assert train_out["disp_init"].shape == eval_out["disp_init"].shape
+    trained = bilinear_upsample(soft_argmin(train_out["logits"]), size).squeeze(1)
+    served = bilinear_upsample(mode_soft_argmin(eval_out["logits"], 2), size).squeeze(1)
+    assert torch.allclose(train_out["disp_init"], trained, atol=1e-5)
+    assert torch.allclose(eval_out["disp_init"], served, atol=1e-5)
+    full_in_eval = bilinear_upsample(soft_argmin(eval_out["logits"]), size).squeeze(1)
+    assert not torch.allclose(eval_out["disp_init"], full_in_eval)  # the window does change it
 
 
 def test_warp_right_to_left_undoes_a_known_shift():
