@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from dbstereo.manifest import Manifest
@@ -14,8 +15,18 @@ ROOT = Path(__file__).resolve().parent.parent
 START, END = "<!-- results -->", "<!-- /results -->"
 
 
-def _fmt(m: dict) -> str:
-    return f"{m['epe']:.2f} | {m['bad1']:.1f} | {m['bad2']:.1f} | {m['bad3']:.1f} | {m['d1']:.1f}"
+def up(x: float, digits: int) -> str:
+    """Round towards +inf: our errors, times and ratios never look better than measured."""
+    return f"{math.ceil(x * 10**digits - 1e-9) / 10**digits:.{digits}f}"
+
+
+def down(x: float, digits: int) -> str:
+    """Round towards -inf: for the baseline's errors and times and our throughput, so no comparison flatters us."""
+    return f"{math.floor(x * 10**digits + 1e-9) / 10**digits:.{digits}f}"
+
+
+def _fmt(m: dict, rnd=up) -> str:
+    return " | ".join([rnd(m["epe"], 2), *(rnd(m[k], 1) for k in ("bad1", "bad2", "bad3", "d1"))])
 
 
 def accuracy_section() -> list[str]:
@@ -30,16 +41,16 @@ def accuracy_section() -> list[str]:
                     "| method | EPE px | bad-1 % | bad-2 % | bad-3 % | D1 % |", "| --- | --- | --- | --- | --- | --- |",
                     f"| {man.name} | {_fmt(res['model'])} |"]
             if "sgbm_holes" in res:
-                out += [f"| OpenCV SGBM 3-way, holes counted as errors | {_fmt(res['sgbm_holes'])} |",
-                        f"| OpenCV SGBM 3-way, holes filled | {_fmt(res['sgbm_filled'])} |"]
+                out += [f"| OpenCV SGBM 3-way, holes counted as errors | {_fmt(res['sgbm_holes'], down)} |",
+                        f"| OpenCV SGBM 3-way, holes filled | {_fmt(res['sgbm_filled'], down)} |"]
                 r_bad2 = res["model"]["bad2"] / res["sgbm_holes"]["bad2"]
                 r_epe = res["model"]["epe"] / res["sgbm_filled"]["epe"]
-                out += ["", f"Ratios: bad-2 {r_bad2:.2f}x SGBM (holes as errors), EPE {r_epe:.2f}x SGBM (holes filled); "
+                out += ["", f"Ratios: bad-2 {up(r_bad2, 2)}x SGBM (holes as errors), EPE {up(r_epe, 2)}x SGBM (holes filled); "
                             f"SGBM density {res.get('sgbm_density_percent', float('nan')):.1f} %."]
             tr = man.training
             if tr.get("weights") == "trained":
                 out += ["", f"Trained {tr.get('steps')} steps ({len(tr.get('phases', []))} phase(s)) in "
-                            f"{tr.get('wall_time_s', 0) / 60:.0f} min on {tr.get('hardware', 'unknown hardware')}; "
+                            f"{up(tr.get('wall_time_s', 0) / 60, 0)} min on {tr.get('hardware', 'unknown hardware')}; "
                             f"commands and recipe in the card (`model.json`)."]
             out.append("")
     return out
@@ -54,7 +65,8 @@ def latency_section() -> list[str]:
            f"median of {d['repeats']}; {d['machine']['cores_usable']} usable cores):", "",
            "| method | ms per pair | x SGBM 3-way |", "| --- | --- | --- |"]
     for name, r in d["results"].items():
-        out.append(f"| {name} | {r['median_ms']:.1f} | {r['ratio_to_sgbm']:.2f} |")
+        rnd = down if name.startswith("opencv") else up
+        out.append(f"| {name} | {rnd(r['median_ms'], 1)} | {up(r['ratio_to_sgbm'], 2)} |")
     return out + [""]
 
 
@@ -65,30 +77,36 @@ def service_section() -> list[str]:
     d = json.loads(path.read_text())
     raw = d["raw"]
     out = [f"Service vs raw onnxruntime, `make bench` / `python -m bench.service` ({d['model']}, 640x480, "
-           f"{d['threads']} threads): raw `session.run` p50 {raw['infer']['p50_ms']:.1f} ms, codec (two PNG decodes + "
-           f"16-bit PNG encode) p50 {raw['codec']['p50_ms']:.1f} ms, raw sequential throughput "
-           f"{raw['throughput_rps']:.2f} pairs/s.", "",
+           f"{d['threads']} threads): raw `session.run` p50 {up(raw['infer']['p50_ms'], 1)} ms, codec (two PNG decodes + "
+           f"16-bit PNG encode) p50 {up(raw['codec']['p50_ms'], 1)} ms, raw sequential throughput "
+           f"{down(raw['throughput_rps'], 2)} pairs/s.", "",
            "| concurrency | ok | errors | p50 ms | p95 ms | p99 ms | pairs/s | p50 / (raw + codec) | throughput / raw "
            "| p99 / p50 |", "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for lv in d["levels"]:
-        out.append(f"| {lv['concurrency']} | {lv['ok']} | {sum(lv['errors'].values())} | {lv['p50_ms']:.1f} | "
-                   f"{lv['p95_ms']:.1f} | {lv['p99_ms']:.1f} | {lv['throughput_rps']:.2f} | "
-                   f"{lv['p50_over_raw_plus_codec']:.2f} | {lv['throughput_over_raw']:.2f} | {lv['p99_over_p50']:.2f} |")
+        out.append(f"| {lv['concurrency']} | {lv['ok']} | {sum(lv['errors'].values())} | {up(lv['p50_ms'], 1)} | "
+                   f"{up(lv['p95_ms'], 1)} | {up(lv['p99_ms'], 1)} | {down(lv['throughput_rps'], 2)} | "
+                   f"{up(lv['p50_over_raw_plus_codec'], 2)} | {down(lv['throughput_over_raw'], 2)} | "
+                   f"{up(lv['p99_over_p50'], 2)} |")
     out += ["", "Targets: " + ", ".join(f"{k} {'holds' if v else 'MISSED'}" for k, v in d["targets"].items()) + "."]
     return out + [""]
 
 
 def render() -> str:
     body = ["## Results", "", "Measured on the 2-core development machine; every number below is read from the "
-            "file the quoted command wrote (`python -m bench.report` renders this section).", ""]
+            "file the quoted command wrote (`python -m bench.report` renders this section), rounded against us: "
+            "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
     body += accuracy_section() + latency_section() + service_section()
     if (ROOT / "docs/preview.png").exists():
         body += ["Preview (`dbstereo preview --model model_store/dbstereo-tiny --data synthetic --output docs/preview.png`):"
                  " left | ground truth | dbstereo-tiny | SGBM 3-way | error (0-8 px, green to red).", "",
                  "![preview](docs/preview.png)", ""]
     if (ROOT / "docs/preview-photos.png").exists():
-        body += ["On scenes built only from ordinary photographs (`--data photos`):", "",
+        body += ["On scenes built only from ordinary photographs (`dbstereo preview --model model_store/dbstereo-tiny"
+                 " --data photos --output docs/preview-photos.png`):", "",
                  "![photos](docs/preview-photos.png)", ""]
+    if (ROOT / "docs/preview-s-photos.png").exists():
+        body += ["dbstereo-s on the same photograph scenes (`dbstereo preview --model model_store/dbstereo-s --data photos"
+                 " --output docs/preview-s-photos.png`):", "", "![photos, s](docs/preview-s-photos.png)", ""]
     return "\n".join([START, *body, END])
 
 
