@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 from dbstereo.manifest import Manifest
@@ -25,7 +26,7 @@ def down(x: float, digits: int) -> str:
     return f"{math.floor(x * 10**digits + 1e-9) / 10**digits:.{digits}f}"
 
 
-def _fmt(m: dict, rnd=up) -> str:
+def _fmt(m: dict, rnd: Callable[[float, int], str] = up) -> str:
     return " | ".join([rnd(m["epe"], 2), *(rnd(m[k], 1) for k in ("bad1", "bad2", "bad3", "d1"))])
 
 

@@ -37,3 +37,12 @@ def test_readme_results_match_their_sources():
     from bench.report import render
 
     assert render() in (ROOT / "README.md").read_text(), "README results are stale: python -m bench.report --write-readme"
+
+
+def test_report_rounds_against_us():
+    from bench.report import down, up
+
+    assert up(24.601, 1) == "24.7" and down(37.199, 1) == "37.1"
+    assert up(0.6646, 2) == "0.67" and down(0.7799, 2) == "0.77"
+    assert up(3.39, 2) == "3.39" and down(8.0, 2) == "8.00"  # exact values stay as they are
+    assert up(484.1, 0) == "485"
