@@ -114,21 +114,48 @@ class UpBlock(nn.Module):
 
 
 class FeatureExtractor(nn.Module):
-    """MobileNetV2 + upsampling blocks: features F4, F8, F16 at 1/4, 1/8, 1/16."""
+    """Trunk + upsampling blocks: features F4, F8, F16 at 1/4, 1/8, 1/16.
 
-    def __init__(self, width: float, channels: tuple[int, int, int]) -> None:
+    ``mobilenetv2`` reaches 1/32 and comes back up from there; ``lite0`` (ImageNet-pretrained,
+    efficientnet_lite.py) stops at 1/16, whose map is fused by a 3x3 conv instead."""
+
+    def __init__(self, width: float, channels: tuple[int, int, int], trunk: str = "mobilenetv2",
+                 freeze_bn: bool = False) -> None:
         super().__init__()
-        self.backbone = MobileNetV2(width)
-        c4, c8, c16, c32 = self.backbone.out_channels
         f16, f8, f4 = channels
-        self.up16 = UpBlock(c32, c16, f16)
+        self.backbone: nn.Module
+        if trunk == "lite0":
+            from .efficientnet_lite import EfficientNetLite0
+
+            self.backbone = EfficientNetLite0()
+            c4, c8, c16 = self.backbone.out_channels
+            self.up16 = ConvBNAct(c16, f16)
+        elif trunk == "mobilenetv2":
+            self.backbone = MobileNetV2(width)
+            c4, c8, c16, c32 = self.backbone.out_channels
+            self.up16 = UpBlock(c32, c16, f16)
+        else:
+            raise ValueError(f"unknown backbone {trunk!r}")
+        self.trunk, self.freeze_bn = trunk, freeze_bn
         self.up8 = UpBlock(f16, c8, f8)
         self.up4 = UpBlock(f8, c4, f4, linear=True)
         self.out_channels = (f4, f8, f16)
 
+    def train(self, mode: bool = True) -> FeatureExtractor:
+        super().train(mode)
+        if mode and self.freeze_bn:
+            for m in self.backbone.modules():
+                if isinstance(m, nn.BatchNorm2d):
+                    m.eval()
+        return self
+
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        x4, x8, x16, x32 = self.backbone(x)
-        y16 = self.up16(x32, x16)
+        if self.trunk == "lite0":
+            x4, x8, x16 = self.backbone(x)
+            y16 = self.up16(x16)
+        else:
+            x4, x8, x16, x32 = self.backbone(x)
+            y16 = self.up16(x32, x16)
         y8 = self.up8(y16, x8)
         y4 = self.up4(y8, x4)
         return y4, y8, y16

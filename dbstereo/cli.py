@@ -9,6 +9,8 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from .config import VARIANTS
+
 if TYPE_CHECKING:
     from .model import DBStereo
 
@@ -171,7 +173,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.set_defaults(func=_cmd_params)
 
     q = sub.add_parser("export", help="ONNX file + manifest")
-    q.add_argument("--variant", choices=["tiny", "s", "m", "l"])
+    q.add_argument("--variant", choices=sorted(VARIANTS))
     q.add_argument("--checkpoint")
     q.add_argument("--random-init", action="store_true", help="export untrained weights (tests only)")
     q.add_argument("--output", required=True)
@@ -185,7 +187,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     d = TrainConfig()
     q = sub.add_parser("train", help="train a variant (torchrun for several GPUs)")
-    q.add_argument("--variant", default=d.variant, choices=["tiny", "s", "m", "l"])
+    q.add_argument("--variant", default=d.variant, choices=sorted(VARIANTS))
     q.add_argument("--data", default=d.data, help="synthetic | sceneflow:PATH | kitti:PATH | middlebury:PATH | "
                                                   "eth3d:PATH, comma-separated to mix")
     q.add_argument("--steps", type=int, default=d.steps)
@@ -196,6 +198,10 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--lr", type=float, default=d.lr)
     q.add_argument("--refine-lr-scale", dest="refine_lr_scale", type=float, default=d.refine_lr_scale,
                    help="learning-rate multiplier of the refinement stage")
+    q.add_argument("--backbone-lr-scale", dest="backbone_lr_scale", type=float, default=d.backbone_lr_scale,
+                   help="learning-rate multiplier of the feature trunk (e.g. 0.2 for a pretrained one)")
+    q.add_argument("--realistic-augment", dest="realistic_augment", action="store_true",
+                   help="real-rig corruptions in training: vertical misalignment, rotation, JPEG, eraser")
     q.add_argument("--weight-decay", dest="weight_decay", type=float, default=d.weight_decay)
     q.add_argument("--distribution-weight", dest="distribution_weight", type=float, default=d.distribution_weight)
     q.add_argument("--max-disparity", dest="max_disparity", type=int, default=d.max_disparity)
@@ -206,7 +212,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--ckpt-every", dest="ckpt_every", type=int, default=d.ckpt_every)
     q.add_argument("--no-amp", dest="amp", action="store_false")
     q.add_argument("--init", default=d.init, help="start from this checkpoint's weights")
-    q.add_argument("--imagenet", default=d.imagenet, help="local MobileNetV2 ImageNet state dict")
+    q.add_argument("--imagenet", default=d.imagenet, help="local ImageNet state dict for the trunk (lite0: PyPI's by default)")
     q.add_argument("--no-progress", action="store_true")
     q.add_argument("--stop-at", dest="stop_at", type=int, default=0, help="end this run at that step (checkpointed)")
     q.set_defaults(func=_cmd_train)

@@ -20,6 +20,7 @@ import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, Sampler
 
 from .config import get_variant
+from .data.augment import realistic
 from .data.datasets import SyntheticSplit, parse_spec, random_crop
 from .data.synthetic import SceneSpec
 from .model import DBStereo
@@ -29,8 +30,10 @@ from .train_config import TrainConfig, crop_at, parse_crop_schedule
 class TrainStream(Dataset):
     """Global index -> training sample (tensors), reproducible from (seed, index)."""
 
-    def __init__(self, spec: str, schedule, global_batch: int, max_disparity: int, seed: int) -> None:
+    def __init__(self, spec: str, schedule, global_batch: int, max_disparity: int, seed: int,
+                 realistic: bool = False) -> None:
         self.sources = parse_spec(spec, split="train", max_disparity=max_disparity)
+        self.realistic = realistic
         self.schedule, self.global_batch = schedule, global_batch
         self.max_disparity, self.seed = max_disparity, seed
 
@@ -45,6 +48,9 @@ class TrainStream(Dataset):
             s = src.sample(index, SceneSpec(h, w, self.max_disparity))
         else:
             s = random_crop(src[int(rng.integers(len(src)))], rng, h, w)
+        if self.realistic:
+            s = {**s}
+            s["left"], s["right"] = realistic(rng, s["left"], s["right"])
         to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
         return {
             "left": to_t(s["left"]).permute(2, 0, 1).float() / 255.0,
@@ -89,16 +95,19 @@ def load_model_from_checkpoint(path: str | Path, map_location: str = "cpu") -> D
 # refinement's zero head leaves the network's output unchanged).
 REFINEMENT = "refinement."
 NEW_STAGES = (REFINEMENT,)
+BACKBONE = "features.backbone."
 
 
-def param_groups(model: DBStereo, lr: float, refine_lr_scale: float) -> list[dict]:
-    """One optimizer group for the network, one (``refine_lr_scale`` x ``lr``) for the refinement."""
-    refine = [p for n, p in model.named_parameters() if n.startswith(REFINEMENT)]
-    rest = [p for n, p in model.named_parameters() if not n.startswith(REFINEMENT)]
-    groups = [{"params": rest, "lr": lr}]
-    if refine:
-        groups.append({"params": refine, "lr": lr * refine_lr_scale})
-    return groups
+def param_groups(model: DBStereo, lr: float, refine_lr_scale: float, backbone_lr_scale: float = 1.0) -> list[dict]:
+    """One optimizer group for the network, one (``refine_lr_scale`` x ``lr``) for the refinement
+    and, where ``backbone_lr_scale`` != 1, one for the trunk (a pretrained trunk is fine-tuned
+    gently so that its ImageNet features survive)."""
+    scale = {"": 1.0, REFINEMENT: refine_lr_scale, BACKBONE: backbone_lr_scale}
+    buckets: dict[str, list] = {"": [], REFINEMENT: [], BACKBONE: []}
+    for n, p in model.named_parameters():
+        own = n.startswith(REFINEMENT) or (n.startswith(BACKBONE) and backbone_lr_scale != 1.0)
+        buckets[next(k for k in (REFINEMENT, BACKBONE) if n.startswith(k)) if own else ""].append(p)
+    return [{"params": ps, "lr": lr * scale[k]} for k, ps in buckets.items() if ps or not k]
 
 
 def load_init_weights(model: DBStereo, state: dict) -> list[str]:
@@ -132,6 +141,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         torch.cuda.set_device(device)
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    # Denormal floats (tiny gradients of the pretrained trunk) make fp32 CPU convolutions ~5x slower.
+    torch.set_flush_denormal(True)
     torch.manual_seed(cfg.seed)
 
     out = Path(cfg.out)
@@ -140,7 +151,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
     if resume and ckpt_path.exists():
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         saved = state["train_config"]
-        for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale"):
+        for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale", "backbone_lr_scale",
+                    "realistic_augment"):
             was = saved.get(key, getattr(TrainConfig, key))
             if was != getattr(cfg, key):
                 raise ValueError(f"--resume with a different {key}: checkpoint has {was!r}")
@@ -149,21 +161,25 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
     if state is None and cfg.init:
         init = torch.load(cfg.init, map_location="cpu", weights_only=False)
         load_init_weights(model, init["model"])
-    if state is None and cfg.imagenet:
-        model.features.backbone.load_imagenet(cfg.imagenet)
+    if state is None and not cfg.init and (cfg.imagenet or model.cfg.backbone == "lite0"):
+        # lite0 always starts from ImageNet (the PyPI wheel's file unless --imagenet names one).
+        loaded = model.features.backbone.load_imagenet(cfg.imagenet or None)
+        print(f"backbone: {loaded} ImageNet tensors loaded", flush=True)
     model.to(device)
     ddp = model
     if world > 1:
         ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if use_cuda else None)
 
-    groups = param_groups(model, cfg.lr, cfg.refine_lr_scale)
+    groups = param_groups(model, cfg.lr, cfg.refine_lr_scale, cfg.backbone_lr_scale)
     opt = torch.optim.AdamW(groups, lr=cfg.lr, weight_decay=cfg.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(
         opt, max_lr=[g["lr"] for g in groups], total_steps=cfg.steps, pct_start=cfg.pct_start, anneal_strategy="cos",
         div_factor=10.0, final_div_factor=100.0,
     )
-    amp = cfg.amp and use_cuda
-    scaler = torch.amp.GradScaler("cuda", enabled=amp)
+    # bf16 autocast on CUDA and on CPU (AMX-BF16/AVX-512 here: ~30 % faster steps); bf16 needs
+    # no loss scaling, so the scaler only ever runs for CUDA.
+    amp = cfg.amp
+    scaler = torch.amp.GradScaler("cuda", enabled=amp and use_cuda)
     start = 0
     if state is not None:
         model.load_state_dict(state["model"])
@@ -172,7 +188,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         scaler.load_state_dict(state["scaler"])
         start = state["step"]
 
-    stream = TrainStream(cfg.data, schedule, cfg.batch * world, cfg.max_disparity, cfg.seed)
+    stream = TrainStream(cfg.data, schedule, cfg.batch * world, cfg.max_disparity, cfg.seed, cfg.realistic_augment)
     loader = DataLoader(
         stream, batch_size=cfg.batch, sampler=StepSampler(start, cfg.steps, cfg.batch, rank, world),
         num_workers=cfg.workers, pin_memory=use_cuda, persistent_workers=False,
@@ -207,7 +223,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         wait += t_data - t_prev
         left, right = batch["left"].to(device, non_blocking=True), batch["right"].to(device, non_blocking=True)
         gt, valid = batch["disparity"].to(device), batch["valid"].to(device)
-        with torch.autocast(device.type, dtype=torch.bfloat16 if use_cuda else torch.float32, enabled=amp):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
             outputs = ddp(left, right)
         outputs = {k: v.float() for k, v in outputs.items()}
         losses = model.loss(outputs, gt, valid, distribution_weight=cfg.distribution_weight)

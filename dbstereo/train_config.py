@@ -18,6 +18,10 @@ class TrainConfig:
     # Learning-rate multiplier of the refinement stage: it joins fine-tuning runs fresh, next to
     # an already trained network, and would barely move at the network's fine-tuning rate.
     refine_lr_scale: float = 1.0
+    # Learning-rate multiplier of the feature trunk (below 1 for an ImageNet-pretrained one).
+    backbone_lr_scale: float = 1.0
+    # Real-rig corruptions in the training stream (data/augment.py): misalignment, JPEG, eraser.
+    realistic_augment: bool = False
     weight_decay: float = 1e-5
     pct_start: float = 0.05
     clip: float = 1.0
@@ -30,7 +34,7 @@ class TrainConfig:
     ckpt_every: int = 200
     amp: bool = True
     init: str = ""  # optional checkpoint whose weights start the run (fine-tuning)
-    imagenet: str = ""  # optional local MobileNetV2 ImageNet state dict for the backbone
+    imagenet: str = ""  # optional local ImageNet state dict for the trunk (lite0 defaults to PyPI's)
 
 
 def parse_crop_schedule(text: str) -> list[tuple[int, int, int]]:

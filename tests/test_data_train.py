@@ -234,3 +234,16 @@ def test_export_without_refinement_serves_the_upsampler_output(tmp_path):
     got = ort.InferenceSession(str(out / "model.onnx"), providers=["CPUExecutionProvider"]).run(
         None, {"left": left.numpy(), "right": right.numpy()})[0]
     assert np.abs(got - ref).max() < 1e-3
+
+
+def test_realistic_corruptions_change_the_views_reproducibly():
+    from dbstereo.data.augment import realistic
+    from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
+
+    pair = generate_pair(pair_rng("train", 3), SceneSpec(96, 160, 48))
+    outs = [realistic(np.random.default_rng(seed), pair["left"], pair["right"]) for seed in range(8)]
+    again = realistic(np.random.default_rng(5), pair["left"], pair["right"])
+    assert all(np.array_equal(a, b) for a, b in zip(outs[5], again, strict=True))
+    changed = [not np.array_equal(r, pair["right"]) for _, r in outs]
+    assert any(changed) and not all(np.array_equal(r, outs[0][1]) for _, r in outs)
+    assert all(r.shape == pair["right"].shape and r.dtype == np.uint8 for _, r in outs)
