@@ -1,17 +1,25 @@
-# make serve: create .venv, install, serve the bundled default model on :8000.
-# make test:  create .venv, install, lint, run the test suite.
+# make serve: create .venv with the service only (no torch), serve the bundled default model on :8000.
+# make test:  add torch (CPU wheel) and the training/test extras to the same .venv, lint, run the suite.
+# One venv: `make serve` after `make test` (or before) keeps working; torch is simply unused by the service.
 PYTHON ?= python3
 VENV   := .venv
 PY     := $(VENV)/bin/python
-STAMP  := $(VENV)/.installed-stamp
+SERVE_STAMP := $(VENV)/.serve-stamp
+STAMP  := $(VENV)/.dev-stamp
 HOST   ?= 0.0.0.0
 PORT   ?= 8000
 
 .PHONY: venv serve test lint openapi bench clean
 
-$(STAMP): pyproject.toml
+# The service's base dependencies only (pyproject's `dependencies`): what the Docker image has.
+$(SERVE_STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e .
+	touch $(SERVE_STAMP)
+
+# Training, export and tests on top of it.
+$(STAMP): $(SERVE_STAMP)
 	# The CPU wheel first: an unpinned torch would pull a multi-GB CUDA build.
 	$(PY) -m pip install -q torch==2.13.0
 	$(PY) -m pip install -q -e '.[train,dev]'
@@ -19,7 +27,7 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
-serve: $(STAMP)
+serve: $(SERVE_STAMP)
 	$(VENV)/bin/dbstereo serve --host $(HOST) --port $(PORT)
 
 lint: $(STAMP)

@@ -39,6 +39,10 @@ class VariantConfig:
     # of its 3x3 convs. The same for every variant: it only sees the disparity and the images.
     refine_channels: int = 16
     refine_dilations: tuple[int, ...] = (1, 2, 4, 8)
+    # Inference only: full-resolution +-this many px search around the network's disparity
+    # (local_search.py; 0 = none). Settings chosen on the synthetic val split and the real
+    # validation pair together: it must help on both.
+    search_radius: int = 0
     extra: dict = field(default_factory=dict)
 
     @property
@@ -70,6 +74,7 @@ VARIANTS: dict[str, VariantConfig] = {
         name="tiny-lite0",
         backbone="lite0",
         freeze_backbone_bn=True,
+        search_radius=3,
         feature_channels=(64, 48, 32),
         groups=4,
         agg_channels=(32, 64, 96),

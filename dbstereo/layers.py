@@ -2,7 +2,18 @@
 
 from __future__ import annotations
 
+import torch
 from torch import nn
+
+
+def channel_softmax(x: torch.Tensor) -> torch.Tensor:
+    """Softmax over axis 1 of NCHW. In the exported graph it is written out as exp(x - max) /
+    sum: onnxruntime's Softmax over a non-last axis transposes around a slow kernel (about 10x
+    slower at (1, 9, 480, 640)); the written-out form computes the same numbers."""
+    if torch.compiler.is_exporting():
+        e = torch.exp(x - x.amax(dim=1, keepdim=True))
+        return e / e.sum(dim=1, keepdim=True)
+    return torch.softmax(x, dim=1)
 
 
 class ConvBNAct(nn.Sequential):

@@ -11,6 +11,7 @@ from .aggregation import BGAAggregation
 from .backbone import FeatureExtractor
 from .config import VariantConfig, get_variant
 from .cost_volume import channel2disp, groupwise_correlation, normalize_groups
+from .local_search import LocalSearch
 from .loss import distribution_loss, masked_smooth_l1, valid_mask
 from .refinement import ResidualRefinement
 from .regression import mode_soft_argmin, soft_argmin
@@ -45,6 +46,7 @@ class DBStereo(nn.Module):
         self.refinement = (
             ResidualRefinement(c.refine_channels, c.refine_dilations) if c.refine_channels > 0 else None
         )
+        self.search = LocalSearch(c.search_radius, window=7, min_texture=0.02, margin=0.05) if c.search_radius else None
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -52,7 +54,8 @@ class DBStereo(nn.Module):
         """left, right: (B, 3, H, W) RGB in [0, 1], H and W multiples of 32.
 
         Returns disparities in full-resolution pixels (B, H, W): ``disp_init`` (bilinear),
-        ``disp_up`` (context upsampling) and ``disp_final`` (refined), and ``logits``
+        ``disp_up`` (context upsampling) and ``disp_final`` (refined, then, in eval mode, the
+        full-resolution local search where the variant has one), and ``logits``
         (B, D, H/4, W/4) for the distribution loss.
         """
         if not torch.compiler.is_exporting():
@@ -69,6 +72,8 @@ class DBStereo(nn.Module):
         init = bilinear_upsample(disp4, size)
         up = self.upsampler(disp4, f4[:b], images[:b])
         final = self.refinement(up, images[:b], images[b:]) if self.refinement is not None else up
+        if self.search is not None and not self.training:
+            final = self.search(final, left, right)
         return {
             "disp_init": init.squeeze(1),
             "disp_up": up.squeeze(1),

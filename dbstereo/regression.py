@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import torch
 
+from .layers import channel_softmax
+
 
 def _candidates(logits: torch.Tensor) -> torch.Tensor:
     return torch.arange(logits.shape[1], dtype=logits.dtype, device=logits.device).view(1, -1, 1, 1)
@@ -18,7 +20,7 @@ def _candidates(logits: torch.Tensor) -> torch.Tensor:
 
 def soft_argmin(logits: torch.Tensor) -> torch.Tensor:
     """(B, D, h, w) logits -> (B, 1, h, w) disparity in 1/4-resolution pixels."""
-    prob = torch.softmax(logits, dim=1)
+    prob = channel_softmax(logits)
     return (prob * _candidates(logits)).sum(dim=1, keepdim=True)
 
 
@@ -28,5 +30,5 @@ def mode_soft_argmin(logits: torch.Tensor, radius: int) -> torch.Tensor:
     mode = logits.argmax(dim=1, keepdim=True).to(logits.dtype)
     window = (candidates - mode).abs() <= radius
     masked = torch.where(window, logits, torch.full_like(logits, -1e4))
-    prob = torch.softmax(masked, dim=1)
+    prob = channel_softmax(masked)
     return (prob * candidates).sum(dim=1, keepdim=True)

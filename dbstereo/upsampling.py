@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import ConvBNAct
+from .layers import ConvBNAct, channel_softmax
 
 
 def bilinear_upsample(disp4: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
@@ -45,6 +45,6 @@ class ContextUpsampler(nn.Module):
     def forward(self, disp4: torch.Tensor, f4: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
         size = image.shape[-2:]
         logits = F.pixel_shuffle(self.from_features(f4), 4) + self.from_image(image)
-        weights = torch.softmax(logits, dim=1)
+        weights = channel_softmax(logits)
         neighbours = F.interpolate(_neighbourhood3x3(disp4 * 4.0), size=size, mode="nearest")
         return (weights * neighbours).sum(dim=1, keepdim=True)

@@ -19,6 +19,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from dbstereo import __version__
 
+from . import docs
 from .batcher import DeadlineExceeded, Job, QueueFull
 from .codecs import depth_from_disparity, encode_depth_png, encode_disparity_png, encode_npy
 from .engine import Engine
@@ -73,13 +74,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             await engine.stop()
 
     app = FastAPI(
-        title="dbstereo-service", version=__version__, lifespan=lifespan,
+        title="dbstereo-service", version=__version__, lifespan=lifespan, docs_url=None, redoc_url=None,
         description="Dense disparity and metric depth from rectified stereo pairs (DBStereo on onnxruntime). "
                     "Errors are RFC 9457 application/problem+json with a stable `type`.",
     )
     app.state.engine, app.state.settings, app.state.metrics = engine, settings, metrics
     app.add_middleware(RequestGuard, metrics=metrics, max_body_bytes=settings.max_body_bytes)
     _install_error_handlers(app, metrics)
+    app.include_router(docs.router)
 
     # -- inference ---------------------------------------------------------------------------
     async def run_inference(request: Request, left: UploadFile, right: UploadFile, model_name: str | None,

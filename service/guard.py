@@ -28,6 +28,8 @@ def route_label(path: str) -> str:
         return "/v2/models/{name}/ready" if path.endswith("/ready") else "/v2/models/{name}"
     if path.startswith("/problems/"):
         return "/problems/{type}"
+    if path.startswith("/docs/assets/"):
+        return "/docs/assets/{name}"
     return "other"
 
 

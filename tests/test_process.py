@@ -74,6 +74,8 @@ def test_non_editable_install_runs_the_image_command(tmp_path, model_store):
         r = httpx.post(f"http://127.0.0.1:{port}/v1/disparity", files=files(), timeout=30)
         assert r.status_code == 200 and r.headers["content-type"] == "image/png"
         assert httpx.get(f"http://127.0.0.1:{port}/healthz").json() == {"status": "alive"}
+        js = httpx.get(f"http://127.0.0.1:{port}/docs/assets/swagger-ui-bundle.js")
+        assert js.status_code == 200 and len(js.content) > 100_000, "the base install serves /docs offline"
     finally:
         proc.send_signal(signal.SIGTERM)
         code = proc.wait(timeout=30)

@@ -294,3 +294,18 @@ def test_corrupt_model_is_left_out(settings_factory, model_store, tmp_path):
         models = c.get("/v1/models").json()
         assert [m["name"] for m in models["models"]] == ["dbstereo-tiny"]
         assert "sha256" in models["unavailable"]["dbstereo-bad"]
+
+
+def test_docs_page_and_every_asset_it_references_come_from_the_app(client):
+    import re
+
+    page = client.get("/docs")
+    assert page.status_code == 200 and page.headers["content-type"].startswith("text/html")
+    refs = re.findall(r"""(?:src|href)=["']([^"']+)["']""", page.text) + re.findall(r"url: *'([^']+)'", page.text)
+    assert refs and not [u for u in refs if "//" in u], refs  # nothing from another host
+    for url in refs:
+        r = client.get(url)
+        assert r.status_code == 200 and len(r.content) > 100, url
+    assert "/docs/assets/swagger-ui-bundle.js" in refs and "/openapi.json" in refs
+    assert_problem(client.get("/docs/assets/index.html"), 404, "not-found")
+    assert_problem(client.get("/docs/assets/..%2Fswagger-ui.js"), 404, "not-found")
