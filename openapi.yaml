@@ -568,6 +568,7 @@ components:
           - /problems/unknown-model
           - /problems/method-not-allowed
           - /problems/not-acceptable
+          - /problems/request-timeout
           - /problems/payload-too-large
           - /problems/image-too-large
           - /problems/unsupported-media-type

@@ -5,8 +5,9 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from contextlib import asynccontextmanager
 from typing import Annotated, Literal
 
@@ -20,13 +21,13 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from dbstereo import __version__
 
 from . import docs
-from .batcher import DeadlineExceeded, Job, QueueFull
+from .batcher import DeadlineExceeded, Job, MicroBatcher, QueueFull, ShuttingDown
 from .codecs import depth_from_disparity, encode_depth_png, encode_disparity_png, encode_npy
 from .engine import Engine
-from .guard import RequestGuard
+from .guard import RequestGuard, UploadBudget
 from .metrics import Metrics
 from .negotiation import choose_format
-from .pipeline import prepare, restore
+from .pipeline import plan_pair, prepare, restore
 from .problems import PROBLEM_MEDIA_TYPE, PROBLEMS, Problem, problem_handler, problem_response, problem_type
 from .settings import Settings
 
@@ -53,7 +54,8 @@ ModelField = Annotated[str | None, Form(description="Model name; the default mod
 FormatField = Annotated[Literal["png16", "npy"] | None, Form(description="Response format; overrides Accept")]
 MaxSideField = Annotated[int | None, Form(ge=32, description="Downsample so the longer side is at most this; "
                                                             "the result comes back at the input resolution")]
-ScaleField = Annotated[float | None, Form(gt=0, le=1, description="Downsample by this factor (0 < scale <= 1)")]
+ScaleField = Annotated[float | None, Form(gt=0, le=1, allow_inf_nan=False,
+                                          description="Downsample by this factor (0 < scale <= 1)")]
 TimeoutHeader = Annotated[str | None, Header(alias="X-Request-Timeout-Ms",
                                              description="Shortens the request deadline (milliseconds)")]
 
@@ -79,13 +81,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     "Errors are RFC 9457 application/problem+json with a stable `type`.",
     )
     app.state.engine, app.state.settings, app.state.metrics = engine, settings, metrics
-    app.add_middleware(RequestGuard, metrics=metrics, max_body_bytes=settings.max_body_bytes)
-    _install_error_handlers(app, metrics)
+    app.add_middleware(RequestGuard, metrics=metrics, max_body_bytes=settings.max_body_bytes,
+                       body_timeout_s=settings.body_timeout_s, upload_budget=UploadBudget(settings.max_upload_bytes),
+                       retry_after_s=settings.retry_after_s)
+    _install_error_handlers(app)
     app.include_router(docs.router)
 
     # -- inference ---------------------------------------------------------------------------
     async def run_inference(request: Request, left: UploadFile, right: UploadFile, model_name: str | None,
                             max_side: int | None, scale: float | None, timeout_ms: str | None):
+        """One deadline from the request's arrival to its answer covers every stage: decode,
+        queue, inference and the restore; the pair's cost is admitted from its headers first."""
         t_start = time.perf_counter()
         if not engine.serving:
             raise Problem("not-ready", engine.not_ready_reason(), headers={"Retry-After": "1"})
@@ -94,43 +100,42 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if model is None or not model.warmed:
             raise Problem("unknown-model", f"no model {name!r}; available: {sorted(engine.models)}")
         request.state.model = name
-        budget = settings.request_timeout_ms
-        if timeout_ms is not None:
-            try:
-                asked = float(timeout_ms)
-            except ValueError:
-                raise Problem("invalid-parameter", f"X-Request-Timeout-Ms {timeout_ms!r} is not a number") from None
-            if not asked > 0:
-                raise Problem("invalid-parameter", "X-Request-Timeout-Ms must be positive")
-            budget = min(budget, asked)
-        deadline = time.monotonic() + budget / 1000.0
+        await _refuse_repeated_fields(request)
+        deadline = request.state.arrived + _budget_ms(settings.request_timeout_ms, timeout_ms) / 1000.0
         left_bytes, right_bytes = await left.read(), await right.read()
         loop = asyncio.get_running_loop()
         m = model.manifest
-        prep = await loop.run_in_executor(engine.codec_pool, lambda: prepare(
-            left_bytes, right_bytes, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
-            divisor=m.divisor, value_range=m.value_range, max_side=max_side, scale=scale))
-        job = Job(prep.left, prep.right, deadline, loop.create_future())
+        plan = plan_pair(left_bytes, right_bytes, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
+                         divisor=m.divisor, max_side=max_side, scale=scale, max_work_pixels=settings.max_work_pixels)
+        reservation = engine.admission[name].reserve(plan.pixels)
         try:
-            engine.batchers[name].submit(job)
-        except QueueFull as e:
-            metrics.rejections.labels("queue-full").inc()
-            raise Problem("queue-full", str(e), headers={"Retry-After": str(settings.retry_after_s)}) from None
-        disp_padded = await _await_job(request, job, deadline, metrics)
-        disp = await loop.run_in_executor(engine.codec_pool, restore, disp_padded, prep)
+            prep = await _until(deadline, "decoding", loop.run_in_executor(engine.codec_pool, lambda: prepare(
+                left_bytes, right_bytes, plan, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
+                max_jpeg_scans=settings.max_jpeg_scans, value_range=m.value_range)))
+            job = Job(prep.left, prep.right, deadline, loop.create_future())
+            batcher = engine.batchers[name]
+            try:
+                batcher.submit(job)
+            except QueueFull as e:
+                raise Problem("queue-full", str(e), headers={"Retry-After": str(settings.retry_after_s)}) from None
+            disp_padded = await _await_job(request, batcher, job)
+            disp = await _until(deadline, "restoring", loop.run_in_executor(engine.codec_pool, restore, disp_padded,
+                                                                            prep))
+        finally:
+            reservation.release()
         timings = {"decode": prep.decode_s, "queue": (job.started or job.enqueued) - job.enqueued,
                    "infer": job.infer_seconds}
-        return model, disp, timings, t_start, loop
+        return model, disp, timings, t_start, loop, deadline
 
     async def serve_pair(request: Request, left: UploadFile, right: UploadFile, model_name: str | None,
                          format_field: str | None, max_side: int | None, scale: float | None, timeout_ms: str | None,
                          encode: Callable[[np.ndarray, str], bytes], headers_for: Callable[[str], dict]) -> Response:
         """Negotiate, infer, encode on the codec pool, and attach the timing/identity headers."""
         fmt = choose_format(format_field, request.headers.get("accept"))
-        lm, disp, timings, t_start, loop = await run_inference(request, left, right, model_name, max_side, scale,
-                                                               timeout_ms)
+        lm, disp, timings, t_start, loop, deadline = await run_inference(request, left, right, model_name, max_side,
+                                                                         scale, timeout_ms)
         t0 = time.perf_counter()
-        body = await loop.run_in_executor(engine.codec_pool, encode, disp, fmt)
+        body = await _until(deadline, "encoding", loop.run_in_executor(engine.codec_pool, encode, disp, fmt))
         timings["encode"] = time.perf_counter() - t0
         timings["total"] = time.perf_counter() - t_start
         headers = {"Server-Timing": ", ".join(f"{k};dur={v * 1000:.1f}" for k, v in timings.items()),
@@ -155,11 +160,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
               summary="Metric depth of a rectified pair: Z = fx * baseline / (d + doffs)")
     async def depth(request: Request, left: Annotated[UploadFile, File(description="Left image")],
                     right: Annotated[UploadFile, File(description="Right image, same size")],
-                    fx: Annotated[float, Form(gt=0, description="Focal length in pixels (at the input size)")],
-                    baseline: Annotated[float, Form(gt=0, description="Baseline in metres")],
-                    doffs: Annotated[float, Form(description="x-difference of principal points (px)")] = 0.0,
+                    fx: Annotated[float, Form(gt=0, allow_inf_nan=False,
+                                              description="Focal length in pixels (at the input size)")],
+                    baseline: Annotated[float, Form(gt=0, allow_inf_nan=False, description="Baseline in metres")],
+                    doffs: Annotated[float, Form(allow_inf_nan=False,
+                                                 description="x-difference of principal points (px)")] = 0.0,
                     model: ModelField = None, format: FormatField = None, max_side: MaxSideField = None,
                     scale: ScaleField = None, timeout_ms: TimeoutHeader = None) -> Response:
+        if not math.isfinite(fx * baseline):
+            raise Problem("invalid-parameter", f"fx * baseline = {fx!r} * {baseline!r} is not a finite number")
+
         def encode(disp: np.ndarray, fmt: str) -> bytes:
             z = depth_from_disparity(disp, fx, baseline, doffs, settings.min_depth_disparity)
             return encode_depth_png(z) if fmt == "png16" else encode_npy(z)
@@ -224,6 +234,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
             return {"name": name, "ready": True}
         return problem_response("not-ready", engine.not_ready_reason(), instance=f"/v2/models/{name}/ready")
 
+    # Load balancers and Docker health checks probe with HEAD; kept out of the schema (one
+    # operation per route there).
+    for path, probe in (("/healthz", healthz), ("/readyz", readyz), ("/v2/health/live", oip_live),
+                        ("/v2/health/ready", oip_ready)):
+        app.add_api_route(path, probe, methods=["HEAD"], include_in_schema=False)
+
     @app.get("/metrics", tags=["health"], summary="Prometheus metrics", response_class=Response,
              responses={200: {"content": {"text/plain": {"schema": {"type": "string"}}}}})
     async def prometheus() -> Response:
@@ -240,32 +256,63 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     return app
 
 
-async def _await_job(request: Request, job: Job, deadline: float, metrics: Metrics):
-    """The job's result, or 504 at the deadline; a client that hangs up abandons its job."""
+def _budget_ms(default_ms: float, header: str | None) -> float:
+    """The request's time budget: the server's, shortened (never lengthened) by the header."""
+    if header is None:
+        return default_ms
+    try:
+        asked = float(header)
+    except ValueError:
+        raise Problem("invalid-parameter", f"X-Request-Timeout-Ms {header!r} is not a number") from None
+    if not (math.isfinite(asked) and asked > 0):
+        raise Problem("invalid-parameter", "X-Request-Timeout-Ms must be a positive, finite number")
+    return min(default_ms, asked)
+
+
+async def _until(deadline: float, stage: str, work: Awaitable):
+    """``work``'s result, or 504 at the deadline. Work on a pool thread cannot be interrupted; its
+    result is dropped, and its cost is bounded where it starts (pixel cap, JPEG scan cap)."""
+    try:
+        return await asyncio.wait_for(work, max(0.0, deadline - time.monotonic()))
+    except TimeoutError:
+        raise Problem("deadline-exceeded", f"the request's deadline passed while {stage}") from None
+
+
+async def _refuse_repeated_fields(request: Request) -> None:
+    """A field sent twice is ambiguous (which 'left'?): 422 instead of silently taking one."""
+    form = await request.form()
+    repeated = sorted({k for k in form if len(form.getlist(k)) > 1})
+    if repeated:
+        raise Problem("invalid-parameter", f"field(s) sent more than once: {', '.join(repeated)}")
+
+
+async def _await_job(request: Request, batcher: MicroBatcher, job: Job):
+    """The job's result, or 504 at its deadline; a client that hangs up abandons its job. The
+    batcher settles the future; this side only abandons it."""
     async def client_gone() -> None:
         while (await request.receive())["type"] != "http.disconnect":
             pass
 
     watcher = asyncio.ensure_future(client_gone())
     try:
-        done, _ = await asyncio.wait({job.future, watcher}, timeout=max(0.0, deadline - time.monotonic()),
+        done, _ = await asyncio.wait({job.future, watcher}, timeout=max(0.0, job.deadline - time.monotonic()),
                                      return_when=asyncio.FIRST_COMPLETED)
     finally:
         watcher.cancel()
     if job.future in done:
         try:
             return job.future.result()
-        except DeadlineExceeded:
-            raise Problem("deadline-exceeded", "the request's deadline passed before inference started") from None
-    job.abandoned = True
+        except DeadlineExceeded as e:
+            raise Problem("deadline-exceeded", str(e)) from None
+        except ShuttingDown as e:
+            raise Problem("not-ready", str(e), headers={"Retry-After": "1"}) from None
+    batcher.abandon(job)
     if watcher in done:
-        metrics.rejections.labels("client-gone").inc()
         raise Problem("deadline-exceeded", "client disconnected")
-    metrics.rejections.labels("deadline").inc()
     raise Problem("deadline-exceeded", "the request's deadline passed")
 
 
-def _install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
+def _install_error_handlers(app: FastAPI) -> None:
     app.add_exception_handler(Problem, problem_handler)
 
     @app.exception_handler(RequestValidationError)
@@ -273,10 +320,8 @@ def _install_error_handlers(app: FastAPI, metrics: Metrics) -> None:
         errors = exc.errors()
         missing = [".".join(str(p) for p in e["loc"][1:]) for e in errors if e["type"] == "missing"]
         if missing:
-            metrics.rejections.labels("missing-field").inc()
             return await problem_handler(request, Problem("missing-field", f"missing: {', '.join(missing)}"))
         parts = [f"{'.'.join(str(p) for p in e['loc'][1:])}: {e['msg']}" for e in errors]
-        metrics.rejections.labels("invalid-parameter").inc()
         return await problem_handler(request, Problem("invalid-parameter", "; ".join(parts)))
 
     @app.exception_handler(StarletteHTTPException)

@@ -4,8 +4,13 @@ Requests queue by padded shape. When the engine has a free slot the batcher take
 whose oldest request waited longest, with every queued request of that shape up to
 ``max_batch`` pairs and ``max_batch_pixels``: on an idle engine that is at once; while another
 batch runs (``engine_slots`` > 1) it waits at most ``max_wait_ms`` for the batch to fill. The
-queue is bounded (full -> QueueFull), and a request past its deadline or whose client has
-gone is dropped before it reaches the session.
+queue is bounded (full -> QueueFull).
+
+The batcher settles every job's future: its result, DeadlineExceeded when the deadline passes
+while queued, the run's error, or shutdown. The one thing a caller does is ``abandon`` a job it
+no longer waits for (its deadline passed, its client left): the future is cancelled, a queued
+job is then dropped before it reaches the session, and a running batch whose every job is
+abandoned is told to stop (onnxruntime's ``RunOptions.terminate``).
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from collections import deque
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -28,6 +34,10 @@ class DeadlineExceeded(Exception):
     pass
 
 
+class ShuttingDown(Exception):
+    pass
+
+
 @dataclass
 class Job:
     left: np.ndarray  # (3, H, W) float32, already padded to the divisor
@@ -36,28 +46,41 @@ class Job:
     future: asyncio.Future
     enqueued: float = field(default_factory=time.monotonic)
     started: float | None = None
-    abandoned: bool = False  # the caller stopped waiting (deadline or disconnect)
     infer_seconds: float = 0.0
+    batch: list[Job] | None = None  # set when the job's batch starts
+    control: Any = None  # that batch's run control (``terminate`` stops it)
+
+    @property
+    def abandoned(self) -> bool:
+        """The caller stopped waiting (deadline or disconnect)."""
+        return self.future.cancelled()
 
     @property
     def shape(self) -> tuple[int, int]:
         return self.left.shape[1], self.left.shape[2]
 
 
-RunBatch = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# (left, right, control) -> disparity; ``control`` is what ``new_control`` made for the batch
+# (an onnxruntime RunOptions in the engine): setting ``control.terminate = True`` stops the run.
+RunBatch = Callable[[np.ndarray, np.ndarray, Any], np.ndarray]
+
+
+class _Control:
+    terminate = False
 
 
 class MicroBatcher:
     def __init__(self, name: str, run: RunBatch, executor: ThreadPoolExecutor, *, max_batch: int,
                  max_batch_pixels: int, max_wait_ms: float, queue_size: int, slots: int = 1,
                  on_batch: Callable[[int, float, list[float]], None] | None = None,
-                 on_drop: Callable[[str], None] | None = None,
-                 on_depth: Callable[[int], None] | None = None) -> None:
+                 on_depth: Callable[[int], None] | None = None,
+                 new_control: Callable[[], Any] = _Control) -> None:
         self.name, self._run_batch, self._executor = name, run, executor
+        self._new_control = new_control
         self.max_batch, self.max_batch_pixels = max_batch, max_batch_pixels
         self.max_wait = max_wait_ms / 1000.0
         self.queue_size, self.slots = queue_size, slots
-        self._on_batch, self._on_drop, self._on_depth = on_batch, on_drop, on_depth
+        self._on_batch, self._on_depth = on_batch, on_depth
         self._queues: dict[tuple[int, int], deque[Job]] = {}
         self._count = 0
         self._in_flight = 0
@@ -65,7 +88,9 @@ class MicroBatcher:
         self._slot_sem: asyncio.Semaphore | None = None
         self._task: asyncio.Task | None = None
         self._running: set[asyncio.Task] = set()
+        self._batches: dict[asyncio.Task, list[Job]] = {}
         self.batches_run = 0
+        self.batches_terminated = 0
 
     # -- lifecycle -------------------------------------------------------------------------
     def start(self) -> None:
@@ -73,8 +98,11 @@ class MicroBatcher:
         self._slot_sem = asyncio.Semaphore(self.slots)
         self._task = asyncio.create_task(self._loop(), name=f"batcher-{self.name}")
 
-    async def stop(self) -> None:
-        """Finish running batches; fail anything still queued."""
+    async def stop(self, terminate: bool = False) -> None:
+        """Finish running batches (or, with ``terminate``, stop them); fail anything still queued."""
+        if terminate:
+            for task_jobs in self._batches.values():
+                task_jobs[0].control.terminate = True
         if self._running:
             await asyncio.gather(*self._running, return_exceptions=True)
         if self._task:
@@ -83,7 +111,7 @@ class MicroBatcher:
         for q in self._queues.values():
             for job in q:
                 if not job.future.done():
-                    job.future.set_exception(RuntimeError("service shutting down"))
+                    job.future.set_exception(ShuttingDown("the service is shutting down"))
         self._queues.clear()
         self._set_count(0)
 
@@ -104,6 +132,12 @@ class MicroBatcher:
         assert self._wakeup is not None, "batcher not started"
         self._wakeup.set()
         return job.future
+
+    def abandon(self, job: Job) -> None:
+        """The caller no longer waits: cancel the future; stop the run if no one waits for it."""
+        job.future.cancel()
+        if job.batch is not None and all(j.abandoned for j in job.batch) and not job.control.terminate:
+            job.control.terminate = True
 
     def _set_count(self, n: int) -> None:
         self._count = n
@@ -129,13 +163,11 @@ class MicroBatcher:
         taken = 0
         while q and len(batch) < self.max_batch:
             job = q[0]
-            if job.abandoned or job.future.done() or now >= job.deadline:
+            if job.future.done() or now >= job.deadline:  # abandoned, or expired while queued
                 q.popleft()
                 taken += 1
                 if not job.future.done():
-                    job.future.set_exception(DeadlineExceeded("deadline passed while queued"))
-                if self._on_drop:
-                    self._on_drop("client-gone" if job.abandoned and now < job.deadline else "deadline")
+                    job.future.set_exception(DeadlineExceeded("the request's deadline passed while it was queued"))
                 continue
             if batch and (len(batch) + 1) * shape[0] * shape[1] > self.max_batch_pixels:
                 break
@@ -171,9 +203,17 @@ class MicroBatcher:
                 self._slot_sem.release()
                 continue
             self._in_flight += 1
+            control = self._new_control()
+            for job in batch:
+                job.batch, job.control = batch, control
             task = asyncio.create_task(self._execute(batch))
             self._running.add(task)
-            task.add_done_callback(self._running.discard)
+            self._batches[task] = batch
+            task.add_done_callback(self._forget)
+
+    def _forget(self, task: asyncio.Task) -> None:
+        self._running.discard(task)
+        self._batches.pop(task, None)
 
     async def _execute(self, batch: list[Job]) -> None:
         assert self._slot_sem is not None
@@ -191,6 +231,9 @@ class MicroBatcher:
                 if not job.future.done():
                     job.future.set_result(disp)
         except Exception as e:  # noqa: BLE001 - handed to every caller of the batch
+            if batch[0].control.terminate:
+                self.batches_terminated += 1
+                e = ShuttingDown("inference was stopped") if not all(j.abandoned for j in batch) else e
             for job in batch:
                 if not job.future.done():
                     job.future.set_exception(e)
@@ -202,5 +245,5 @@ class MicroBatcher:
         left = np.stack([j.left for j in batch])
         right = np.stack([j.right for j in batch])
         t0 = time.perf_counter()
-        out = self._run_batch(left, right)
+        out = self._run_batch(left, right, batch[0].control)
         return out, time.perf_counter() - t0

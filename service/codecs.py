@@ -61,9 +61,48 @@ def read_header(data: bytes, field: str, max_pixels: int, max_side: int) -> tupl
     return fmt, width, height
 
 
-def decode_image(data: bytes, field: str, max_pixels: int, max_side: int) -> np.ndarray:
+def jpeg_scan_count(data: bytes, stop_after: int) -> int:
+    """Start-of-scan segments in a JPEG, counted by walking its markers (no decoding); stops
+    counting past ``stop_after``. A progressive file has a handful of scans; a "scan bomb"
+    repeats one thousands of times, and each repeat costs a full pass of the decoder."""
+    i, n, scans = 2, len(data), 0
+    while i + 4 <= n and data[i] == 0xFF:
+        marker = data[i + 1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if marker == 0xD9:  # end of image
+            break
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # markers without a length
+            i += 2
+            continue
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker != 0xDA:
+            continue
+        scans += 1
+        if scans > stop_after:
+            break
+        while True:  # entropy-coded data runs to the next marker that is not 0xFF00 or a restart
+            j = data.find(b"\xff", i)
+            if j < 0 or j + 1 >= n:
+                return scans
+            nxt = data[j + 1]
+            if nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
+                i = j + 2
+            elif nxt == 0xFF:
+                i = j + 1
+            else:
+                i = j
+                break
+    return scans
+
+
+def decode_image(data: bytes, field: str, max_pixels: int, max_side: int, max_jpeg_scans: int = 64) -> np.ndarray:
     """Bytes -> (H, W) or (H, W, 3) RGB array, uint8 or uint16 as stored (alpha dropped)."""
     fmt, width, height = read_header(data, field, max_pixels, max_side)
+    if fmt == "JPEG" and (scans := jpeg_scan_count(data, max_jpeg_scans)) > max_jpeg_scans:
+        raise Problem("invalid-image", f"'{field}' is a JPEG with more than {max_jpeg_scans} scans ({scans} counted "
+                                       "so far): refused before decoding")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise Problem("invalid-image", f"'{field}': the {fmt} data could not be decoded")

@@ -11,6 +11,7 @@ import numpy as np
 
 from dbstereo.onnx_runner import padded_size
 
+from .admission import PixelBudget
 from .batcher import MicroBatcher
 from .cpu import available_cpus
 from .metrics import Metrics
@@ -27,6 +28,7 @@ class Engine:
         self.models: dict[str, LoadedModel] = {}
         self.failures: dict[str, str] = {}
         self.batchers: dict[str, MicroBatcher] = {}
+        self.admission: dict[str, PixelBudget] = {}
         self._executors: dict[str, ThreadPoolExecutor] = {}
         self.codec_pool = ThreadPoolExecutor(settings.codec_threads, thread_name_prefix="codec")
         self.draining = False
@@ -43,10 +45,10 @@ class Engine:
             b = MicroBatcher(
                 name, model.run, ex, max_batch=s.max_batch, max_batch_pixels=s.max_batch_pixels,
                 max_wait_ms=s.max_wait_ms, queue_size=s.queue_size, slots=s.engine_slots,
-                on_batch=self._observer(name),
-                on_drop=lambda reason: self.metrics.rejections.labels(reason).inc(),
-                on_depth=self.metrics.queue_depth.labels(name).set,
+                on_batch=self._observer(name), on_depth=self.metrics.queue_depth.labels(name).set,
+                new_control=model.new_run_options,
             )
+            self.admission[name] = PixelBudget(name, s.max_queued_pixels, s.retry_after_s)
             b.start()
             self.batchers[name] = b
             for provider in model.providers_active:
@@ -66,8 +68,9 @@ class Engine:
 
     def _warm_up(self, model: LoadedModel) -> None:
         d = model.manifest.divisor
-        for text in self.settings.warmup_shapes:
-            h, w = padded_size(*parse_shape(text), d)
+        shapes = [padded_size(*parse_shape(text), d) for text in self.settings.warmup_shapes]
+        model.warm_pixels = max(h * w for h, w in shapes)
+        for h, w in shapes:
             x = np.zeros((1, 3, h, w), np.float32)
             model.run(x, x)
 
@@ -108,9 +111,11 @@ class Engine:
         self.metrics.ready.set(0)
 
     async def stop(self) -> None:
+        """After uvicorn's graceful period: nothing may hold the process any longer, so running
+        batches are stopped rather than awaited (their requests have been answered or cut)."""
         self.start_draining()
         for b in self.batchers.values():
-            await b.stop()
+            await b.stop(terminate=True)
         for ex in self._executors.values():
             ex.shutdown(wait=True)
         self.codec_pool.shutdown(wait=True)

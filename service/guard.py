@@ -1,8 +1,10 @@
-"""ASGI middleware in front of everything: request IDs, request metrics, and the body cap
-(enforced while the body streams in, before any multipart parsing)."""
+"""ASGI middleware in front of everything: request IDs, request and rejection metrics, and the
+upload limits (body cap, body timeout, global upload budget), enforced while the body streams
+in, before any multipart parsing."""
 
 from __future__ import annotations
 
+import asyncio
 import re
 import time
 import uuid
@@ -33,13 +35,45 @@ def route_label(path: str) -> str:
     return "other"
 
 
-class _TooLarge(Exception):
-    pass
+class _Refused(Exception):
+    """The body cannot be taken: (problem slug, detail, response headers)."""
+
+    def __init__(self, slug: str, detail: str, headers: dict[str, str] | None = None) -> None:
+        super().__init__(detail)
+        self.slug, self.detail, self.headers = slug, detail, headers or {}
+
+
+class UploadBudget:
+    """Bytes of request bodies held in memory right now, across every request: a global cap, so
+    that many concurrent large uploads cannot exhaust memory before any of them is parsed.
+    Used only from the event loop, so no lock."""
+
+    def __init__(self, limit: int) -> None:
+        self.limit, self.used = limit, 0
+
+    def take(self, n: int) -> bool:
+        if self.used + n > self.limit:
+            return False
+        self.used += n
+        return True
+
+    def give(self, n: int) -> None:
+        self.used -= n
+
+
+def is_multipart(content_type: str) -> bool:
+    """Exactly multipart/form-data (parameters allowed), not a type that merely starts with it."""
+    return content_type.split(";", 1)[0].strip().lower() == "multipart/form-data"
 
 
 class RequestGuard:
-    def __init__(self, app: ASGIApp, metrics: Metrics, max_body_bytes: int) -> None:
+    """Request ids, request and rejection metrics (each rejection counted once, here, by its
+    problem type), and the upload limits: body cap, body timeout, global upload budget."""
+
+    def __init__(self, app: ASGIApp, metrics: Metrics, max_body_bytes: int, body_timeout_s: float,
+                 upload_budget: UploadBudget, retry_after_s: int) -> None:
         self.app, self.metrics, self.max_body = app, metrics, max_body_bytes
+        self.body_timeout, self.budget, self.retry_after = body_timeout_s, upload_budget, retry_after_s
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -48,69 +82,86 @@ class RequestGuard:
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
         rid = headers.get("x-request-id", "")
         rid = rid if _RID.match(rid) else uuid.uuid4().hex
-        scope.setdefault("state", {})["request_id"] = rid
+        state = scope.setdefault("state", {})
+        state["request_id"] = rid
+        state["arrived"] = time.monotonic()
         path = scope["path"]
         route = route_label(path)
         status_box = {"status": 500}
+        held = [0]
         t0 = time.perf_counter()
 
         async def send_wrapped(message: Message) -> None:
             if message["type"] == "http.response.start":
                 status_box["status"] = message["status"]
-                message.setdefault("headers", [])
-                message["headers"] = [*message["headers"], (b"x-request-id", rid.encode())]
+                message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode())]
             await send(message)
 
         try:
             if scope["method"] == "POST" and path in UPLOAD_PATHS:
-                problem = self._precheck(headers)
-                if problem is None:
-                    try:
-                        receive = await self._buffer(receive)
-                    except _TooLarge:
-                        problem = ("payload-too-large", f"request body exceeds the {self.max_body}-byte limit")
-                if problem is not None:
-                    self.metrics.rejections.labels(problem[0]).inc()
-                    await problem_response(*problem, instance=path)(scope, receive, send_wrapped)
+                try:
+                    self._precheck(headers)
+                    receive = await self._buffer(receive, held)
+                except _Refused as e:
+                    state["problem"] = e.slug
+                    await problem_response(e.slug, e.detail, instance=path, headers=e.headers)(scope, receive,
+                                                                                                send_wrapped)
                     return
             await self.app(scope, receive, send_wrapped)
         finally:
+            self.budget.give(held[0])
+            if state.get("problem"):
+                self.metrics.rejections.labels(state["problem"]).inc()
             self.metrics.requests.labels(route, str(status_box["status"])).inc()
             if path in UPLOAD_PATHS:
-                self.metrics.request_seconds.labels(route, scope["state"].get("model", "")).observe(
-                    time.perf_counter() - t0)
+                self.metrics.request_seconds.labels(route, state.get("model", "")).observe(time.perf_counter() - t0)
 
-    def _precheck(self, headers: dict[str, str]) -> tuple[str, str] | None:
-        """(problem slug, detail) for what the headers alone already rule out."""
+    def _precheck(self, headers: dict[str, str]) -> None:
+        """Refuse what the headers alone already rule out."""
         ctype = headers.get("content-type", "")
-        if not ctype.lower().startswith("multipart/form-data"):
-            return "unsupported-media-type", f"send multipart/form-data with 'left' and 'right', not {ctype or 'nothing'}"
+        if not is_multipart(ctype):
+            raise _Refused("unsupported-media-type",
+                           f"send multipart/form-data with 'left' and 'right', not {ctype or 'nothing'}")
         length = headers.get("content-length")
         if length is not None:
             if not length.isdigit():
-                return "invalid-parameter", "malformed Content-Length"
+                raise _Refused("invalid-parameter", "malformed Content-Length")
             if int(length) > self.max_body:
-                return "payload-too-large", f"Content-Length {length} exceeds the {self.max_body}-byte limit"
-        return None
+                raise _Refused("payload-too-large", f"Content-Length {length} exceeds the {self.max_body}-byte limit")
+            if self.budget.used + int(length) > self.budget.limit:
+                raise self._busy()
 
-    async def _buffer(self, receive: Receive) -> Receive:
-        """Read the whole body, counting bytes as they arrive; replay it to the app."""
-        chunks: list[bytes] = []
+    def _busy(self) -> _Refused:
+        return _Refused("queue-full", f"uploads in progress already hold {self.budget.used} of the "
+                                      f"{self.budget.limit} buffered bytes allowed", {"Retry-After": str(self.retry_after)})
+
+    async def _buffer(self, receive: Receive, held: list[int]) -> Receive:
+        """Read the whole body within the body timeout, counting its bytes against the body cap
+        and the global budget as they arrive; replay it to the app chunk by chunk (no join)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + self.body_timeout
+        pending: list[Message] = []
         total = 0
         while True:
-            message = await receive()
+            try:
+                message = await asyncio.wait_for(receive(), max(0.0, deadline - loop.time()))
+            except TimeoutError:
+                raise _Refused("request-timeout", f"the request body did not arrive within {self.body_timeout:g} s",
+                               {"Connection": "close"}) from None
             if message["type"] == "http.disconnect":
-                chunks_msg = [message]
+                pending.append(message)
                 break
             body = message.get("body", b"")
             total += len(body)
             if total > self.max_body:
-                raise _TooLarge
-            chunks.append(body)
-            if not message.get("more_body", False):
-                chunks_msg = [{"type": "http.request", "body": b"".join(chunks), "more_body": False}]
+                raise _Refused("payload-too-large", f"request body exceeds the {self.max_body}-byte limit")
+            if not self.budget.take(len(body)):
+                raise self._busy()
+            held[0] += len(body)
+            more = message.get("more_body", False)
+            pending.append({"type": "http.request", "body": body, "more_body": more})
+            if not more:
                 break
-        pending = list(chunks_msg)
 
         async def replay() -> Message:
             if pending:
@@ -118,4 +169,3 @@ class RequestGuard:
             return await receive()
 
         return replay
-

@@ -22,6 +22,8 @@ class LoadedModel:
     providers_requested: list[str]
     providers_active: list[str]
     warmed: bool = False
+    # Largest padded batch (pixels) seen in warm-up: runs above it give their arena memory back.
+    warm_pixels: int = 0
     extra: dict = field(default_factory=dict)
 
     @property
@@ -33,10 +35,26 @@ class LoadedModel:
         """A requested accelerator is not what runs (onnxruntime falls back to CPU silently)."""
         return self.providers_active[:1] != self.providers_requested[:1]
 
-    def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        """(B, 3, H, W) float32 pairs -> (B, H, W) disparity. Called from the inference thread."""
+    def run(self, left: np.ndarray, right: np.ndarray, control: object = None) -> np.ndarray:
+        """(B, 3, H, W) float32 pairs -> (B, H, W) disparity. Called from the inference thread.
+
+        ``control`` (an onnxruntime RunOptions from ``new_run_options``) lets another thread stop
+        the run. A batch bigger than anything seen in warm-up shrinks the memory arena afterwards,
+        so one large request does not leave the process gigabytes bigger for good."""
+        import onnxruntime as ort
+
         names = self.manifest.input_names
-        return self.session.run([self.manifest.output["name"]], {names[0]: left, names[1]: right})[0]
+        opts = control if isinstance(control, ort.RunOptions) else None
+        if left.shape[0] * left.shape[2] * left.shape[3] > self.warm_pixels:
+            opts = opts or ort.RunOptions()
+            opts.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
+        return self.session.run([self.manifest.output["name"]], {names[0]: left, names[1]: right}, opts)[0]
+
+    @staticmethod
+    def new_run_options() -> object:
+        import onnxruntime as ort
+
+        return ort.RunOptions()
 
     def describe(self) -> dict:
         m = self.manifest

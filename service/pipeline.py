@@ -1,8 +1,10 @@
-"""Per-request work around inference, run on the codec pool: decode, check, resize, pad;
-then crop, rescale and encode. Kept apart from routing so the policy is easy to find."""
+"""Per-request work around inference: the plan from the image headers (sizes, working
+resolution, cost), then on the codec pool decode, resize, pad; then crop and rescale. Kept
+apart from routing so the policy is easy to find."""
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -11,8 +13,21 @@ import numpy as np
 
 from dbstereo.onnx_runner import pad_to, padded_size, to_float_rgb
 
-from .codecs import decode_image
+from .codecs import decode_image, read_header
 from .problems import Problem
+
+
+@dataclass(frozen=True)
+class Plan:
+    """What a pair will cost, from the image headers alone: decided before any pixel is decoded."""
+
+    size: tuple[int, int]  # the request's (h, w)
+    work: tuple[int, int]  # (h, w) the network will see, before padding
+    padded: tuple[int, int]
+
+    @property
+    def pixels(self) -> int:
+        return self.padded[0] * self.padded[1]
 
 
 @dataclass
@@ -28,31 +43,41 @@ class Prepared:
         return self.size != self.work
 
 
-def prepare(left_bytes: bytes, right_bytes: bytes, *, max_pixels: int, max_side_limit: int, divisor: int,
-            value_range: tuple[float, float], max_side: int | None, scale: float | None) -> Prepared:
-    t0 = time.perf_counter()
-    left = decode_image(left_bytes, "left", max_pixels, max_side_limit)
-    right = decode_image(right_bytes, "right", max_pixels, max_side_limit)
-    if left.shape[:2] != right.shape[:2]:
-        raise Problem("shape-mismatch", f"left is {left.shape[1]}x{left.shape[0]}, right is "
-                                        f"{right.shape[1]}x{right.shape[0]} (width x height)")
-    h, w = left.shape[:2]
+def plan_pair(left_bytes: bytes, right_bytes: bytes, *, max_pixels: int, max_side_limit: int, divisor: int,
+              max_side: int | None, scale: float | None, max_work_pixels: int) -> Plan:
+    """Sizes from the headers; the working resolution: ``max_side`` / ``scale`` if asked, and
+    never above ``max_work_pixels`` (bigger pairs are downscaled: bounded time and memory, and
+    their disparities would exceed the model's range anyway)."""
+    _, lw, lh = read_header(left_bytes, "left", max_pixels, max_side_limit)
+    _, rw, rh = read_header(right_bytes, "right", max_pixels, max_side_limit)
+    if (lh, lw) != (rh, rw):
+        raise Problem("shape-mismatch", f"left is {lw}x{lh}, right is {rw}x{rh} (width x height)")
+    h, w = lh, lw
     factor = 1.0
     if max_side is not None and max(h, w) > max_side:
         factor = max_side / max(h, w)
     if scale is not None:
         factor = min(factor, scale)
-    work = (h, w)
-    if factor < 1.0:
-        work = (max(1, round(h * factor)), max(1, round(w * factor)))
-        left = cv2.resize(left, (work[1], work[0]), interpolation=cv2.INTER_AREA)
-        right = cv2.resize(right, (work[1], work[0]), interpolation=cv2.INTER_AREA)
+    factor = min(factor, math.sqrt(max_work_pixels / (h * w)))
+    work = (h, w) if factor >= 1.0 else (max(1, round(h * factor)), max(1, round(w * factor)))
+    return Plan((h, w), work, padded_size(work[0], work[1], divisor))
+
+
+def prepare(left_bytes: bytes, right_bytes: bytes, plan: Plan, *, max_pixels: int, max_side_limit: int,
+            max_jpeg_scans: int, value_range: tuple[float, float]) -> Prepared:
+    """Decode, resize to the plan's working size, scale to the model's value range, pad."""
+    t0 = time.perf_counter()
+    left = decode_image(left_bytes, "left", max_pixels, max_side_limit, max_jpeg_scans)
+    right = decode_image(right_bytes, "right", max_pixels, max_side_limit, max_jpeg_scans)
+    if plan.work != plan.size:
+        left = cv2.resize(left, (plan.work[1], plan.work[0]), interpolation=cv2.INTER_AREA)
+        right = cv2.resize(right, (plan.work[1], plan.work[0]), interpolation=cv2.INTER_AREA)
     lt, rt = to_float_rgb(left), to_float_rgb(right)
     lo, hi = value_range
     if (lo, hi) != (0.0, 1.0):
         lt, rt = lt * np.float32(hi - lo) + np.float32(lo), rt * np.float32(hi - lo) + np.float32(lo)
-    ph, pw = padded_size(work[0], work[1], divisor)
-    return Prepared(pad_to(lt, ph, pw), pad_to(rt, ph, pw), (h, w), work, time.perf_counter() - t0)
+    ph, pw = plan.padded
+    return Prepared(pad_to(lt, ph, pw), pad_to(rt, ph, pw), plan.size, plan.work, time.perf_counter() - t0)
 
 
 def restore(disp_padded: np.ndarray, prep: Prepared) -> np.ndarray:

@@ -14,6 +14,7 @@ PROBLEMS: dict[str, tuple[int, str]] = {
     "unknown-model": (404, "No such model"),
     "method-not-allowed": (405, "Method not allowed"),
     "not-acceptable": (406, "No acceptable response format"),
+    "request-timeout": (408, "The request body did not arrive in time"),
     "payload-too-large": (413, "Request body too large"),
     "image-too-large": (413, "Image has too many pixels"),
     "unsupported-media-type": (415, "Unsupported media type"),
@@ -54,8 +55,7 @@ def problem_response(slug: str, detail: str, instance: str | None = None, header
 
 
 async def problem_handler(request: Request, exc: Problem) -> JSONResponse:
-    headers = dict(exc.headers)
-    rid = getattr(request.state, "request_id", None)
-    if rid:
-        headers["X-Request-ID"] = rid
-    return problem_response(exc.slug, exc.detail, instance=request.url.path, headers=headers, **exc.extra)
+    """The response for a raised Problem. It records the type on the request so that the guard,
+    the one place that counts rejections, counts it once (the guard also adds X-Request-ID)."""
+    request.state.problem = exc.slug
+    return problem_response(exc.slug, exc.detail, instance=request.url.path, headers=dict(exc.headers), **exc.extra)

@@ -13,6 +13,7 @@ import threading
 import uvicorn
 
 from .app import create_app
+from .connections import protocol_class
 from .settings import Settings
 
 log = logging.getLogger("dbstereo.service")
@@ -44,7 +45,7 @@ def serve(host: str | None = None, port: int | None = None, model_store: str | N
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, workers=1, lifespan="on",
         timeout_keep_alive=settings.keep_alive_s, timeout_graceful_shutdown=settings.graceful_timeout_s,
-        log_level="info",
+        log_level="info", http=protocol_class(settings.header_timeout_s, settings.max_connections),
     )
     server = DrainingServer(config, app.state.engine.start_draining, settings.drain_delay_s)
     server.run()

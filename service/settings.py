@@ -29,6 +29,23 @@ class Settings(BaseSettings):
     max_body_bytes: int = Field(64 * 1024 * 1024, gt=0, description="Request body cap, enforced while it streams in")
     max_pixels: int = Field(4096 * 3072, gt=0, description="Per-image pixel cap, read from the header before decoding")
     max_side_limit: int = Field(8192, gt=0, description="Largest accepted image side in pixels")
+    max_jpeg_scans: int = Field(
+        64, ge=1, description="Most scans in a (progressive) JPEG, counted before decoding: bounds decode time")
+    max_work_pixels: int = Field(
+        1280 * 960, gt=0, description="Pairs larger than this are downscaled for inference (as max_side does) and "
+                                      "answered at their input size: bounded time and memory")
+    max_queued_pixels: int = Field(
+        16 * 640 * 480, gt=0, description="Admission budget per model: padded pixels queued or in flight; beyond it "
+                                         "503 queue-full, decided from the image headers before decoding")
+    max_upload_bytes: int = Field(
+        256 * 1024 * 1024, gt=0, description="Request bodies buffered at once, all requests together; beyond it 503")
+    body_timeout_s: float = Field(
+        20.0, gt=0, description="Whole request body must arrive within this; else 408 and the connection closes")
+    header_timeout_s: float = Field(
+        10.0, gt=0, description="Request headers must arrive within this of the connection opening (or of the "
+                                "first byte of a keep-alive request); else the connection closes")
+    max_connections: int = Field(
+        256, ge=1, description="Open HTTP connections at once; beyond it new ones get 503 and are closed")
 
     max_batch: int = Field(4, ge=1, description="Most pairs in one inference batch")
     max_batch_pixels: int = Field(4 * 640 * 480, gt=0, description="Most padded pixels in one batch")

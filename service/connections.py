@@ -1,0 +1,91 @@
+"""Connection hygiene at the HTTP protocol layer, where the ASGI app cannot reach: a header
+timeout, a cap on open connections, and RFC 9457 bodies for the errors uvicorn answers itself.
+
+Why: uvicorn closes idle keep-alive connections but has no header timeout, so a connection that
+sends nothing, or its headers a byte a second (slowloris), stays open for ever; and its own 400
+(an unparsable request, e.g. ``Content-Length: abc``) and 503 are text/plain.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import h11
+from uvicorn.protocols.http.h11_impl import H11Protocol
+
+from .problems import PROBLEM_MEDIA_TYPE, PROBLEMS, problem_type
+
+
+def problem_bytes(slug: str, detail: str) -> bytes:
+    status, title = PROBLEMS[slug]
+    return json.dumps({"type": problem_type(slug), "title": title, "status": status, "detail": detail}).encode()
+
+
+class GuardedH11Protocol(H11Protocol):
+    """uvicorn's h11 protocol with ``header_timeout_s`` and ``max_connections`` (class
+    attributes, set by ``protocol_class``)."""
+
+    header_timeout_s: float = 10.0
+    max_connections: int = 256
+
+    def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
+        super().connection_made(transport)
+        self._header_timer: asyncio.TimerHandle | None = None
+        if len(self.connections) > self.max_connections:
+            self._reject(503, "not-ready", f"more than {self.max_connections} open connections; retry shortly",
+                         [(b"retry-after", b"1")])
+            return
+        self._arm_header_timer()
+
+    def _arm_header_timer(self) -> None:
+        if self._header_timer is None:
+            self._header_timer = self.loop.call_later(self.header_timeout_s, self._header_timeout)
+
+    def _disarm_header_timer(self) -> None:
+        if self._header_timer is not None:
+            self._header_timer.cancel()
+            self._header_timer = None
+
+    def _waiting_for_headers(self) -> bool:
+        return self.conn.their_state is h11.IDLE and (self.cycle is None or self.cycle.response_complete)
+
+    def data_received(self, data: bytes) -> None:
+        super().data_received(data)
+        if self.transport.is_closing():
+            return
+        if self._waiting_for_headers():
+            self._arm_header_timer()  # a keep-alive request has begun: its headers are now timed
+        else:
+            self._disarm_header_timer()
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        self._disarm_header_timer()
+        super().connection_lost(exc)
+
+    def _header_timeout(self) -> None:
+        self._header_timer = None
+        if self.transport.is_closing() or not self._waiting_for_headers():
+            return
+        if self.conn.our_state is h11.IDLE and self.conn.their_state is h11.IDLE and self.conn.trailing_data[0]:
+            self._reject(408, "request-timeout", f"request headers did not arrive within {self.header_timeout_s:g} s")
+        else:
+            self.transport.close()  # nothing sent at all (or between requests): just close
+
+    def send_400_response(self, msg: str) -> None:
+        self._reject(400, "invalid-parameter", f"malformed HTTP request: {msg}")
+
+    def _reject(self, status: int, slug: str, detail: str, extra: list[tuple[bytes, bytes]] | None = None) -> None:
+        """Write a problem+json response and close, whatever state h11 is in."""
+        self._disarm_header_timer()
+        body = problem_bytes(slug, detail)
+        head = [b"HTTP/1.1 %d %s" % (status, PROBLEMS[slug][1].encode()),
+                b"content-type: " + PROBLEM_MEDIA_TYPE.encode(), b"content-length: %d" % len(body),
+                b"connection: close", *(k + b": " + v for k, v in extra or [])]
+        self.transport.write(b"\r\n".join(head) + b"\r\n\r\n" + body)
+        self.transport.close()
+
+
+def protocol_class(header_timeout_s: float, max_connections: int) -> type[GuardedH11Protocol]:
+    return type("ConfiguredH11Protocol", (GuardedH11Protocol,),
+                {"header_timeout_s": header_timeout_s, "max_connections": max_connections})
