@@ -94,6 +94,7 @@ class RequestGuard:
         async def send_wrapped(message: Message) -> None:
             if message["type"] == "http.response.start":
                 status_box["status"] = message["status"]
+                state["response_started"] = True
                 message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode())]
             await send(message)
 
@@ -108,6 +109,14 @@ class RequestGuard:
                                                                                                 send_wrapped)
                     return
             await self.app(scope, receive, send_wrapped)
+        except asyncio.CancelledError:
+            # uvicorn cancels what is still running when the graceful period ends (a slow upload,
+            # a long inference): answer 503 instead of its bare 500 and traceback. The task ends
+            # here either way, so the cancellation is complete.
+            if status_box["status"] == 500 and not state.get("response_started"):
+                state["problem"] = "not-ready"
+                await problem_response("not-ready", "the service is shutting down", instance=path,
+                                       headers={"Connection": "close", "Retry-After": "1"})(scope, receive, send_wrapped)
         finally:
             self.budget.give(held[0])
             if state.get("problem"):

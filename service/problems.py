@@ -14,7 +14,7 @@ PROBLEMS: dict[str, tuple[int, str]] = {
     "unknown-model": (404, "No such model"),
     "method-not-allowed": (405, "Method not allowed"),
     "not-acceptable": (406, "No acceptable response format"),
-    "request-timeout": (408, "The request body did not arrive in time"),
+    "request-timeout": (408, "The request did not arrive in time"),
     "payload-too-large": (413, "Request body too large"),
     "image-too-large": (413, "Image has too many pixels"),
     "unsupported-media-type": (415, "Unsupported media type"),

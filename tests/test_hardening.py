@@ -295,7 +295,9 @@ def test_a_slow_body_gets_408_and_the_connection_cap_holds(server):
 
 
 def test_drain_with_a_slow_uploader_exits_in_time_without_a_500(server):
-    port, proc = server(DBSTEREO_DRAIN_DELAY_S="0.5", DBSTEREO_GRACEFUL_TIMEOUT_S="4", DBSTEREO_BODY_TIMEOUT_S="3")
+    # The body timeout is longer than the graceful period: the upload is still running when uvicorn
+    # cancels it, and must get a 503, not uvicorn's 500.
+    port, proc = server(DBSTEREO_DRAIN_DELAY_S="0.5", DBSTEREO_GRACEFUL_TIMEOUT_S="3", DBSTEREO_BODY_TIMEOUT_S="20")
     s = socket.create_connection(("127.0.0.1", port))
     s.sendall(b"POST /v1/disparity HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=x\r\n"
               b"Content-Length: 100000\r\n\r\n--x\r\n")
@@ -313,6 +315,6 @@ def test_drain_with_a_slow_uploader_exits_in_time_without_a_500(server):
     assert proc.wait(timeout=15) == 0
     took = time.monotonic() - t0
     log = proc.stdout.read()
-    assert took < 0.5 + 4 + 1.5, took
-    assert not got or got.startswith(b"HTTP/1.1 408"), got[:200]
+    assert took < 0.5 + 3 + 1.5, took
+    assert got.startswith(b"HTTP/1.1 503") and b"/problems/not-ready" in got, got[:300]
     assert "Traceback" not in log and "CancelledError" not in log, log[-2000:]

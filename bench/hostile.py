@@ -1,0 +1,224 @@
+"""Hostile inputs and clients against a real ``dbstereo serve`` on loopback: status, time and
+server RSS for each case of the hardening issue. ``python -m bench.hostile [--python PY]``
+(``--python`` runs another checkout's server, e.g. an old commit through PYTHONPATH, for a
+before/after table). Bounded: every case stops by itself. Writes bench/results/hostile.json."""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+
+from .common import png, textured_pair, write
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def rss_mb(pid: int, field: str = "VmRSS") -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def scan_bomb(img: np.ndarray, repeats: int) -> bytes:
+    data = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_PROGRESSIVE, 1, cv2.IMWRITE_JPEG_QUALITY, 90])[1].tobytes()
+    last = data.rfind(b"\xff\xda")
+    return data[:-2] + data[last:-2] * repeats + b"\xff\xd9"
+
+
+def raw_socket(port: int, payload: bytes, wait_s: float) -> tuple[str, float]:
+    """(first line of the reply or 'closed'/'open', seconds until the server closed)."""
+    with socket.create_connection(("127.0.0.1", port)) as s:
+        s.settimeout(wait_s)
+        t0 = time.monotonic()
+        s.sendall(payload)
+        got = b""
+        try:
+            while chunk := s.recv(65536):
+                got += chunk
+        except TimeoutError:
+            return "still open", float("inf")
+        except ConnectionResetError:
+            pass
+        return (got.split(b"\r\n", 1)[0].decode() if got else "closed"), time.monotonic() - t0
+
+
+class Server:
+    def __init__(self, python: str, env: dict[str, str]) -> None:
+        self.port = free_port()
+        env = {**os.environ, "DBSTEREO_PORT": str(self.port), "DBSTEREO_HOST": "127.0.0.1", **env}
+        self.proc = subprocess.Popen([python, "-m", "dbstereo.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
+                                     stderr=subprocess.STDOUT)
+        t_end = time.monotonic() + 120
+        while time.monotonic() < t_end:
+            try:
+                if httpx.get(self.url("/readyz"), timeout=1).status_code == 200:
+                    return
+            except httpx.TransportError:
+                time.sleep(0.3)
+        raise RuntimeError("server did not become ready")
+
+    def url(self, path: str) -> str:
+        return f"http://127.0.0.1:{self.port}{path}"
+
+    def stop(self) -> tuple[int | None, float]:
+        t0 = time.monotonic()
+        self.proc.send_signal(signal.SIGTERM)
+        try:
+            code = self.proc.wait(timeout=60)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            code = None
+        return code, time.monotonic() - t0
+
+
+def timed_post(url: str, files: dict, data: dict | None = None, headers: dict | None = None,
+               timeout: float = 120) -> tuple[int | str, float, dict]:
+    t0 = time.monotonic()
+    try:
+        r = httpx.post(url, files=files, data=data or {}, headers=headers or {}, timeout=timeout)
+        return r.status_code, time.monotonic() - t0, dict(r.headers.multi_items())
+    except httpx.HTTPError as e:
+        return type(e).__name__, time.monotonic() - t0, {}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--python", default=sys.executable)
+    ap.add_argument("--label", default="this checkout")
+    ap.add_argument("--out", default="hostile")
+    args = ap.parse_args()
+    env = {"DBSTEREO_MODEL_STORE": str(ROOT / "model_store"), "DBSTEREO_DRAIN_DELAY_S": "1",
+           "DBSTEREO_GRACEFUL_TIMEOUT_S": "10"}
+    rows: dict[str, dict] = {}
+    left, right = textured_pair(480, 640)
+    ok_files = {"left": ("l.png", png(left), "image/png"), "right": ("r.png", png(right), "image/png")}
+    zeros = png(np.zeros((3000, 4000, 3), np.uint8))
+
+    srv = Server(args.python, env)
+    pid = srv.proc.pid
+    url = srv.url("/v1/disparity")
+    try:
+        # 1. one small request that decodes to a 4000x3000 pair
+        rss0 = rss_mb(pid)
+        code, took, _ = timed_post(url, {"left": ("z.png", zeros, "image/png"), "right": ("z.png", zeros, "image/png")})
+        rows["1 zero 4000x3000 pair (70 KB)"] = {"status": code, "seconds": round(took, 2), "rss_before_mb": round(rss0),
+                                                 "rss_after_mb": round(rss_mb(pid)), "rss_peak_mb": round(rss_mb(pid, "VmHWM"))}
+        # 2. progressive-JPEG scan bomb with a 3 s deadline, and a valid pair sent meanwhile with 5 s
+        bomb = scan_bomb(np.full((3000, 4000, 3), 128, np.uint8), 1500)
+
+        async def bombs() -> list:
+            loop = asyncio.get_running_loop()
+            jobs = [loop.run_in_executor(None, lambda: timed_post(url, {"left": ("b.jpg", bomb, "image/jpeg"),
+                                                                        "right": ("b.jpg", bomb, "image/jpeg")},
+                                                                  headers={"X-Request-Timeout-Ms": "3000"}))
+                    for _ in range(2)]
+            await asyncio.sleep(0.3)
+            jobs.append(loop.run_in_executor(None, lambda: timed_post(url, ok_files,
+                                                                      headers={"X-Request-Timeout-Ms": "5000"})))
+            return await asyncio.gather(*jobs)
+
+        res = asyncio.run(bombs())
+        rows["2 two scan-bomb pairs, 3 s deadline"] = {"status": [r[0] for r in res[:2]],
+                                                       "seconds": [round(r[1], 2) for r in res[:2]],
+                                                       "bytes": len(bomb)}
+        rows["2 valid pair sent meanwhile, 5 s deadline"] = {"status": res[2][0], "seconds": round(res[2][1], 2)}
+
+        # 3. 64 concurrent valid requests: when does the first 503 come?
+        async def burst() -> list:
+            async with httpx.AsyncClient(timeout=120, limits=httpx.Limits(max_connections=64)) as c:
+                async def one():
+                    t0 = time.monotonic()
+                    r = await c.post(url, files=ok_files)
+                    return r.status_code, time.monotonic() - t0
+                return await asyncio.gather(*(one() for _ in range(64)))
+
+        res = asyncio.run(burst())
+        refused = [t for code, t in res if code == 503]
+        rows["3 64 concurrent valid requests"] = {
+            "status_counts": {str(k): sum(1 for c, _ in res if c == k) for k in sorted({c for c, _ in res})},
+            "first_503_s": round(min(refused), 2) if refused else None,
+            "median_503_s": round(float(np.median(refused)), 2) if refused else None}
+
+        # 4. a connection that sends nothing; one that dribbles its headers
+        first, took = raw_socket(srv.port, b"", 100)
+        rows["4 idle connection"] = {"reply": first, "closed_after_s": round(took, 1)}
+        first, took = raw_socket(srv.port, b"GET /healthz HTTP/1.1\r\nHost: x\r\n", 100)
+        rows["4 headers never finished"] = {"reply": first, "closed_after_s": round(took, 1)}
+
+        # 5. 8 concurrent 63 MB uploads
+        rss0 = rss_mb(pid)
+        blob = np.random.default_rng(0).integers(0, 255, 63 * 1024 * 1024, dtype=np.uint8).tobytes()
+
+        big = {"left": ("a.png", b"\x89PNG\r\n\x1a\n" + blob, "image/png"), "right": ("b.png", png(right), "image/png")}
+
+        async def uploads() -> list:
+            loop = asyncio.get_running_loop()
+            return await asyncio.gather(*(loop.run_in_executor(None, lambda: timed_post(url, big)) for _ in range(8)))
+
+        res = asyncio.run(uploads())
+        rows["5 eight 63 MB uploads"] = {"status": sorted(str(r[0]) for r in res), "rss_before_mb": round(rss0),
+                                         "rss_after_mb": round(rss_mb(pid))}
+        # 6. non-finite camera parameters
+        for fields in ({"fx": "inf", "baseline": "0.5"}, {"fx": "1e308", "baseline": "1e308"},
+                       {"fx": "700", "baseline": "0.5", "doffs": "nan"}):
+            code, _, _ = timed_post(srv.url("/v1/depth"), ok_files, data={**fields, "format": "npy"})
+            rows[f"6 depth {fields}"] = {"status": code}
+        # 7. X-Request-ID on an error
+        _, _, headers = timed_post(url, ok_files, data={"model": "nope"})
+        rows["7 X-Request-ID on an error"] = {"copies": sum(1 for k, _ in headers.items() if k == "x-request-id")}
+        # 10. small things
+        first, _ = raw_socket(srv.port, b"POST /v1/disparity HTTP/1.1\r\nHost: x\r\nContent-Length: abc\r\n\r\n", 10)
+        rows["10 Content-Length: abc"] = {"reply": first}
+        rows["10 HEAD /healthz"] = {"status": httpx.head(srv.url("/healthz")).status_code}
+        r = httpx.post(url, content=b"--x--\r\n", headers={"Content-Type": "multipart/form-dataX; boundary=x"})
+        rows["10 multipart/form-dataX"] = {"status": r.status_code}
+        dup = [("left", ("l.png", png(left), "image/png")), ("left", ("l.png", png(left), "image/png")),
+               ("right", ("r.png", png(right), "image/png"))]
+        rows["10 'left' sent twice"] = {"status": httpx.post(url, files=dup, timeout=60).status_code}
+        # 8. a request that expires while queued, counted how many times?
+        timed_post(url, ok_files, headers={"X-Request-Timeout-Ms": "0.001"})
+        text = httpx.get(srv.url("/metrics")).text
+        rows["8 rejections counted"] = {"lines": [ln for ln in text.splitlines()
+                                                  if ln.startswith("dbstereo_rejections_total{")]}
+        # 9. drain with a slow uploader
+        s = socket.create_connection(("127.0.0.1", srv.port))
+        s.sendall(b"POST /v1/disparity HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=x\r\n"
+                  b"Content-Length: 100000\r\n\r\n--x\r\n")
+        time.sleep(0.5)
+        code, took = srv.stop()
+        s.settimeout(5)
+        try:
+            reply = s.recv(200).split(b"\r\n", 1)[0].decode() or "closed"
+        except (TimeoutError, ConnectionResetError, OSError):
+            reply = "no reply"
+        s.close()
+        rows["9 SIGTERM with a 1 byte/s uploader (drain 1 s + graceful 10 s)"] = {
+            "exit_code": code, "exit_after_s": round(took, 1), "uploader_got": reply}
+    finally:
+        if srv.proc.poll() is None:
+            srv.proc.kill()
+    for case, row in rows.items():
+        print(f"{case:<58} {row}")
+    print(f"wrote {write(args.out, {'label': args.label, 'cases': rows})}")
+
+
+if __name__ == "__main__":
+    main()
