@@ -1,5 +1,7 @@
-"""Per-pair onnxruntime latency of each shipped model at 640x480 on 2 threads, next to OpenCV
-SGBM 3-way on the same pair in the same run. ``python -m bench.latency``"""
+"""Per-pair latency of each shipped model at 640x480 on 2 threads, raw (``session.run`` through
+the runtime contract) and through the service (the real app in-process: PNG upload, decode,
+queue, inference, 16-bit PNG encode; Server-Timing's ``infer`` beside it), next to OpenCV SGBM
+3-way with 192 disparities on the same pair, in the same run. ``python -m bench.latency``"""
 
 from __future__ import annotations
 
@@ -12,7 +14,7 @@ import numpy as np
 from dbstereo.onnx_runner import OnnxStereo
 from dbstereo.sgbm import sgbm_disparity
 
-from .common import machine, textured_pair, write
+from .common import machine, png, textured_pair, write
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -25,6 +27,42 @@ def time_it(fn, repeats: int) -> list[float]:
         fn()
         out.append(time.perf_counter() - t0)
     return out
+
+
+def through_service(store: Path, name: str, left: np.ndarray, right: np.ndarray, threads: int, repeats: int) -> dict:
+    """Sequential requests through the real app (ASGI in-process, lifespan and batcher included)."""
+    import asyncio
+
+    import httpx
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    h, w = left.shape[:2]
+    settings = Settings(model_store=store, default_model=name, intra_op_threads=threads, warmup_shapes=[f"{h}x{w}"])
+    files = {"left": ("l.png", png(left), "image/png"), "right": ("r.png", png(right), "image/png")}
+
+    async def run() -> dict:
+        app = create_app(settings)
+        async with app.router.lifespan_context(app):
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://bench",
+                                         timeout=120) as client:
+                walls, parts = [], {}
+                for i in range(repeats + 1):
+                    t0 = time.perf_counter()
+                    r = await client.post("/v1/disparity", files=files)
+                    wall = time.perf_counter() - t0
+                    r.raise_for_status()
+                    if i == 0:
+                        continue  # warm-up
+                    walls.append(wall)
+                    for item in r.headers["server-timing"].split(","):
+                        key, _, dur = item.strip().partition(";dur=")
+                        parts.setdefault(key, []).append(float(dur))
+        return {"median_ms": float(np.median(walls) * 1000),
+                **{f"{k}_ms": float(np.median(v)) for k, v in parts.items()}}
+
+    return asyncio.run(run())
 
 
 def main() -> None:
@@ -43,12 +81,18 @@ def main() -> None:
         runner = OnnxStereo(model_dir, intra_threads=args.threads)
         t = time_it(lambda r=runner: r.predict(left, right), args.repeats)
         rows[model_dir.name] = {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000)}
+        del runner
+        rows[model_dir.name]["service"] = through_service(Path(args.store), model_dir.name, left, right, args.threads,
+                                                          args.repeats)
     base = rows["opencv-sgbm-3way"]["median_ms"]
     print(f"{args.width}x{args.height}, onnxruntime CPU, {args.threads} threads, median of {args.repeats}")
-    print(f"{'method':<22}{'ms/pair':>10}{'x SGBM':>9}")
+    print(f"{'method':<22}{'raw ms':>9}{'x SGBM':>9}{'service ms':>12}{'infer ms':>10}{'decode':>8}{'encode':>8}")
     for name, r in rows.items():
         r["ratio_to_sgbm"] = r["median_ms"] / base
-        print(f"{name:<22}{r['median_ms']:>10.1f}{r['ratio_to_sgbm']:>9.2f}")
+        sv = r.get("service", {})
+        extra = (f"{sv['median_ms']:>12.1f}{sv['infer_ms']:>10.1f}{sv['decode_ms']:>8.1f}{sv['encode_ms']:>8.1f}"
+                 if sv else "")
+        print(f"{name:<22}{r['median_ms']:>9.1f}{r['ratio_to_sgbm']:>9.2f}{extra}")
     path = write("latency", {"size": [args.height, args.width], "threads": args.threads, "repeats": args.repeats,
                              "sgbm_num_disparities": 192, "machine": machine(), "results": rows})
     print(f"wrote {path}")

@@ -63,11 +63,16 @@ def latency_section() -> list[str]:
         return []
     d = json.loads(path.read_text())
     out = [f"Latency, `python -m bench.latency` ({d['size'][1]}x{d['size'][0]}, onnxruntime CPU, {d['threads']} threads, "
-           f"median of {d['repeats']}; {d['machine']['cores_usable']} usable cores):", "",
-           "| method | ms per pair | x SGBM 3-way |", "| --- | --- | --- |"]
+           f"median of {d['repeats']}, one run; {d['machine']['cores_usable']} usable cores). Raw: `session.run` "
+           "on the prepared pair. Service: the whole request through the real app (PNG upload and decode, queue, "
+           "inference, 16-bit PNG encode), with Server-Timing's `infer` (the session's own time) beside it:", "",
+           "| method | raw ms per pair | x SGBM 3-way | service ms per request | service `infer` ms |",
+           "| --- | --- | --- | --- | --- |"]
     for name, r in d["results"].items():
         rnd = down if name.startswith("opencv") else up
-        out.append(f"| {name} | {rnd(r['median_ms'], 1)} | {up(r['ratio_to_sgbm'], 2)} |")
+        sv = r.get("service")
+        tail = f"{up(sv['median_ms'], 1)} | {up(sv['infer_ms'], 1)}" if sv else "- | -"
+        out.append(f"| {name} | {rnd(r['median_ms'], 1)} | {up(r['ratio_to_sgbm'], 2)} | {tail} |")
     return out + [""]
 
 

@@ -261,3 +261,62 @@ def test_the_trunk_gets_its_own_learning_rate_only_when_scaled():
     assert sum(p.numel() for p in groups[2]["params"]) == trunk
     assert sum(p.numel() for g in groups for p in g["params"]) == count_parameters(model)
     assert len(param_groups(model, 1e-3, 5.0)) == 2
+
+
+def _textured_shift_pair(h: int = 64, w: int = 96, shift: float = 5.0, seed: int = 0):
+    """A pair with disparity ``shift`` everywhere (x_right = x_left - shift), smooth random texture."""
+    g = torch.Generator().manual_seed(seed)
+    base = torch.rand(1, 3, h // 2, (w + 16) // 2, generator=g)
+    big = torch.nn.functional.interpolate(base, size=(h, w + 16), mode="bicubic", align_corners=False).clamp(0, 1)
+    left = big[..., 8 : 8 + w]
+    xs = torch.arange(w, dtype=torch.float32) + 8 + shift  # right(x) = left(x + d)
+    x0 = xs.floor().long()
+    frac = (xs - x0.float()).view(1, 1, 1, w)
+    right = big[..., x0] * (1 - frac) + big[..., x0 + 1] * frac
+    return left.contiguous(), right.contiguous()
+
+
+def test_local_search_recovers_the_disparity_near_a_wrong_prior_and_keeps_it_in_flat_areas():
+    from dbstereo.local_search import LocalSearch
+
+    left, right = _textured_shift_pair(shift=5.3)
+    search = LocalSearch(radius=3, window=7, min_texture=0.02, margin=0.05)
+    prior = torch.full((1, 1, 64, 96), 7.0)  # 1.7 px off
+    out = search(prior, left, right)
+    inner = out[..., 8:-8, 16:-8]
+    assert (inner - 5.3).abs().median() < 0.2, (inner - 5.3).abs().median()
+    flat = torch.full_like(left, 0.5)
+    assert torch.equal(search(prior, flat, flat), prior), "no texture: the prior must be kept"
+
+
+def test_local_search_exports_to_plain_onnx_ops_with_parity(tmp_path):
+    from dbstereo.local_search import LocalSearch
+
+    class Wrapped(torch.nn.Module):
+        def __init__(self) -> None:
+            super().__init__()
+            self.search = LocalSearch(3, 7, 0.02, 0.05)
+
+        def forward(self, disp, left, right):
+            return self.search(disp, left, right)
+
+    left, right = _textured_shift_pair(shift=4.6, seed=1)
+    prior = torch.full((1, 1, 64, 96), 6.0) + torch.rand(1, 1, 64, 96) * 0.5
+    path = tmp_path / "search.onnx"
+    torch.onnx.export(Wrapped().eval(), (prior, left, right), str(path), dynamo=True, opset_version=18,
+                      external_data=False, verbose=False)
+    ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+    assert not ops & {"ScatterND", "NonZero", "Loop", "TopK"}, ops
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+        None, {"disp": prior.numpy(), "left": left.numpy(), "right": right.numpy()})[0]
+    with torch.no_grad():
+        want = Wrapped().eval()(prior, left, right).numpy()
+    moved = np.abs(want - prior.numpy()) > 0.01
+    assert moved.mean() > 0.5, "the search should have moved most pixels of this textured pair"
+    assert np.abs(got - want)[moved].max() < 1e-3 and (np.abs(got - want) > 1e-3).mean() < 0.001
+
+
+def test_the_exported_graph_has_no_softmax_node(tiny_export):
+    _, out = tiny_export
+    ops = [n.op_type for n in onnx.load(str(out / "model.onnx")).graph.node]
+    assert "Softmax" not in ops and ops.count("Exp") >= 2, "channel softmaxes are written out (exp / sum)"
