@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.dev-stamp
 HOST   ?= 0.0.0.0
 PORT   ?= 8000
 
-.PHONY: venv serve test lint openapi bench clean
+.PHONY: venv serve test test-fast lint openapi bench clean
 
 # The service's base dependencies only (pyproject's `dependencies`): what the Docker image has.
 $(SERVE_STAMP): pyproject.toml
@@ -36,9 +36,14 @@ lint: $(STAMP)
 test: $(STAMP) lint
 	$(PY) -m pytest
 
+# The developer loop: everything but the slow tests (exports, venv installs, training), under a minute.
+test-fast: $(STAMP) lint
+	$(PY) -m pytest -m "not slow" -q
+
 openapi: $(STAMP)
 	$(PY) -m service.openapi > openapi.yaml
 
+# Benches write runs/bench/*.json; add --record to replace bench/results/*.json, the README's sources.
 bench: $(STAMP)
 	$(PY) -m bench.latency
 	$(PY) -m bench.service

@@ -10,6 +10,15 @@ import cv2
 import numpy as np
 
 RESULTS = Path(__file__).resolve().parent / "results"
+# Where a run goes unless it is recorded: beside the other run outputs, gitignored, so running a
+# bench never changes the files the README is rendered from (and a docs test compares).
+SCRATCH = Path(__file__).resolve().parent.parent / "runs" / "bench"
+
+
+def add_record_flag(ap) -> None:
+    ap.add_argument("--record", action="store_true",
+                    help=f"write to {RESULTS.relative_to(RESULTS.parent.parent)} (the README's sources) "
+                         f"instead of {SCRATCH.relative_to(SCRATCH.parent.parent)}")
 
 
 def textured_pair(height: int = 480, width: int = 640, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
@@ -39,8 +48,9 @@ def machine() -> dict:
             "cores_host": os.cpu_count(), "python": platform.python_version()}
 
 
-def write(name: str, data: dict) -> Path:
-    RESULTS.mkdir(exist_ok=True)
-    path = RESULTS / f"{name}.json"
+def write(name: str, data: dict, record: bool = False) -> Path:
+    folder = RESULTS if record else SCRATCH
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / f"{name}.json"
     path.write_text(json.dumps(data, indent=2) + "\n")
     return path

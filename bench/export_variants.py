@@ -16,11 +16,12 @@ from dbstereo.export import export_onnx
 from dbstereo.model import DBStereo, count_parameters
 from dbstereo.parity import spread_weights
 
-from .common import machine, write
+from .common import add_record_flag, machine, write
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
+    add_record_flag(ap)
     ap.add_argument("--variants", nargs="+", default=["tiny", "s", "m", "l"])
     args = ap.parse_args()
     rows = {}
@@ -45,7 +46,7 @@ def main() -> None:
                       "parity": diffs}
         print(name, rows[name], flush=True)
     write("export_variants", {"machine": machine(), "torch": torch.__version__, "onnxruntime": ort.__version__,
-                              "results": rows})
+                              "results": rows}, args.record)
 
 
 if __name__ == "__main__":

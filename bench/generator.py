@@ -8,11 +8,12 @@ import time
 
 from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
 
-from .common import machine, write
+from .common import add_record_flag, machine, write
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
+    add_record_flag(ap)
     ap.add_argument("--pairs", type=int, default=30)
     args = ap.parse_args()
     rows = {}
@@ -25,7 +26,7 @@ def main() -> None:
         rate = args.pairs / (time.perf_counter() - t0)
         rows[f"{h}x{w}"] = {"pairs_per_s_one_process": rate}
         print(f"{h}x{w}: {rate:.1f} pairs/s in one process")
-    path = write("generator", {"machine": machine(), "results": rows})
+    path = write("generator", {"machine": machine(), "results": rows}, args.record)
     print(f"wrote {path}")
 
 

@@ -19,7 +19,7 @@ import cv2
 import httpx
 import numpy as np
 
-from .common import png, textured_pair, write
+from .common import add_record_flag, png, textured_pair, write
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -101,6 +101,7 @@ def timed_post(url: str, files: dict, data: dict | None = None, headers: dict | 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
+    add_record_flag(ap)
     ap.add_argument("--python", default=sys.executable)
     ap.add_argument("--label", default="this checkout")
     ap.add_argument("--out", default="hostile")
@@ -217,7 +218,7 @@ def main() -> None:
             srv.proc.kill()
     for case, row in rows.items():
         print(f"{case:<58} {row}")
-    print(f"wrote {write(args.out, {'label': args.label, 'cases': rows})}")
+    print(f"wrote {write(args.out, {'label': args.label, 'cases': rows}, args.record)}")
 
 
 if __name__ == "__main__":

@@ -14,7 +14,7 @@ import numpy as np
 from dbstereo.onnx_runner import OnnxStereo
 from dbstereo.sgbm import sgbm_disparity
 
-from .common import machine, png, textured_pair, write
+from .common import add_record_flag, machine, png, textured_pair, write
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -67,6 +67,7 @@ def through_service(store: Path, name: str, left: np.ndarray, right: np.ndarray,
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
+    add_record_flag(ap)
     ap.add_argument("--store", default=str(ROOT / "model_store"))
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--repeats", type=int, default=15)
@@ -94,7 +95,7 @@ def main() -> None:
                  if sv else "")
         print(f"{name:<22}{r['median_ms']:>9.1f}{r['ratio_to_sgbm']:>9.2f}{extra}")
     path = write("latency", {"size": [args.height, args.width], "threads": args.threads, "repeats": args.repeats,
-                             "sgbm_num_disparities": 192, "machine": machine(), "results": rows})
+                             "sgbm_num_disparities": 192, "machine": machine(), "results": rows}, args.record)
     print(f"wrote {path}")
 
 

@@ -30,30 +30,49 @@ def _fmt(m: dict, rnd: Callable[[float, int], str] = up) -> str:
     return " | ".join([rnd(m["epe"], 2), *(rnd(m[k], 1) for k in ("bad1", "bad2", "bad3", "d1"))])
 
 
+def _is_real(key: str) -> bool:
+    """Metrics keys of real scenes (Middlebury, KITTI, ETH3D files), as opposed to our generator."""
+    return not key.startswith(("synthetic", "photos"))
+
+
+def _accuracy_block(man: Manifest, key: str, res: dict) -> list[str]:
+    out = [f"**{man.name}** {man.version} on `{key}` ({res['pairs']} pair(s); {res['machine']}):", "",
+           f"`{res['command']}`", "",
+           "| method | EPE px | bad-1 % | bad-2 % | bad-3 % | D1 % |", "| --- | --- | --- | --- | --- | --- |",
+           f"| {man.name} | {_fmt(res['model'])} |"]
+    if "sgbm_holes" in res:
+        out += [f"| OpenCV SGBM 3-way, holes counted as errors | {_fmt(res['sgbm_holes'], down)} |",
+                f"| OpenCV SGBM 3-way, holes filled | {_fmt(res['sgbm_filled'], down)} |"]
+        if _is_real(key):  # on real scenes SGBM is judged at its best: holes filled
+            r_bad2 = res["model"]["bad2"] / res["sgbm_filled"]["bad2"]
+            out += ["", f"Ratios: bad-2 {up(r_bad2, 2)}x SGBM (holes filled), "
+                        f"EPE {up(res['model']['epe'] / res['sgbm_filled']['epe'], 2)}x SGBM (holes filled); "
+                        f"SGBM density {res.get('sgbm_density_percent', float('nan')):.1f} %."]
+        else:
+            r_bad2 = res["model"]["bad2"] / res["sgbm_holes"]["bad2"]
+            r_epe = res["model"]["epe"] / res["sgbm_filled"]["epe"]
+            out += ["", f"Ratios: bad-2 {up(r_bad2, 2)}x SGBM (holes as errors), EPE {up(r_epe, 2)}x SGBM (holes filled); "
+                        f"SGBM density {res.get('sgbm_density_percent', float('nan')):.1f} %."]
+    return out + [""]
+
+
 def accuracy_section() -> list[str]:
-    out = []
-    for path in sorted((ROOT / "model_store").glob("*/model.json")):
-        man = Manifest.read(path)
-        for key, res in man.metrics.items():
-            if "model" not in res:
-                continue
-            out += [f"**{man.name}** on `{key}` ({res['pairs']} pairs; {res['machine']}):", "",
-                    f"`{res['command']}`", "",
-                    "| method | EPE px | bad-1 % | bad-2 % | bad-3 % | D1 % |", "| --- | --- | --- | --- | --- | --- |",
-                    f"| {man.name} | {_fmt(res['model'])} |"]
-            if "sgbm_holes" in res:
-                out += [f"| OpenCV SGBM 3-way, holes counted as errors | {_fmt(res['sgbm_holes'], down)} |",
-                        f"| OpenCV SGBM 3-way, holes filled | {_fmt(res['sgbm_filled'], down)} |"]
-                r_bad2 = res["model"]["bad2"] / res["sgbm_holes"]["bad2"]
-                r_epe = res["model"]["epe"] / res["sgbm_filled"]["epe"]
-                out += ["", f"Ratios: bad-2 {up(r_bad2, 2)}x SGBM (holes as errors), EPE {up(r_epe, 2)}x SGBM (holes filled); "
-                            f"SGBM density {res.get('sgbm_density_percent', float('nan')):.1f} %."]
-            tr = man.training
-            if tr.get("weights") == "trained":
-                out += ["", f"Trained {tr.get('steps')} steps ({len(tr.get('phases', []))} phase(s)) in "
-                            f"{up(tr.get('wall_time_s', 0) / 60, 0)} min on {tr.get('hardware', 'unknown hardware')}; "
-                            f"commands and recipe in the card (`model.json`)."]
-            out.append("")
+    """Real scenes first (what users judge us by), then the synthetic test split."""
+    cards = [Manifest.read(p) for p in sorted((ROOT / "model_store").glob("*/model.json"))]
+    out: list[str] = []
+    for real in (True, False):
+        blocks = [(man, key, res) for man in cards for key, res in man.metrics.items()
+                  if "model" in res and _is_real(key) == real]
+        if blocks:
+            out += ["### Real scenes" if real else "### Synthetic test split", ""]
+        for man, key, res in blocks:
+            out += _accuracy_block(man, key, res)
+    for man in cards:
+        tr = man.training
+        if tr.get("weights") == "trained":
+            out += [f"{man.name}: trained {tr.get('steps')} steps ({len(tr.get('phases', []))} phase(s)) in "
+                    f"{up(tr.get('wall_time_s', 0) / 60, 0)} min on {tr.get('hardware', 'unknown hardware')}; "
+                    f"commands and recipe in the card (`model.json`).", ""]
     return out
 
 
@@ -102,6 +121,11 @@ def render() -> str:
             "file the quoted command wrote (`python -m bench.report` renders this section), rounded against us: "
             "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
     body += accuracy_section() + latency_section() + service_section()
+    if (ROOT / "docs/preview-aloe.png").exists():
+        body += ["The real validation pair (`dbstereo preview --model model_store/dbstereo-tiny --data "
+                 "middlebury:../shared/realval/middlebury --pairs 1 --output docs/preview-aloe.png`): left | ground "
+                 "truth | dbstereo-tiny | SGBM 3-way | error (0-8 px, green to red).", "",
+                 "![aloe](docs/preview-aloe.png)", ""]
     if (ROOT / "docs/preview.png").exists():
         body += ["Preview (`dbstereo preview --model model_store/dbstereo-tiny --data synthetic --output docs/preview.png`):"
                  " left | ground truth | dbstereo-tiny | SGBM 3-way | error (0-8 px, green to red).", "",

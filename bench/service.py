@@ -22,7 +22,7 @@ from dbstereo.onnx_runner import make_session, pad_to, padded_size, to_float_rgb
 from service.codecs import decode_image, encode_disparity_png
 from service.cpu import available_cpus
 
-from .common import machine, percentiles, png, textured_pair, write
+from .common import add_record_flag, machine, percentiles, png, textured_pair, write
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -86,6 +86,7 @@ async def load(port: int, files: dict, concurrency: int, requests: int) -> dict:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
+    add_record_flag(ap)
     ap.add_argument("--store", default=str(ROOT / "model_store"))
     ap.add_argument("--model", default="dbstereo-tiny")
     ap.add_argument("--requests", type=int, default=24, help="per concurrency level (bounded)")
@@ -141,7 +142,7 @@ def main() -> None:
     for k, v in targets.items():
         print(f"  {'PASS' if v else 'MISS'}  {k}")
     path = write("service", {"model": args.model, "size": [480, 640], "threads": threads, "machine": machine(),
-                             "raw": raw, "levels": levels, "targets": targets})
+                             "raw": raw, "levels": levels, "targets": targets}, args.record)
     print(f"wrote {path}")
 
 

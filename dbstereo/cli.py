@@ -49,6 +49,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
         if args.without_refinement and model.refinement is not None:
             model = without_refinement(model)
             training["exported_without"] = "refinement (trained, left out of the graph by --without-refinement)"
+        if args.without_search and model.search is not None:
+            model.search = None
+            model.cfg = model.cfg.with_overrides(search_radius=0)
     else:
         if not args.variant:
             print("error: --random-init needs --variant", file=sys.stderr)
@@ -183,6 +186,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--seed", type=int, default=0)
     q.add_argument("--without-refinement", action="store_true",
                    help="leave the refinement stage out of the graph (the context-upsampled disparity is the output)")
+    q.add_argument("--without-search", action="store_true",
+                   help="leave the full-resolution local search (local_search.py) out of the graph")
     q.set_defaults(func=_cmd_export)
 
     d = TrainConfig()

@@ -1,4 +1,4 @@
-"""Stereo metrics over valid ground truth (finite, 0 < gt < max disparity), DESIGN section 3."""
+"""Stereo metrics over valid ground truth (finite, 0 < gt < max disparity), shared/DESIGN.md section 3, outside this repo."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
 """Weights with spread for export parity checks: a fresh init gives a near-constant disparity
-map, so an ONNX-vs-PyTorch comparison on it proves nothing (DESIGN section 2)."""
+map, so an ONNX-vs-PyTorch comparison on it proves nothing (shared/DESIGN.md section 2, outside this repo)."""
 
 from __future__ import annotations
 

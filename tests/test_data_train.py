@@ -112,6 +112,7 @@ def test_loaders_read_each_layout(tmp_path):
         parse_spec("flickr:/x")
 
 
+@pytest.mark.slow
 def test_a_few_steps_reduce_the_loss_on_a_fixed_batch():
     from dbstereo.model import DBStereo
 
@@ -154,6 +155,7 @@ def test_resume_continues_bit_for_bit(tmp_path):
         train(_cfg(tmp_path / "b", batch=3), resume=True, progress=False)
 
 
+@pytest.mark.slow
 def test_two_process_gloo_training(tmp_path):
     import socket
 
@@ -209,6 +211,7 @@ def test_fine_tune_phase_is_recorded(tmp_path):
     assert phases[1]["recipe"]["init"].endswith("p1/checkpoint.pt")
 
 
+@pytest.mark.slow
 def test_export_without_refinement_serves_the_upsampler_output(tmp_path):
     import onnx
     import onnxruntime as ort

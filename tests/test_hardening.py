@@ -138,6 +138,7 @@ def test_a_jpeg_scan_bomb_is_refused_before_decoding(client):
     assert post(client, files=jpeg_files(jpeg(left), jpeg(right))).status_code == 200
 
 
+@pytest.mark.slow
 def test_the_deadline_covers_decoding(settings_factory):
     from fastapi.testclient import TestClient
 
@@ -294,6 +295,7 @@ def test_a_slow_body_gets_408_and_the_connection_cap_holds(server):
     assert httpx.get(f"http://127.0.0.1:{port}/healthz").status_code == 200
 
 
+@pytest.mark.slow
 def test_drain_with_a_slow_uploader_exits_in_time_without_a_500(server):
     # The body timeout is longer than the graceful period: the upload is still running when uvicorn
     # cancels it, and must get a 503, not uvicorn's 500.

@@ -30,6 +30,7 @@ def test_parameter_counts(name):
         assert abs(n - PAPER_PARAMS[name]) / PAPER_PARAMS[name] <= 0.10, n
 
 
+@pytest.mark.slow
 def test_params_cli_json(capsys):
     from dbstereo.cli import main
 
@@ -165,6 +166,7 @@ def test_a_refinement_of_another_shape_starts_fresh_with_its_own_learning_rate()
     assert sum(p.numel() for g in groups for p in g["params"]) == count_parameters(model)
 
 
+@pytest.mark.slow
 def test_onnx_graph_is_clean_and_dynamic(tiny_export):
     _, out = tiny_export
     graph = onnx.load(str(out / "model.onnx")).graph
@@ -181,6 +183,7 @@ def test_onnx_graph_is_clean_and_dynamic(tiny_export):
     assert any(o.domain in ("", "ai.onnx") and o.version == 18 for o in model.opset_import)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hw", [(128, 256), (192, 320)])
 def test_onnx_parity(tiny_export, hw):
     model, out = tiny_export
@@ -196,6 +199,7 @@ def test_onnx_parity(tiny_export, hw):
     assert np.abs(got - ref).max() < 1e-3
 
 
+@pytest.mark.slow
 def test_manifest_matches_file(tiny_export):
     from dbstereo.manifest import Manifest, sha256_of
 
@@ -289,6 +293,7 @@ def test_local_search_recovers_the_disparity_near_a_wrong_prior_and_keeps_it_in_
     assert torch.equal(search(prior, flat, flat), prior), "no texture: the prior must be kept"
 
 
+@pytest.mark.slow
 def test_local_search_exports_to_plain_onnx_ops_with_parity(tmp_path):
     from dbstereo.local_search import LocalSearch
 
@@ -316,6 +321,7 @@ def test_local_search_exports_to_plain_onnx_ops_with_parity(tmp_path):
     assert np.abs(got - want)[moved].max() < 1e-3 and (np.abs(got - want) > 1e-3).mean() < 0.001
 
 
+@pytest.mark.slow
 def test_the_exported_graph_has_no_softmax_node(tiny_export):
     _, out = tiny_export
     ops = [n.op_type for n in onnx.load(str(out / "model.onnx")).graph.node]

@@ -52,6 +52,7 @@ def files():
     return {"left": ("l.png", png_bytes(left), "image/png"), "right": ("r.png", png_bytes(right), "image/png")}
 
 
+@pytest.mark.slow
 def test_non_editable_install_runs_the_image_command(tmp_path, model_store):
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
@@ -82,6 +83,7 @@ def test_non_editable_install_runs_the_image_command(tmp_path, model_store):
         assert code == 0, proc.stdout.read()
 
 
+@pytest.mark.slow
 def test_graceful_drain_loses_nothing(model_store):
     port = free_port()
     env = {**os.environ, "DBSTEREO_PORT": str(port), "DBSTEREO_HOST": "127.0.0.1",

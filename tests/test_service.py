@@ -309,3 +309,11 @@ def test_docs_page_and_every_asset_it_references_come_from_the_app(client):
     assert "/docs/assets/swagger-ui-bundle.js" in refs and "/openapi.json" in refs
     assert_problem(client.get("/docs/assets/index.html"), 404, "not-found")
     assert_problem(client.get("/docs/assets/..%2Fswagger-ui.js"), 404, "not-found")
+
+
+def test_the_service_app_never_imports_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, service.app, service.server; sys.exit(1 if 'torch' in sys.modules else 0)"
+    assert subprocess.run([sys.executable, "-c", code]).returncode == 0, "the torch-free service imported torch"
