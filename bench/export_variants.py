@@ -12,9 +12,9 @@ import numpy as np
 import onnxruntime as ort
 import torch
 
-from dbstereo.export import export_onnx
-from dbstereo.model import DBStereo, count_parameters
-from dbstereo.parity import spread_weights
+from dbstereo.net.export import export_onnx
+from dbstereo.net.model import DBStereo, count_parameters
+from dbstereo.net.parity import spread_weights
 
 from .common import add_record_flag, machine, write
 

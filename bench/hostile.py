@@ -64,7 +64,7 @@ class Server:
     def __init__(self, python: str, env: dict[str, str]) -> None:
         self.port = free_port()
         env = {**os.environ, "DBSTEREO_PORT": str(self.port), "DBSTEREO_HOST": "127.0.0.1", **env}
-        self.proc = subprocess.Popen([python, "-m", "dbstereo.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
+        self.proc = subprocess.Popen([python, "-m", "service.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
                                      stderr=subprocess.STDOUT)
         t_end = time.monotonic() + 120
         while time.monotonic() < t_end:

@@ -98,7 +98,7 @@ def main() -> None:
     port = free_port()
     env = {**os.environ, "DBSTEREO_PORT": str(port), "DBSTEREO_HOST": "127.0.0.1", "DBSTEREO_MODEL_STORE": args.store,
            "DBSTEREO_DEFAULT_MODEL": args.model}
-    server = subprocess.Popen([sys.executable, "-m", "dbstereo.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
+    server = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
                               stderr=subprocess.DEVNULL)
     try:
         t_end = time.monotonic() + 120

@@ -1,5 +1,6 @@
-"""The ``dbstereo`` command. Subcommands import torch only when they need it, so ``dbstereo
-serve`` runs in the torch-free service image."""
+"""The ``dbstereo`` command's network-side subcommands (params, export, train, evaluate,
+preview). They import torch only when they need it; ``serve`` is added by ``service.cli``,
+the console script, so that ``dbstereo`` (this package) never imports ``service``."""
 
 from __future__ import annotations
 
@@ -12,11 +13,11 @@ from typing import TYPE_CHECKING
 from .config import VARIANTS
 
 if TYPE_CHECKING:
-    from .model import DBStereo
+    pass
 
 
 def _cmd_params(args: argparse.Namespace) -> int:
-    from .complexity import variant_table
+    from .net.complexity import variant_table
 
     table = variant_table(args.height, args.width)
     if args.json:
@@ -31,9 +32,9 @@ def _cmd_params(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     import torch
 
-    from .export import build_manifest, export_onnx
-    from .model import DBStereo
-    from .train import load_model_from_checkpoint
+    from .net.export import build_manifest, export_onnx, without_refinement
+    from .net.model import DBStereo
+    from .training.checkpoints import load_model_from_checkpoint, training_phases
 
     if bool(args.checkpoint) == bool(args.random_init):
         print("error: give exactly one of --checkpoint FILE or --random-init", file=sys.stderr)
@@ -72,35 +73,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-def without_refinement(model: DBStereo) -> DBStereo:
-    """The same weights with the refinement stage removed: ``disp_final`` becomes the context
-    upsampler's output, which training supervises on its own (the ``up`` loss term)."""
-    model.refinement = None
-    model.cfg = model.cfg.with_overrides(refine_channels=0)
-    return model
-
-
-def training_phases(checkpoint: Path) -> list[dict]:
-    """The checkpoint's training history, oldest first: a run started with ``--init`` from
-    another checkpoint is a later phase of that run."""
-    import torch
-
-    phases: list[dict] = []
-    seen: set[Path] = set()
-    path: Path | None = checkpoint
-    while path is not None and path.exists() and path.resolve() not in seen:
-        seen.add(path.resolve())
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-        recipe = ckpt.get("train_config", {})
-        phases.insert(0, {"steps": int(ckpt.get("step", 0)), "wall_time_s": round(float(ckpt.get("elapsed_s", 0.0))),
-                          "recipe": recipe})
-        path = Path(recipe["init"]) if recipe.get("init") else None
-    return phases
-
-
 def _cmd_train(args: argparse.Namespace) -> int:
-    from .train import train
-    from .train_config import TrainConfig
+    from .training.config import TrainConfig
+    from .training.trainer import train
 
     fields = TrainConfig.__dataclass_fields__
     cfg = TrainConfig(**{k: getattr(args, k) for k in fields if getattr(args, k, None) is not None})
@@ -110,7 +85,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
-    from .evaluate import evaluate, format_table, write_json
+    from .evaluate import evaluate, format_table, record_in_card, write_json
 
     result = evaluate(args.model, args.data, args.baseline, args.count, args.height, args.width,
                       args.max_disparity, args.threads, args.split)
@@ -125,30 +100,6 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     return 0
 
 
-def record_in_card(model_dir: str, summary: dict, command: str) -> None:
-    """Write evaluation results into the model's manifest (its model card). The ONNX file is
-    untouched, so its sha256 stays valid."""
-    import platform
-
-    from .manifest import Manifest
-
-    path = Path(model_dir)
-    path = path.parent if path.suffix == ".onnx" else path
-    manifest = Manifest.read(path / "model.json")
-    key = f"{summary['data']}-{summary['split']}-{summary['size'][0]}x{summary['size'][1]}"
-    manifest.metrics[key] = {
-        "command": command, "pairs": summary["pairs"], "machine": f"{platform.machine()}, {os_cpus()} CPUs",
-        **{k: summary[k] for k in ("model", "sgbm_holes", "sgbm_filled", "sgbm_density_percent") if k in summary},
-    }
-    manifest.write(path / "model.json")
-
-
-def os_cpus() -> int:
-    import os
-
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
 def _cmd_preview(args: argparse.Namespace) -> int:
     from .preview import preview
 
@@ -157,14 +108,8 @@ def _cmd_preview(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_serve(args: argparse.Namespace) -> int:
-    from service.server import serve
-
-    return serve(host=args.host, port=args.port, model_store=args.model_store)
-
-
 def build_parser() -> argparse.ArgumentParser:
-    from .train_config import TrainConfig
+    from .training.config import TrainConfig
 
     p = argparse.ArgumentParser(prog="dbstereo", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -242,16 +187,13 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--pairs", type=int, default=3)
         q.set_defaults(func=func)
 
-    q = sub.add_parser("serve", help="HTTP service (one uvicorn worker)")
-    q.add_argument("--host")
-    q.add_argument("--port", type=int)
-    q.add_argument("--model-store", dest="model_store")
-    q.set_defaults(func=_cmd_serve)
     return p
 
 
-def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> int:
+    """Run one subcommand. ``parser`` lets the ``dbstereo`` console script (service.cli) add
+    ``serve`` without this package importing the service: the dependency runs one way only."""
+    args = (parser or build_parser()).parse_args(argv)
     return int(args.func(args) or 0)
 
 

@@ -26,8 +26,8 @@ def load_predictor(path: str | Path, threads: int = 0) -> tuple[Predictor, str]:
         return runner.predict, f"{runner.manifest.name} (onnx)"
     import torch
 
-    from .model import DIVISOR
-    from .train import load_model_from_checkpoint
+    from .net.model import DIVISOR
+    from .training.checkpoints import load_model_from_checkpoint
 
     model = load_model_from_checkpoint(path).eval()
     if threads:
@@ -107,3 +107,27 @@ def format_table(summary: dict) -> str:
 
 def write_json(result: dict, path: str | Path) -> None:
     Path(path).write_text(json.dumps(result, indent=1) + "\n")
+
+
+def record_in_card(model_dir: str, summary: dict, command: str) -> None:
+    """Write evaluation results into the model's manifest (its model card). The ONNX file is
+    untouched, so its sha256 stays valid."""
+    import platform
+
+    from .manifest import Manifest
+
+    path = Path(model_dir)
+    path = path.parent if path.suffix == ".onnx" else path
+    manifest = Manifest.read(path / "model.json")
+    key = f"{summary['data']}-{summary['split']}-{summary['size'][0]}x{summary['size'][1]}"
+    manifest.metrics[key] = {
+        "command": command, "pairs": summary["pairs"], "machine": f"{platform.machine()}, {os_cpus()} CPUs",
+        **{k: summary[k] for k in ("model", "sgbm_holes", "sgbm_filled", "sgbm_density_percent") if k in summary},
+    }
+    manifest.write(path / "model.json")
+
+
+def os_cpus() -> int:
+    import os
+
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)

@@ -14,9 +14,9 @@ def tiny_export(tmp_path_factory):
     """(torch model, model directory) of a random-init tiny export with spread weights."""
     import torch
 
-    from dbstereo.export import build_manifest, export_onnx
-    from dbstereo.model import DBStereo
-    from dbstereo.parity import spread_weights
+    from dbstereo.net.export import build_manifest, export_onnx
+    from dbstereo.net.model import DBStereo
+    from dbstereo.net.parity import spread_weights
 
     torch.manual_seed(0)
     model = spread_weights(DBStereo("tiny"))

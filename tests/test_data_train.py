@@ -17,7 +17,7 @@ import torch
 from dbstereo.data.datasets import eth3d, kitti, middlebury, parse_spec, random_crop, sceneflow
 from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
 from dbstereo.formats import write_kitti_png, write_middlebury_disparity, write_pfm
-from dbstereo.train import TrainConfig, train
+from dbstereo.training.trainer import TrainConfig, train
 
 SPEC = SceneSpec(96, 192, max_disparity=64, augment=False)
 
@@ -114,7 +114,7 @@ def test_loaders_read_each_layout(tmp_path):
 
 @pytest.mark.slow
 def test_a_few_steps_reduce_the_loss_on_a_fixed_batch():
-    from dbstereo.model import DBStereo
+    from dbstereo.net.model import DBStereo
 
     torch.manual_seed(0)
     ps = [generate_pair(pair_rng("train", 100 + i), SceneSpec(64, 128, max_disparity=48)) for i in range(2)]
@@ -202,7 +202,7 @@ def test_sgbm_fill_holes():
 
 
 def test_fine_tune_phase_is_recorded(tmp_path):
-    from dbstereo.cli import training_phases
+    from dbstereo.training.checkpoints import training_phases
 
     train(_cfg(tmp_path / "p1", steps=2), progress=False)
     train(_cfg(tmp_path / "p2", steps=3, init=str(tmp_path / "p1/checkpoint.pt"), seed=1), progress=False)
@@ -217,7 +217,7 @@ def test_export_without_refinement_serves_the_upsampler_output(tmp_path):
     import onnxruntime as ort
 
     from dbstereo.cli import main
-    from dbstereo.train import load_model_from_checkpoint
+    from dbstereo.training.checkpoints import load_model_from_checkpoint
 
     train(_cfg(tmp_path / "run", steps=2), progress=False)
     ckpt = tmp_path / "run/checkpoint.pt"

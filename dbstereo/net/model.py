@@ -7,9 +7,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from ..config import VariantConfig, get_variant
 from .aggregation import BGAAggregation
 from .backbone import FeatureExtractor
-from .config import VariantConfig, get_variant
 from .cost_volume import channel2disp, groupwise_correlation, normalize_groups
 from .local_search import LocalSearch
 from .loss import distribution_loss, masked_smooth_l1, valid_mask

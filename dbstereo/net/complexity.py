@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import torch
 
-from .config import VARIANTS
+from ..config import VARIANTS
 from .model import DBStereo, count_parameters
 
 

@@ -9,7 +9,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from .manifest import Manifest, sha256_of
+from ..manifest import Manifest, sha256_of
 from .model import DIVISOR, IMAGENET_MEAN, IMAGENET_STD, DBStereo, count_parameters
 
 OPSET = 18
@@ -91,3 +91,11 @@ def build_manifest(
         training=training or {"weights": "random-init"},
         metrics=metrics or {},
     )
+
+
+def without_refinement(model: DBStereo) -> DBStereo:
+    """The same weights with the refinement stage removed: ``disp_final`` becomes the context
+    upsampler's output, which training supervises on its own (the ``up`` loss term)."""
+    model.refinement = None
+    model.cfg = model.cfg.with_overrides(refine_channels=0)
+    return model

@@ -19,12 +19,13 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import DataLoader, Dataset, Sampler
 
-from .config import get_variant
-from .data.augment import realistic
-from .data.datasets import SyntheticSplit, parse_spec, random_crop
-from .data.synthetic import SceneSpec
-from .model import DBStereo
-from .train_config import TrainConfig, crop_at, parse_crop_schedule
+from ..config import get_variant
+from ..data.augment import realistic
+from ..data.datasets import SyntheticSplit, parse_spec, random_crop
+from ..data.synthetic import SceneSpec
+from ..net.model import DBStereo
+from .checkpoints import save_atomic
+from .config import TrainConfig, crop_at, parse_crop_schedule
 
 
 class TrainStream(Dataset):
@@ -74,21 +75,6 @@ class StepSampler(Sampler[int]):
         for s in range(self.start, self.steps):
             base = s * gb + self.rank * self.batch
             yield from range(base, base + self.batch)
-
-
-def _save_atomic(obj: dict, path: Path) -> None:
-    tmp = path.with_suffix(".tmp")
-    torch.save(obj, tmp)
-    os.replace(tmp, path)
-
-
-def load_model_from_checkpoint(path: str | Path, map_location: str = "cpu") -> DBStereo:
-    ckpt = torch.load(path, map_location=map_location, weights_only=False)
-    saved = {k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"].items() if k != "name"}
-    cfg = get_variant(ckpt["config"]["name"], **saved)
-    model = DBStereo(cfg)
-    model.load_state_dict(ckpt["model"])
-    return model
 
 
 # Stages a checkpoint may lack when it initialises a run: they start from their own init (the
@@ -207,7 +193,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
 
     def checkpoint(step: int, elapsed: float) -> None:
         if is_main:
-            _save_atomic({
+            save_atomic({
                 "model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                 "scaler": scaler.state_dict(), "step": step, "config": model.cfg.to_dict(),
                 "train_config": asdict(cfg), "elapsed_s": elapsed,
