@@ -17,8 +17,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from dbstereo.manifest import Manifest
-from dbstereo.onnx_runner import make_session, pad_to, padded_size, to_float_rgb
+from dbstereo.onnx_runner import open_verified, prepare_views
 from service.codecs import decode_image, encode_disparity_png
 from service.cpu import available_cpus
 
@@ -34,11 +33,9 @@ def free_port() -> int:
 
 
 def raw_baseline(model_dir: Path, left: np.ndarray, right: np.ndarray, threads: int, n: int) -> dict:
-    man = Manifest.read(model_dir / "model.json")
-    sess = make_session(model_dir / man.file, intra_threads=threads)
-    h, w = left.shape[:2]
-    ph, pw = padded_size(h, w, man.divisor)
-    feed = {"left": pad_to(to_float_rgb(left), ph, pw)[None], "right": pad_to(to_float_rgb(right), ph, pw)[None]}
+    man, sess = open_verified(model_dir, intra_threads=threads)
+    lt, rt, (h, w) = prepare_views(left, right, man.divisor, man.value_range)
+    feed = dict(zip(man.input_names, (lt[None], rt[None]), strict=True))
     sess.run(None, feed)
     infer = []
     for _ in range(n):

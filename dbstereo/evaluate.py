@@ -11,7 +11,7 @@ import numpy as np
 
 from .data.datasets import parse_spec
 from .metrics import METRIC_NAMES, gt_valid, mean_metrics, stereo_metrics
-from .onnx_runner import OnnxStereo, pad_to, padded_size, to_float_rgb
+from .onnx_runner import OnnxStereo, prepare_views
 from .sgbm import fill_holes, sgbm_disparity
 
 Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -34,11 +34,9 @@ def load_predictor(path: str | Path, threads: int = 0) -> tuple[Predictor, str]:
         torch.set_num_threads(threads)
 
     def predict(left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        lt, rt = to_float_rgb(left), to_float_rgb(right)
-        h, w = lt.shape[1:]
-        ph, pw = padded_size(h, w, DIVISOR)
+        lt, rt, (h, w) = prepare_views(left, right, DIVISOR)  # the network's own range: RGB in [0, 1]
         with torch.no_grad():
-            out = model(torch.from_numpy(pad_to(lt, ph, pw))[None], torch.from_numpy(pad_to(rt, ph, pw))[None])
+            out = model(torch.from_numpy(lt)[None], torch.from_numpy(rt)[None])
         return out["disp_final"][0, :h, :w].numpy()
 
     return predict, f"{path.name} (checkpoint)"

@@ -1,5 +1,7 @@
-"""Run an exported model through onnxruntime exactly as the service does: images to float RGB
-in the manifest's value range, replicate-pad to the divisor, run, crop back. Torch-free."""
+"""The runtime contract, torch-free, used by the service, evaluate and the benches alike:
+``prepare_views`` turns images into the model's inputs (float RGB in the manifest's value
+range, replicate-padded to the divisor), ``open_verified`` is the one way to open a model
+(sha256 and graph checked against its manifest), and ``OnnxStereo`` runs one pair."""
 
 from __future__ import annotations
 
@@ -44,7 +46,44 @@ def pad_to(chw: np.ndarray, height: int, width: int) -> np.ndarray:
     return np.pad(chw, ((0, 0), (0, height - h), (0, width - w)), mode="edge")
 
 
-def make_session(path: str | Path, providers: list[str] | None = None, intra_threads: int = 0):
+def prepare_views(left: np.ndarray, right: np.ndarray, divisor: int, value_range: tuple[float, float] = (0.0, 1.0)
+                  ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    """(left, right) images -> (3, H', W') float32 inputs padded to the divisor, and the (h, w)
+    to crop the answer back to."""
+    lt, rt = to_float_rgb(left), to_float_rgb(right)
+    if lt.shape != rt.shape:
+        raise ValueError(f"left {lt.shape[1:]} and right {rt.shape[1:]} differ")
+    lo, hi = value_range
+    if (lo, hi) != (0.0, 1.0):
+        lt, rt = lt * np.float32(hi - lo) + np.float32(lo), rt * np.float32(hi - lo) + np.float32(lo)
+    h, w = lt.shape[1:]
+    ph, pw = padded_size(h, w, divisor)
+    return pad_to(lt, ph, pw), pad_to(rt, ph, pw), (h, w)
+
+
+def open_verified(model_dir: str | Path, providers: list | None = None, intra_threads: int = 0):
+    """(manifest, onnxruntime session) of a model folder, after checking that the file is the one
+    the manifest describes (sha256) and that the graph has the manifest's inputs and output."""
+    from .manifest import sha256_of
+
+    model_dir = Path(model_dir)
+    manifest = Manifest.read(model_dir / "model.json")
+    onnx_path = model_dir / manifest.file
+    digest = sha256_of(onnx_path)
+    if digest != manifest.sha256:
+        raise ValueError(f"{onnx_path.name}: sha256 {digest[:12]}... does not match the manifest's "
+                         f"{manifest.sha256[:12]}...")
+    session = make_session(onnx_path, providers, intra_threads)
+    names = [i.name for i in session.get_inputs()]
+    if names != manifest.input_names:
+        raise ValueError(f"graph inputs {names} differ from the manifest's {manifest.input_names}")
+    outs = [o.name for o in session.get_outputs()]
+    if manifest.output["name"] not in outs:
+        raise ValueError(f"graph has no output {manifest.output['name']!r} (has {outs})")
+    return manifest, session
+
+
+def make_session(path: str | Path, providers: list | None = None, intra_threads: int = 0):
     import onnxruntime as ort
 
     opts = ort.SessionOptions()
@@ -62,20 +101,11 @@ class OnnxStereo:
         model_dir = Path(model_dir)
         if model_dir.suffix == ".onnx":
             model_dir = model_dir.parent
-        self.manifest = Manifest.read(model_dir / "model.json")
-        self.session = make_session(model_dir / self.manifest.file, providers, intra_threads)
+        self.manifest, self.session = open_verified(model_dir, providers, intra_threads)
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """left, right: (H, W[, C]) images -> (H, W) float32 disparity in pixels."""
-        lo, hi = self.manifest.value_range
-        lt, rt = to_float_rgb(left), to_float_rgb(right)
-        if lt.shape != rt.shape:
-            raise ValueError(f"left {lt.shape[1:]} and right {rt.shape[1:]} differ")
-        h, w = lt.shape[1:]
-        ph, pw = padded_size(h, w, self.manifest.divisor)
-        feed = {
-            name: (pad_to(x, ph, pw) * np.float32(hi - lo) + np.float32(lo))[None]
-            for name, x in zip(self.manifest.input_names, (lt, rt), strict=True)
-        }
+        lt, rt, (h, w) = prepare_views(left, right, self.manifest.divisor, self.manifest.value_range)
+        feed = dict(zip(self.manifest.input_names, (lt[None], rt[None]), strict=True))
         out = self.session.run([self.manifest.output["name"]], feed)[0]
         return out[0, :h, :w]

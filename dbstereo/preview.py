@@ -9,6 +9,7 @@ import numpy as np
 
 from .data.datasets import parse_spec
 from .evaluate import load_predictor
+from .metrics import gt_valid
 from .sgbm import sgbm_disparity
 
 
@@ -34,7 +35,7 @@ def preview(model: str, data: str, output: str | Path, pairs: int = 3, height: i
     rows = []
     for i in range(min(pairs, len(src))):
         s = src[i]
-        gt, valid = s["disparity"], s["valid"] & np.isfinite(s["disparity"]) & (s["disparity"] > 0)
+        gt, valid = s["disparity"], gt_valid(s["disparity"], max_disparity, s["valid"])
         pred = predict(s["left"], s["right"])
         vmax = float(np.nanmax(np.where(valid, gt, np.nan))) if valid.any() else float(pred.max())
         nd = int(np.ceil(vmax / 16) * 16)

@@ -10,13 +10,14 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 
 from dbstereo.onnx_runner import padded_size
+from dbstereo.shapes import parse_hw
 
 from .admission import PixelBudget
 from .batcher import MicroBatcher
 from .cpu import available_cpus
 from .metrics import Metrics
 from .model_store import LoadedModel, load_store
-from .settings import Settings, parse_shape
+from .settings import Settings
 
 log = logging.getLogger("dbstereo.service")
 
@@ -68,7 +69,7 @@ class Engine:
 
     def _warm_up(self, model: LoadedModel) -> None:
         d = model.manifest.divisor
-        shapes = [padded_size(*parse_shape(text), d) for text in self.settings.warmup_shapes]
+        shapes = [padded_size(*parse_hw(text), d) for text in self.settings.warmup_shapes]
         model.warm_pixels = max(h * w for h, w in shapes)
         for h, w in shapes:
             x = np.zeros((1, 3, h, w), np.float32)

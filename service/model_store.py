@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dbstereo.manifest import Manifest, sha256_of
-from dbstereo.onnx_runner import make_session
+from dbstereo.manifest import Manifest
+from dbstereo.onnx_runner import open_verified
 
 log = logging.getLogger("dbstereo.service")
 
@@ -85,21 +85,9 @@ def provider_options(providers: list[str], trt_cache: Path) -> list:
 
 
 def load_model(folder: Path, providers: list[str], threads: int, trt_cache: Path) -> LoadedModel:
-    manifest = Manifest.read(folder / "model.json")
+    manifest, session = open_verified(folder, provider_options(providers, trt_cache), threads)
     if manifest.name != folder.name:
         raise ValueError(f"manifest name {manifest.name!r} differs from its folder {folder.name!r}")
-    onnx_path = folder / manifest.file
-    digest = sha256_of(onnx_path)
-    if digest != manifest.sha256:
-        raise ValueError(f"{onnx_path.name}: sha256 {digest[:12]}... does not match the manifest's "
-                         f"{manifest.sha256[:12]}...")
-    session = make_session(onnx_path, provider_options(providers, trt_cache), threads)
-    names = [i.name for i in session.get_inputs()]
-    if names != manifest.input_names:
-        raise ValueError(f"graph inputs {names} differ from the manifest's {manifest.input_names}")
-    outs = [o.name for o in session.get_outputs()]
-    if manifest.output["name"] not in outs:
-        raise ValueError(f"graph has no output {manifest.output['name']!r} (has {outs})")
     return LoadedModel(manifest, session, list(providers), list(session.get_providers()))
 
 

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dbstereo.onnx_runner import pad_to, padded_size, to_float_rgb
+from dbstereo.onnx_runner import padded_size, prepare_views
 
 from .codecs import decode_image, read_header
 from .problems import Problem
@@ -64,7 +64,7 @@ def plan_pair(left_bytes: bytes, right_bytes: bytes, *, max_pixels: int, max_sid
 
 
 def prepare(left_bytes: bytes, right_bytes: bytes, plan: Plan, *, max_pixels: int, max_side_limit: int,
-            max_jpeg_scans: int, value_range: tuple[float, float]) -> Prepared:
+            max_jpeg_scans: int, divisor: int, value_range: tuple[float, float]) -> Prepared:
     """Decode, resize to the plan's working size, scale to the model's value range, pad."""
     t0 = time.perf_counter()
     left = decode_image(left_bytes, "left", max_pixels, max_side_limit, max_jpeg_scans)
@@ -72,12 +72,8 @@ def prepare(left_bytes: bytes, right_bytes: bytes, plan: Plan, *, max_pixels: in
     if plan.work != plan.size:
         left = cv2.resize(left, (plan.work[1], plan.work[0]), interpolation=cv2.INTER_AREA)
         right = cv2.resize(right, (plan.work[1], plan.work[0]), interpolation=cv2.INTER_AREA)
-    lt, rt = to_float_rgb(left), to_float_rgb(right)
-    lo, hi = value_range
-    if (lo, hi) != (0.0, 1.0):
-        lt, rt = lt * np.float32(hi - lo) + np.float32(lo), rt * np.float32(hi - lo) + np.float32(lo)
-    ph, pw = plan.padded
-    return Prepared(pad_to(lt, ph, pw), pad_to(rt, ph, pw), plan.size, plan.work, time.perf_counter() - t0)
+    lt, rt, _ = prepare_views(left, right, divisor, value_range)
+    return Prepared(lt, rt, plan.size, plan.work, time.perf_counter() - t0)
 
 
 def restore(disp_padded: np.ndarray, prep: Prepared) -> np.ndarray:

@@ -8,6 +8,8 @@ from pathlib import Path
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from dbstereo.shapes import parse_hw
+
 DEFAULT_STORE = Path(__file__).resolve().parent.parent / "model_store"
 
 
@@ -67,15 +69,8 @@ class Settings(BaseSettings):
     @classmethod
     def _shapes(cls, v: list[str]) -> list[str]:
         for s in v:
-            h, _, w = s.lower().partition("x")
-            if not (h.isdigit() and w.isdigit()):
-                raise ValueError(f"warm-up shape {s!r} is not HxW")
+            parse_hw(s)
         return v
-
-
-def parse_shape(text: str) -> tuple[int, int]:
-    h, _, w = text.lower().partition("x")
-    return int(h), int(w)
 
 
 def settings_table() -> str:

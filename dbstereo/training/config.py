@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..shapes import parse_hw
+
 
 @dataclass
 class TrainConfig:
@@ -42,11 +44,10 @@ def parse_crop_schedule(text: str) -> list[tuple[int, int, int]]:
     out = []
     for i, part in enumerate(p.strip() for p in text.split(",")):
         size, _, start = part.partition("@")
-        h, _, w = size.lower().partition("x")
+        h, w = parse_hw(size)
         step = int(start) if start else 0
         if i == 0 and step:
             raise ValueError("the first crop starts at step 0")
-        h, w = int(h), int(w)
         if h % 32 or w % 32:
             raise ValueError(f"crop {h}x{w}: height and width must be multiples of 32")
         out.append((step, h, w))

@@ -23,6 +23,7 @@ from ..config import get_variant
 from ..data.augment import realistic
 from ..data.datasets import SyntheticSplit, parse_spec, random_crop
 from ..data.synthetic import SceneSpec
+from ..net.loss import valid_mask
 from ..net.model import DBStereo
 from .checkpoints import save_atomic
 from .config import TrainConfig, crop_at, parse_crop_schedule
@@ -224,7 +225,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         t_prev = time.perf_counter()
         if step % cfg.log_every == 0 or step == cfg.steps:
             with torch.no_grad():
-                m = (gt > 0) & (gt < cfg.max_disparity) & valid
+                m = valid_mask(gt, cfg.max_disparity) & valid
                 epe = (outputs["disp_final"] - gt).abs()[m].mean().item() if m.any() else math.nan
             last = {
                 "step": step, "loss": round(losses["loss"].item(), 5), "epe": round(epe, 4),

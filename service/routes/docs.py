@@ -10,7 +10,7 @@ from fastapi.openapi.docs import get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse
 from swagger_ui_bundle import swagger_ui_path
 
-from .problems import Problem
+from ..problems import Problem
 
 ASSET_PREFIX = "/docs/assets/"
 # The only files the page needs; nothing else of the bundle's folder is reachable.

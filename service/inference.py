@@ -1,0 +1,134 @@
+"""One pair's way through the service, from the request's arrival to its answer: refuse what
+the headers rule out, admit by cost, decode, queue, wait, restore, each stage under the one
+deadline. The batcher settles the job; this module only waits for it, or abandons it."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from collections.abc import Awaitable
+from dataclasses import dataclass
+
+import numpy as np
+from fastapi import Request, UploadFile
+
+from .batcher import DeadlineExceeded, Job, MicroBatcher, QueueFull, ShuttingDown
+from .engine import Engine
+from .model_store import LoadedModel
+from .pipeline import plan_pair, prepare, restore
+from .problems import Problem
+from .settings import Settings
+
+
+@dataclass
+class PairRequest:
+    """What an inference route was asked, before any of it is trusted."""
+
+    left: UploadFile
+    right: UploadFile
+    model: str | None
+    max_side: int | None
+    scale: float | None
+    timeout_ms: str | None
+
+
+@dataclass
+class InferenceResult:
+    model: LoadedModel
+    disparity: np.ndarray  # (H, W) float32 pixels at the request's resolution
+    timings: dict[str, float]  # seconds: decode, queue, infer
+    started: float  # perf_counter() when the route began
+    deadline: float  # time.monotonic() seconds
+
+
+async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settings: Settings) -> InferenceResult:
+    started = time.perf_counter()
+    if not engine.serving:
+        raise Problem("not-ready", engine.not_ready_reason(), headers={"Retry-After": "1"})
+    name = pair.model or settings.default_model
+    model = engine.models.get(name)
+    if model is None or not model.warmed:
+        raise Problem("unknown-model", f"no model {name!r}; available: {sorted(engine.models)}")
+    request.state.model = name
+    await refuse_repeated_fields(request)
+    deadline = request.state.arrived + budget_ms(settings.request_timeout_ms, pair.timeout_ms) / 1000.0
+    left_bytes, right_bytes = await pair.left.read(), await pair.right.read()
+    loop = asyncio.get_running_loop()
+    m = model.manifest
+    plan = plan_pair(left_bytes, right_bytes, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
+                     divisor=m.divisor, max_side=pair.max_side, scale=pair.scale,
+                     max_work_pixels=settings.max_work_pixels)
+    reservation = engine.admission[name].reserve(plan.pixels)
+    try:
+        prep = await until(deadline, "decoding", loop.run_in_executor(engine.codec_pool, lambda: prepare(
+            left_bytes, right_bytes, plan, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
+            max_jpeg_scans=settings.max_jpeg_scans, divisor=m.divisor, value_range=m.value_range)))
+        job = Job(prep.left, prep.right, deadline, loop.create_future())
+        batcher = engine.batchers[name]
+        try:
+            batcher.submit(job)
+        except QueueFull as e:
+            raise Problem("queue-full", str(e), headers={"Retry-After": str(settings.retry_after_s)}) from None
+        disp_padded = await await_job(request, batcher, job)
+        disp = await until(deadline, "restoring", loop.run_in_executor(engine.codec_pool, restore, disp_padded, prep))
+    finally:
+        reservation.release()
+    timings = {"decode": prep.decode_s, "queue": (job.started or job.enqueued) - job.enqueued,
+               "infer": job.infer_seconds}
+    return InferenceResult(model, disp, timings, started, deadline)
+
+
+def budget_ms(default_ms: float, header: str | None) -> float:
+    """The request's time budget: the server's, shortened (never lengthened) by the header."""
+    if header is None:
+        return default_ms
+    try:
+        asked = float(header)
+    except ValueError:
+        raise Problem("invalid-parameter", f"X-Request-Timeout-Ms {header!r} is not a number") from None
+    if not (math.isfinite(asked) and asked > 0):
+        raise Problem("invalid-parameter", "X-Request-Timeout-Ms must be a positive, finite number")
+    return min(default_ms, asked)
+
+
+async def until(deadline: float, stage: str, work: Awaitable):
+    """``work``'s result, or 504 at the deadline. Work on a pool thread cannot be interrupted; its
+    result is dropped, and its cost is bounded where it starts (pixel cap, JPEG scan cap)."""
+    try:
+        return await asyncio.wait_for(work, max(0.0, deadline - time.monotonic()))
+    except TimeoutError:
+        raise Problem("deadline-exceeded", f"the request's deadline passed while {stage}") from None
+
+
+async def refuse_repeated_fields(request: Request) -> None:
+    """A field sent twice is ambiguous (which 'left'?): 422 instead of silently taking one."""
+    form = await request.form()
+    repeated = sorted({k for k in form if len(form.getlist(k)) > 1})
+    if repeated:
+        raise Problem("invalid-parameter", f"field(s) sent more than once: {', '.join(repeated)}")
+
+
+async def await_job(request: Request, batcher: MicroBatcher, job: Job):
+    """The job's result, or 504 at its deadline; a client that hangs up abandons its job."""
+    async def client_gone() -> None:
+        while (await request.receive())["type"] != "http.disconnect":
+            pass
+
+    watcher = asyncio.ensure_future(client_gone())
+    try:
+        done, _ = await asyncio.wait({job.future, watcher}, timeout=max(0.0, job.deadline - time.monotonic()),
+                                     return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        watcher.cancel()
+    if job.future in done:
+        try:
+            return job.future.result()
+        except DeadlineExceeded as e:
+            raise Problem("deadline-exceeded", str(e)) from None
+        except ShuttingDown as e:
+            raise Problem("not-ready", str(e), headers={"Retry-After": "1"}) from None
+    batcher.abandon(job)
+    if watcher in done:
+        raise Problem("deadline-exceeded", "client disconnected")
+    raise Problem("deadline-exceeded", "the request's deadline passed")

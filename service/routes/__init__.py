@@ -1,0 +1,1 @@
+"""HTTP routes, one module per group; each gets what it needs through ``Depends`` (deps.py)."""

@@ -1,0 +1,21 @@
+"""OpenAPI fragments shared by the route modules."""
+
+from __future__ import annotations
+
+from .problems import PROBLEM_MEDIA_TYPE
+
+BINARY = {"schema": {"type": "string", "format": "binary"}}
+PROBLEM = {"content": {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}}
+INFER_RESPONSES = {
+    200: {"content": {"image/png": BINARY, "application/x-npy": BINARY},
+          "description": "PNG: uint16, value = disparity x 256 (KITTI), 0 = invalid. NPY: float32 H x W pixels.",
+          "headers": {"Server-Timing": {"schema": {"type": "string"}},
+                      "X-Request-ID": {"schema": {"type": "string"}},
+                      "X-Model-Name": {"schema": {"type": "string"}},
+                      "X-Model-Version": {"schema": {"type": "string"}}}},
+    **{status: {**PROBLEM, "description": title} for status, title in
+       ((400, "invalid-image"), (404, "unknown-model"), (406, "not-acceptable"),
+        (413, "payload-too-large / image-too-large"), (415, "unsupported-media-type"),
+        (422, "missing-field / invalid-parameter / shape-mismatch"), (503, "not-ready / queue-full"),
+        (504, "deadline-exceeded"))},
+}
