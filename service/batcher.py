@@ -99,15 +99,16 @@ class MicroBatcher:
         self._task = asyncio.create_task(self._loop(), name=f"batcher-{self.name}")
 
     async def stop(self, terminate: bool = False) -> None:
-        """Finish running batches (or, with ``terminate``, stop them); fail anything still queued."""
-        if terminate:
-            for task_jobs in self._batches.values():
-                task_jobs[0].control.terminate = True
-        if self._running:
-            await asyncio.gather(*self._running, return_exceptions=True)
+        """Start nothing new; finish running batches (or, with ``terminate``, stop them); fail
+        anything still queued."""
         if self._task:
             self._task.cancel()
             await asyncio.gather(self._task, return_exceptions=True)
+        if terminate:
+            for batch in self._batches.values():
+                batch[0].control.terminate = True
+        if self._running:
+            await asyncio.gather(*self._running, return_exceptions=True)
         for q in self._queues.values():
             for job in q:
                 if not job.future.done():
