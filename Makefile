@@ -32,6 +32,7 @@ serve: $(SERVE_STAMP)
 
 lint: $(STAMP)
 	$(PY) -m ruff check dbstereo service tests bench
+	$(PY) -m mypy
 
 test: $(STAMP) lint
 	$(PY) -m pytest

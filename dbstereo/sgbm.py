@@ -9,7 +9,7 @@ import numpy as np
 def sgbm_disparity(left: np.ndarray, right: np.ndarray, num_disparities: int, block: int = 5) -> np.ndarray:
     """(H, W) float32 disparity; holes (no confident match) are NaN."""
     nd = max(16, int(np.ceil(num_disparities / 16)) * 16)
-    matcher = cv2.StereoSGBM_create(
+    matcher = cv2.StereoSGBM.create(
         minDisparity=0,
         numDisparities=nd,
         blockSize=block,

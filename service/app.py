@@ -57,7 +57,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 
 def _install_error_handlers(app: FastAPI) -> None:
-    app.add_exception_handler(Problem, problem_handler)
+    app.add_exception_handler(Problem, problem_handler)  # type: ignore[arg-type]  # Starlette types it for Exception
 
     @app.exception_handler(RequestValidationError)
     async def validation(request: Request, exc: RequestValidationError) -> JSONResponse:
@@ -97,4 +97,4 @@ def _add_problem_schema(app: FastAPI) -> None:
         app.openapi_schema = schema
         return schema
 
-    app.openapi = openapi
+    app.openapi = openapi  # type: ignore[method-assign]  # FastAPI's documented way to extend the schema

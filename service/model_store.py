@@ -6,6 +6,7 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -18,7 +19,7 @@ log = logging.getLogger("dbstereo.service")
 @dataclass
 class LoadedModel:
     manifest: Manifest
-    session: object
+    session: Any  # onnxruntime.InferenceSession (onnxruntime is imported lazily)
     providers_requested: list[str]
     providers_active: list[str]
     warmed: bool = False
@@ -71,7 +72,7 @@ def provider_options(providers: list[str], trt_cache: Path) -> list:
     import onnxruntime as ort
 
     available = set(ort.get_available_providers())
-    chosen = []
+    chosen: list[str | tuple[str, dict[str, str]]] = []
     for p in providers:
         if p not in available:
             log.warning("execution provider %s is not available in this onnxruntime build", p)

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 from .problems import PROBLEM_MEDIA_TYPE
 
 BINARY = {"schema": {"type": "string", "format": "binary"}}
 PROBLEM = {"content": {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}}}
-INFER_RESPONSES = {
+INFER_RESPONSES: dict[int | str, dict[str, Any]] = {
     200: {"content": {"image/png": BINARY, "application/x-npy": BINARY},
           "description": "PNG: uint16, value = disparity x 256 (KITTI), 0 = invalid. NPY: float32 H x W pixels.",
           "headers": {"Server-Timing": {"schema": {"type": "string"}},

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from typing import Any
 
 import uvicorn
 
@@ -38,7 +39,8 @@ class DrainingServer(uvicorn.Server):
 
 
 def serve(host: str | None = None, port: int | None = None, model_store: str | None = None) -> int:
-    overrides = {k: v for k, v in {"host": host, "port": port, "model_store": model_store}.items() if v is not None}
+    overrides: dict[str, Any] = {k: v for k, v in {"host": host, "port": port, "model_store": model_store}.items()
+                                 if v is not None}
     settings = Settings(**overrides)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     app = create_app(settings)

@@ -24,7 +24,8 @@ def _misalign(rng: np.random.Generator, right: np.ndarray) -> np.ndarray:
 
 def _jpeg(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, int(rng.integers(35, 96))])
-    return cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if ok else img
+    out = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if ok else None
+    return img if out is None else out
 
 
 def _erase(rng: np.random.Generator, right: np.ndarray) -> np.ndarray:

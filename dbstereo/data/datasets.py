@@ -130,7 +130,7 @@ def parse_spec(spec: str, split: str = "train", count: int = 200, height: int = 
                max_disparity: int = 192) -> list:
     """``synthetic[:N]``, ``photos[:N]`` (scenes built only from photographs), ``sceneflow:PATH``,
     ``kitti:PATH``, ``middlebury:PATH``, ``eth3d:PATH``; comma-separated to mix."""
-    sources = []
+    sources: list[SyntheticSplit | PairList] = []
     for part in filter(None, (p.strip() for p in spec.split(","))):
         kind, _, arg = part.partition(":")
         if kind in ("synthetic", "photos"):

@@ -57,7 +57,7 @@ class _Layer:
     def disparity_range(self) -> tuple[float, float]:
         bh, bw = self.mask.shape
         corners = [(self.x0, self.y0), (self.x0 + bw, self.y0), (self.x0, self.y0 + bh), (self.x0 + bw, self.y0 + bh)]
-        ds = [self.disparity_left(np.float32(x), np.float32(y)) for x, y in corners]
+        ds = [self.disparity_left(np.array(x, np.float32), np.array(y, np.float32)) for x, y in corners]
         return float(min(ds)), float(max(ds))
 
 
@@ -117,8 +117,8 @@ def _shape_mask(rng: np.random.Generator, h: int, wp: int, scale: float) -> np.n
             cv2.circle(mask, (int(cx), int(cy)), int(span), 1, thick + 1)
         else:
             for _ in range(int(rng.integers(1, 5))):
-                pts = np.cumsum(rng.normal(0, span / 3, (6, 2)), 0) + [cx, cy]
-                cv2.polylines(mask, [pts.astype(np.int32)], False, 1, thick)
+                path = np.cumsum(rng.normal(0, span / 3, (6, 2)), 0) + [cx, cy]
+                cv2.polylines(mask, [path.astype(np.int32)], False, 1, thick)
     return mask.astype(np.float32)
 
 
