@@ -144,17 +144,20 @@ def main() -> None:
 
         # 3. 64 concurrent valid requests: when does the first 503 come?
         async def burst() -> list:
-            async with httpx.AsyncClient(timeout=120, limits=httpx.Limits(max_connections=64)) as c:
+            async with httpx.AsyncClient(timeout=60, limits=httpx.Limits(max_connections=64)) as c:
                 async def one():
                     t0 = time.monotonic()
-                    r = await c.post(url, files=ok_files)
+                    try:
+                        r = await c.post(url, files=ok_files)
+                    except httpx.HTTPError as e:
+                        return type(e).__name__, time.monotonic() - t0
                     return r.status_code, time.monotonic() - t0
                 return await asyncio.gather(*(one() for _ in range(64)))
 
         res = asyncio.run(burst())
         refused = [t for code, t in res if code == 503]
         rows["3 64 concurrent valid requests"] = {
-            "status_counts": {str(k): sum(1 for c, _ in res if c == k) for k in sorted({c for c, _ in res})},
+            "status_counts": {k: sum(1 for c, _ in res if str(c) == k) for k in sorted({str(c) for c, _ in res})},
             "first_503_s": round(min(refused), 2) if refused else None,
             "median_503_s": round(float(np.median(refused)), 2) if refused else None}
 
