@@ -68,20 +68,6 @@ VARIANTS: dict[str, VariantConfig] = {
         agg_expansion=2,
         upsample_channels=24,
     ),
-    # tiny on the ImageNet-pretrained Lite0 trunk (1/4..1/16); about 1.1M parameters, above the
-    # MobileNetV2 tiny's 0.84M: the pretrained trunk is the price of real-scene accuracy.
-    "tiny-lite0": VariantConfig(
-        name="tiny-lite0",
-        backbone="lite0",
-        freeze_backbone_bn=True,
-        search_radius=3,
-        feature_channels=(64, 48, 32),
-        groups=4,
-        agg_channels=(32, 64, 96),
-        agg_blocks=(1, 1, 2),
-        agg_expansion=2,
-        upsample_channels=24,
-    ),
     "s": VariantConfig(
         name="s",
         backbone_width=1.0,
@@ -113,6 +99,12 @@ VARIANTS: dict[str, VariantConfig] = {
         upsample_channels=64,
     ),
 }
+
+# tiny on the ImageNet-pretrained Lite0 trunk (1/4..1/16) with the full-resolution search at
+# inference; about 1.15M parameters, above the MobileNetV2 tiny's 0.84M: the pretrained trunk is
+# the price of real-scene accuracy.
+VARIANTS["tiny-lite0"] = replace(VARIANTS["tiny"], name="tiny-lite0", backbone="lite0", freeze_backbone_bn=True,
+                                 search_radius=3)
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "m": 30.2e6, "l": 68.49e6}
