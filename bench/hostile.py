@@ -90,13 +90,13 @@ class Server:
 
 
 def timed_post(url: str, files: dict, data: dict | None = None, headers: dict | None = None,
-               timeout: float = 120) -> tuple[int | str, float, dict]:
+               timeout: float = 120) -> tuple[int | str, float, list[tuple[str, str]]]:
     t0 = time.monotonic()
     try:
         r = httpx.post(url, files=files, data=data or {}, headers=headers or {}, timeout=timeout)
-        return r.status_code, time.monotonic() - t0, dict(r.headers.multi_items())
+        return r.status_code, time.monotonic() - t0, list(r.headers.multi_items())
     except httpx.HTTPError as e:
-        return type(e).__name__, time.monotonic() - t0, {}
+        return type(e).__name__, time.monotonic() - t0, []
 
 
 def main() -> None:
@@ -187,7 +187,7 @@ def main() -> None:
             rows[f"6 depth {fields}"] = {"status": code}
         # 7. X-Request-ID on an error
         _, _, headers = timed_post(url, ok_files, data={"model": "nope"})
-        rows["7 X-Request-ID on an error"] = {"copies": sum(1 for k, _ in headers.items() if k == "x-request-id")}
+        rows["7 X-Request-ID on an error"] = {"copies": sum(1 for k, _ in headers if k == "x-request-id")}
         # 10. small things
         first, _ = raw_socket(srv.port, b"POST /v1/disparity HTTP/1.1\r\nHost: x\r\nContent-Length: abc\r\n\r\n", 10)
         rows["10 Content-Length: abc"] = {"reply": first}
