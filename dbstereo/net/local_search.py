@@ -3,14 +3,15 @@
 Why: the network decides at 1/4 resolution; on real photographs its disparity is right to a
 pixel or two but imprecise (half the pixels off by more than 1 px, edges blobby). Around that
 answer, the images themselves say where the match is: for each offset o in [-R, R] the right
-view is sampled at x - (d + o) and compared with the left view (intensity and horizontal
-gradient, the classic pair that survives exposure differences), the cost is box-aggregated,
+view is sampled at x - (d + o) and compared with the left view by zero-mean normalised
+cross-correlation over a window (blind to gain and offset differences between the cameras),
 and the best offset plus a parabola fit through its neighbours gives a sub-pixel correction.
-Where the cost has no interior minimum (textureless or occluded pixels) the network's value
-is kept, so the search can only sharpen, never invent.
+The network's value is kept where the left window has no texture, where the cost has no
+interior minimum, or where the best cost does not beat the network's own by a margin, so the
+search sharpens good answers rather than inventing new ones.
 
 Not learned and not trained: it runs at inference only (``DBStereo.forward`` in eval mode),
-inside the exported graph, as plain tensor ops (GridSample, AveragePool, ArgMin, Equal):
+inside the exported graph, as plain tensor ops (GatherElements, AveragePool, ArgMin, Equal):
 TensorRT-friendly, no ScatterND or TopK.
 """
 
@@ -19,14 +20,6 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import nn
-
-from .refinement import warp_right_to_left
-
-
-def _grad_x(gray: torch.Tensor) -> torch.Tensor:
-    """Central horizontal difference of (N, 1, H, W), replicate border."""
-    p = F.pad(gray, (1, 1, 0, 0), mode="replicate")
-    return 0.5 * (p[..., 2:] - p[..., :-2])
 
 
 class LocalSearch(nn.Module):
@@ -49,19 +42,43 @@ class LocalSearch(nn.Module):
         """(B, K, H, W) matching cost at d + offsets[k], 1 - zero-mean normalised cross-correlation
         of gray windows (blind to the gain and offset differences between real cameras), and
         the left window's standard deviation (B, 1, H, W). Images RGB in [0, 1]."""
-        b, _, h, w = disp.shape
-        k = self.offsets.numel()
         gl, gr = left.mean(dim=1, keepdim=True), right.mean(dim=1, keepdim=True)
         ml = self._box(gl)
         var_l = (self._box(gl * gl) - ml * ml).clamp(min=0)
-        # All offsets in one GridSample: offsets go to the batch axis (offset-major).
-        shifted = (disp.unsqueeze(0) + self.offsets.view(k, 1, 1, 1, 1)).reshape(k * b, 1, h, w)
-        wr = warp_right_to_left(gr.repeat(k, 1, 1, 1), shifted).reshape(k, b, h, w).transpose(0, 1)
+        wr = self._warp_at_offsets(gr, disp)
         mr = self._box(wr)
         cov = self._box(gl * wr) - ml * mr
         var_r = (self._box(wr * wr) - mr * mr).clamp(min=0)
         zncc = cov / torch.sqrt(var_l * var_r + 1e-6)
         return 1.0 - zncc, torch.sqrt(var_l + 1e-12)
+
+    def _warp_at_offsets(self, gray_right: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
+        """(B, K, H, W): the right gray image sampled at x - (d + o) for every offset o, linearly
+        along x, zero outside the image (what GridSample with zero padding gives, row by row).
+
+        The offsets are whole pixels, so every offset shares the fractional weight of x - d and
+        needs only the neighbours floor(x - d) - o and that + 1: one GatherElements over K + 1
+        index planes and K lerps, instead of a 2D GridSample per offset (GridSample took a fifth
+        of the whole model's time in onnxruntime)."""
+        b, _, h, w = disp.shape
+        k = self.offsets.numel()
+        pos = torch.arange(w, dtype=disp.dtype, device=disp.device).view(1, 1, 1, w) - disp
+        base = torch.floor(pos)
+        frac = pos - base
+        # Neighbour columns for offsets -R..R: base - o and base - o + 1, i.e. base + j for
+        # j = -R .. R + 1 (K + 1 planes); plane j feeds offset o = -j (left) and o = 1 - j (right).
+        steps = torch.arange(-self.radius, self.radius + 2, dtype=disp.dtype, device=disp.device).view(1, k + 1, 1, 1)
+        # Zero columns on both sides stand for "outside the image": an index clamped into the
+        # padded row lands on one of them, so no mask (and no Where) is needed.
+        pad = self.radius + 2
+        padded = F.pad(gray_right, (pad, pad))
+        index = (base + steps + pad).clamp(0, w + 2 * pad - 1).to(torch.int64)
+        taps = torch.gather(padded.expand(b, k + 1, h, w + 2 * pad), 3, index)
+        # offset o = offsets[i] uses planes j = -o (weight 1 - frac) and j = -o + 1 (weight frac);
+        # offsets run -R..R, so plane index j + R runs R - i ... : reverse the plane order first.
+        rev = taps.flip(1)  # rev[:, m] = plane j = R + 1 - m
+        lo, hi = rev[:, 1:], rev[:, :-1]  # for offsets[i]: j = R - i (m = i + 1) and j + 1 (m = i)
+        return lo * (1.0 - frac) + hi * frac
 
     def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """disp (B, 1, H, W) in pixels -> corrected disparity (B, 1, H, W)."""

@@ -1,0 +1,81 @@
+"""Where a model's CPU time goes: onnxruntime's own profiler on one pair, kernel time summed by
+op type (and the share of the largest single nodes). ``python -m bench.profile [MODEL_DIR ...]``
+(default: every model in model_store); prints a table per model, writes runs/bench/profile.json
+(``--record``: bench/results)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from collections import defaultdict
+from pathlib import Path
+
+from dbstereo.onnx_runner import open_verified, prepare_views
+
+from .common import add_record_flag, textured_pair, write
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def profile(model_dir: Path, threads: int, runs: int, height: int, width: int) -> dict:
+    import onnxruntime as ort
+
+    man, _ = open_verified(model_dir)
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
+    opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.enable_profiling = True
+    opts.profile_file_prefix = str(Path(tempfile.mkdtemp()) / "ort")
+    sess = ort.InferenceSession(str(model_dir / man.file), opts, providers=["CPUExecutionProvider"])
+    left, right = textured_pair(height, width)
+    lt, rt, _ = prepare_views(left, right, man.divisor, man.value_range)
+    feed = dict(zip(man.input_names, (lt[None], rt[None]), strict=True))
+    for _ in range(runs + 1):  # the first run warms the arena and is not counted
+        sess.run(None, feed)
+    events = json.loads(Path(sess.end_profiling()).read_text())
+    kernel = sorted((e for e in events if e.get("cat") == "Node" and e["name"].endswith("_kernel_time")),
+                    key=lambda e: e["ts"])
+    by_op: dict[str, float] = defaultdict(float)
+    by_node: dict[str, float] = defaultdict(float)
+    seen: dict[str, int] = defaultdict(int)
+    for e in kernel:  # each node runs once per run: its first occurrence is the warm-up run
+        node = e["name"].removesuffix("_kernel_time")
+        seen[node] += 1
+        if seen[node] == 1:
+            continue
+        by_op[e["args"].get("op_name", "?")] += e["dur"]
+        by_node[node] += e["dur"]
+    runs_seen = max(1, max(seen.values(), default=1) - 1)
+    total = sum(by_op.values()) or 1.0
+    ops = sorted(by_op.items(), key=lambda kv: -kv[1])
+    return {"model": model_dir.name, "version": man.version, "size": [height, width], "threads": threads,
+            "kernel_ms_per_run": total / runs_seen / 1000,
+            "by_op": {k: {"ms": v / runs_seen / 1000, "share": v / total} for k, v in ops},
+            "top_nodes": {k: v / total for k, v in sorted(by_node.items(), key=lambda kv: -kv[1])[:8]}}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__)
+    add_record_flag(ap)
+    ap.add_argument("models", nargs="*")
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--runs", type=int, default=5)
+    ap.add_argument("--height", type=int, default=480)
+    ap.add_argument("--width", type=int, default=640)
+    args = ap.parse_args()
+    dirs = [Path(m) for m in args.models] or sorted(p.parent for p in (ROOT / "model_store").glob("*/model.json"))
+    results = []
+    for d in dirs:
+        r = profile(d, args.threads, args.runs, args.height, args.width)
+        results.append(r)
+        print(f"{r['model']} {r['version']}: {r['kernel_ms_per_run']:.1f} ms of kernels per run "
+              f"({args.width}x{args.height}, {args.threads} threads)")
+        for op, v in list(r["by_op"].items())[:10]:
+            print(f"  {op:<22}{v['ms']:>8.1f} ms {100 * v['share']:>6.1f} %")
+    print(f"wrote {write('profile', {'results': results}, args.record)}")
+
+
+if __name__ == "__main__":
+    main()
