@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.dev-stamp
 HOST   ?= 0.0.0.0
 PORT   ?= 8000
 
-.PHONY: venv serve test test-fast lint openapi bench clean
+.PHONY: venv serve test test-fast lint openapi bench fuzz clean
 
 # The service's base dependencies only (pyproject's `dependencies`): what the Docker image has.
 $(SERVE_STAMP): pyproject.toml
@@ -48,6 +48,11 @@ openapi: $(STAMP)
 bench: $(STAMP)
 	$(PY) -m bench.latency
 	$(PY) -m bench.service
+
+# schemathesis against openapi.yaml on a local server: bounded examples, no 5xx allowed.
+fuzz: $(STAMP)
+	$(PY) -m pip install -q 'schemathesis>=4,<5'
+	$(PY) -m bench.fuzz
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

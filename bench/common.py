@@ -29,6 +29,15 @@ def textured_pair(height: int = 480, width: int = 640, seed: int = 7) -> tuple[n
     return p["left"], p["right"]
 
 
+def free_port() -> int:
+    """A free TCP port on loopback (benches bind their servers to 127.0.0.1 only)."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
 def png(img: np.ndarray) -> bytes:
     return cv2.imencode(".png", img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 1])[1].tobytes()
 

@@ -19,15 +19,9 @@ import cv2
 import httpx
 import numpy as np
 
-from .common import add_record_flag, png, textured_pair, write
+from .common import add_record_flag, free_port, png, textured_pair, write
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def rss_mb(pid: int, field: str = "VmRSS") -> float:

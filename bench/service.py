@@ -8,7 +8,6 @@ import argparse
 import asyncio
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,15 +20,9 @@ from dbstereo.onnx_runner import open_verified, prepare_views
 from service.codecs import decode_image, encode_disparity_png
 from service.cpu import available_cpus
 
-from .common import add_record_flag, machine, percentiles, png, textured_pair, write
+from .common import add_record_flag, free_port, machine, percentiles, png, textured_pair, write
 
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def raw_baseline(model_dir: Path, left: np.ndarray, right: np.ndarray, threads: int, n: int) -> dict:
