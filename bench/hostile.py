@@ -37,8 +37,9 @@ def scan_bomb(img: np.ndarray, repeats: int) -> bytes:
     return data[:-2] + data[last:-2] * repeats + b"\xff\xd9"
 
 
-def raw_socket(port: int, payload: bytes, wait_s: float) -> tuple[str, float]:
-    """(first line of the reply or 'closed'/'open', seconds until the server closed)."""
+def read_until_closed(port: int, payload: bytes, wait_s: float) -> tuple[bytes, float]:
+    """Send ``payload`` on a fresh loopback connection and read until the server closes it:
+    (what came back, seconds until closed; inf if it was still open after ``wait_s``)."""
     with socket.create_connection(("127.0.0.1", port)) as s:
         s.settimeout(wait_s)
         t0 = time.monotonic()
@@ -48,10 +49,18 @@ def raw_socket(port: int, payload: bytes, wait_s: float) -> tuple[str, float]:
             while chunk := s.recv(65536):
                 got += chunk
         except TimeoutError:
-            return "still open", float("inf")
+            return got, float("inf")
         except ConnectionResetError:
             pass
-        return (got.split(b"\r\n", 1)[0].decode() if got else "closed"), time.monotonic() - t0
+        return got, time.monotonic() - t0
+
+
+def raw_socket(port: int, payload: bytes, wait_s: float) -> tuple[str, float]:
+    """(first line of the reply, or 'closed' / 'still open'; seconds until the server closed)."""
+    got, took = read_until_closed(port, payload, wait_s)
+    if took == float("inf"):
+        return "still open", took
+    return (got.split(b"\r\n", 1)[0].decode() if got else "closed"), took
 
 
 class Server:

@@ -21,6 +21,7 @@ from conftest import png_bytes, stereo_pair
 from test_process import free_port, wait_ready
 from test_service import assert_problem, post, read_npy
 
+from bench.hostile import read_until_closed
 from service.app import create_app
 from service.batcher import Job, MicroBatcher
 from service.codecs import jpeg_scan_count
@@ -252,18 +253,7 @@ def server(model_store):
 
 
 def raw(port: int, payload: bytes, wait_s: float = 5.0) -> tuple[bytes, float]:
-    """Send ``payload``, read until the server closes; (what came back, seconds until closed)."""
-    with socket.create_connection(("127.0.0.1", port)) as s:
-        s.settimeout(wait_s)
-        t0 = time.monotonic()
-        s.sendall(payload)
-        got = b""
-        try:
-            while chunk := s.recv(65536):
-                got += chunk
-        except TimeoutError:
-            return got, float("inf")
-        return got, time.monotonic() - t0
+    return read_until_closed(port, payload, wait_s)
 
 
 def test_connections_that_send_nothing_or_dribble_headers_are_closed(server):
