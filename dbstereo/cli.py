@@ -8,12 +8,8 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from .config import VARIANTS
-
-if TYPE_CHECKING:
-    pass
 
 
 def _cmd_params(args: argparse.Namespace) -> int:

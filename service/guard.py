@@ -87,14 +87,13 @@ class RequestGuard:
         state["arrived"] = time.monotonic()
         path = scope["path"]
         route = route_label(path)
-        status_box = {"status": 500}
+        status_box = {"status": 500, "started": False}
         held = [0]
         t0 = time.perf_counter()
 
         async def send_wrapped(message: Message) -> None:
             if message["type"] == "http.response.start":
-                status_box["status"] = message["status"]
-                state["response_started"] = True
+                status_box["status"], status_box["started"] = message["status"], True
                 message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode())]
             await send(message)
 
@@ -113,7 +112,7 @@ class RequestGuard:
             # uvicorn cancels what is still running when the graceful period ends (a slow upload,
             # a long inference): answer 503 instead of its bare 500 and traceback. The task ends
             # here either way, so the cancellation is complete.
-            if status_box["status"] == 500 and not state.get("response_started"):
+            if not status_box["started"]:
                 state["problem"] = "not-ready"
                 await problem_response("not-ready", "the service is shutting down", instance=path,
                                        headers={"Connection": "close", "Retry-After": "1"})(scope, receive, send_wrapped)

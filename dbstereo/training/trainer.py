@@ -92,8 +92,12 @@ def param_groups(model: DBStereo, lr: float, refine_lr_scale: float, backbone_lr
     scale = {"": 1.0, REFINEMENT: refine_lr_scale, BACKBONE: backbone_lr_scale}
     buckets: dict[str, list] = {"": [], REFINEMENT: [], BACKBONE: []}
     for n, p in model.named_parameters():
-        own = n.startswith(REFINEMENT) or (n.startswith(BACKBONE) and backbone_lr_scale != 1.0)
-        buckets[next(k for k in (REFINEMENT, BACKBONE) if n.startswith(k)) if own else ""].append(p)
+        if n.startswith(REFINEMENT):
+            buckets[REFINEMENT].append(p)
+        elif n.startswith(BACKBONE) and backbone_lr_scale != 1.0:
+            buckets[BACKBONE].append(p)
+        else:
+            buckets[""].append(p)
     return [{"params": ps, "lr": lr * scale[k]} for k, ps in buckets.items() if ps or not k]
 
 
