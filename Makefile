@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.dev-stamp
 HOST   ?= 0.0.0.0
 PORT   ?= 8000
 
-.PHONY: venv serve test test-fast lint openapi bench fuzz clean
+.PHONY: venv serve test test-fast lint openapi bench fuzz deploy-test clean
 
 # The service's base dependencies only (pyproject's `dependencies`): what the Docker image has.
 $(SERVE_STAMP): pyproject.toml
@@ -31,7 +31,7 @@ serve: $(SERVE_STAMP)
 	$(VENV)/bin/dbstereo serve --host $(HOST) --port $(PORT)
 
 lint: $(STAMP)
-	$(PY) -m ruff check dbstereo service tests bench
+	$(PY) -m ruff check dbstereo service tests bench deploy
 	$(PY) -m mypy
 
 test: $(STAMP) lint
@@ -53,6 +53,11 @@ bench: $(STAMP)
 fuzz: $(STAMP)
 	$(PY) -m pip install -q 'schemathesis>=4,<5'
 	$(PY) -m bench.fuzz
+
+# The image, 2 replicas (deploy/compose.yaml) and nginx (deploy/nginx.conf) on loopback, under load
+# through a rolling restart and a hard kill. Needs root, docker.io, docker-compose and nginx-light.
+deploy-test: $(STAMP)
+	$(PY) deploy/rollout_check.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache

@@ -1,7 +1,7 @@
 """Image decoding with limits checked on the header first, and response encoding.
 
-Pillow reads only the header (format and size) so the pixel cap is enforced before any
-pixel is decoded; OpenCV then does the (GIL-releasing, fast) full decode.
+``image_header`` reads only the header (format and size) so the pixel cap is enforced before
+any pixel is decoded; OpenCV then does the (GIL-releasing, fast) full decode.
 """
 
 from __future__ import annotations
@@ -10,32 +10,11 @@ import io
 
 import cv2
 import numpy as np
-from PIL import Image, UnidentifiedImageError
 
 from dbstereo.formats import encode_kitti_png
 
+from .image_header import HeaderError, image_size, sniff_format
 from .problems import Problem
-
-_MAGIC = (
-    (b"\x89PNG\r\n\x1a\n", "PNG"),
-    (b"\xff\xd8\xff", "JPEG"),
-    (b"BM", "BMP"),
-    (b"II*\x00", "TIFF"),
-    (b"MM\x00*", "TIFF"),
-)
-SUPPORTED = ("PNG", "JPEG", "BMP", "TIFF", "WEBP")
-# Pillow only reads headers here; our own pixel cap (checked before any decode) replaces its
-# decompression-bomb guard, so the error names the real size and the configured limit.
-Image.MAX_IMAGE_PIXELS = None
-
-
-def sniff_format(data: bytes) -> str | None:
-    for magic, fmt in _MAGIC:
-        if data.startswith(magic):
-            return fmt
-    if len(data) >= 12 and data[:4] == b"RIFF" and data[8:12] == b"WEBP":
-        return "WEBP"
-    return None
 
 
 def read_header(data: bytes, field: str, max_pixels: int, max_side: int) -> tuple[str, int, int]:
@@ -46,9 +25,8 @@ def read_header(data: bytes, field: str, max_pixels: int, max_side: int) -> tupl
     if fmt is None:
         raise Problem("unsupported-media-type", f"'{field}' is not PNG, JPEG, BMP, TIFF or WebP")
     try:
-        with Image.open(io.BytesIO(data)) as im:
-            width, height = im.size
-    except (UnidentifiedImageError, OSError, ValueError, SyntaxError) as e:
+        width, height = image_size(data, fmt)
+    except HeaderError as e:
         raise Problem("invalid-image", f"'{field}' has a corrupt {fmt} header: {e}") from None
     if width <= 0 or height <= 0:
         raise Problem("invalid-image", f"'{field}' reports {width}x{height} pixels")

@@ -1,0 +1,9 @@
+# Voluntary disruptions (node drains, upgrades) keep at least one pod serving.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: dbstereo
+spec:
+  minAvailable: 1
+  selector:
+    matchLabels: {app.kubernetes.io/name: dbstereo, app.kubernetes.io/component: inference}
