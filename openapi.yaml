@@ -30,14 +30,19 @@ paths:
               $ref: '#/components/schemas/Body_disparity_v1_disparity_post'
       responses:
         '200':
-          description: 'PNG: uint16, value = disparity x 256 (KITTI), 0 = invalid. NPY: float32 H x W
-            pixels.'
+          description: 'png16: uint16, value = disparity x 256 (KITTI), 0 = invalid. npy: float32 H x
+            W pixels, NaN = invalid. npz: float32 arrays disparity, confidence (where the model has it)
+            and, on /v1/depth, depth. color: 8-bit RGB PNG, turbo colour map, black = invalid.'
           content:
             image/png:
               schema:
                 type: string
                 format: binary
             application/x-npy:
+              schema:
+                type: string
+                format: binary
+            application/x-npz:
               schema:
                 type: string
                 format: binary
@@ -89,7 +94,7 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: missing-field / invalid-parameter / shape-mismatch
+          description: missing-field / invalid-parameter / shape-mismatch / confidence-unavailable
         '503':
           content:
             application/problem+json:
@@ -127,14 +132,19 @@ paths:
               $ref: '#/components/schemas/Body_depth_v1_depth_post'
       responses:
         '200':
-          description: 'PNG: uint16, value = disparity x 256 (KITTI), 0 = invalid. NPY: float32 H x W
-            pixels.'
+          description: 'png16: uint16, value = disparity x 256 (KITTI), 0 = invalid. npy: float32 H x
+            W pixels, NaN = invalid. npz: float32 arrays disparity, confidence (where the model has it)
+            and, on /v1/depth, depth. color: 8-bit RGB PNG, turbo colour map, black = invalid.'
           content:
             image/png:
               schema:
                 type: string
                 format: binary
             application/x-npy:
+              schema:
+                type: string
+                format: binary
+            application/x-npz:
               schema:
                 type: string
                 format: binary
@@ -186,7 +196,103 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: missing-field / invalid-parameter / shape-mismatch
+          description: missing-field / invalid-parameter / shape-mismatch / confidence-unavailable
+        '503':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: not-ready / queue-full
+        '504':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: deadline-exceeded
+  /v1/pointcloud:
+    post:
+      tags:
+      - inference
+      summary: 3D points of a rectified pair (binary PLY, metres, left camera frame)
+      operationId: pointcloud_v1_pointcloud_post
+      parameters:
+      - name: X-Request-Timeout-Ms
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: Shortens the request deadline (milliseconds)
+          title: X-Request-Timeout-Ms
+        description: Shortens the request deadline (milliseconds)
+      requestBody:
+        required: true
+        content:
+          multipart/form-data:
+            schema:
+              $ref: '#/components/schemas/Body_pointcloud_v1_pointcloud_post'
+      responses:
+        '200':
+          description: 'Binary little-endian PLY: float x, y, z in metres, uchar red, green, blue from
+            the left image'
+          content:
+            application/x-ply:
+              schema:
+                type: string
+                format: binary
+          headers:
+            Server-Timing:
+              schema:
+                type: string
+            X-Request-ID:
+              schema:
+                type: string
+            X-Model-Name:
+              schema:
+                type: string
+            X-Model-Version:
+              schema:
+                type: string
+            X-Point-Count:
+              schema:
+                type: integer
+        '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: invalid-image
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unknown-model
+        '406':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: not-acceptable
+        '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: payload-too-large / image-too-large
+        '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: unsupported-media-type
+        '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: missing-field / invalid-parameter / shape-mismatch / confidence-unavailable
         '503':
           content:
             application/problem+json:
@@ -351,6 +457,168 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/HTTPValidationError'
+  /v2/models/{name}/infer:
+    post:
+      tags:
+      - open-inference-protocol
+      summary: Open Inference Protocol inference (JSON or binary tensors)
+      operationId: oip_infer_v2_models__name__infer_post
+      parameters:
+      - name: name
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Name
+      - name: X-Request-Timeout-Ms
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: X-Request-Timeout-Ms
+      responses:
+        '200':
+          description: Outputs 'disparity' (pixels) and 'confidence' ([0, 1]), FP32 [H, W]; binary ones
+            follow the JSON header (Inference-Header-Content-Length)
+          content:
+            application/json:
+              schema:
+                type: object
+            application/octet-stream:
+              schema:
+                type: string
+                format: binary
+        '400':
+          content:
+            application/json:
+              schema:
+                type: object
+                required:
+                - error
+                properties:
+                  error:
+                    type: string
+          description: bad request
+        '404':
+          content:
+            application/json:
+              schema:
+                type: object
+                required:
+                - error
+                properties:
+                  error:
+                    type: string
+          description: unknown model
+        '413':
+          content:
+            application/json:
+              schema:
+                type: object
+                required:
+                - error
+                properties:
+                  error:
+                    type: string
+          description: too large
+        '503':
+          content:
+            application/json:
+              schema:
+                type: object
+                required:
+                - error
+                properties:
+                  error:
+                    type: string
+          description: not ready / queue full
+        '504':
+          content:
+            application/json:
+              schema:
+                type: object
+                required:
+                - error
+                properties:
+                  error:
+                    type: string
+          description: deadline exceeded
+        '422':
+          description: Validation Error
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/HTTPValidationError'
+      requestBody:
+        required: true
+        description: 'Inputs ''left'' and ''right'', UINT8, shape [H, W, 3] (RGB) or [H, W]. JSON, or
+          with Inference-Header-Content-Length: that many bytes of JSON followed by the binary tensors.'
+        content:
+          application/json:
+            schema:
+              type: object
+              required:
+              - inputs
+              properties:
+                id:
+                  type: string
+                inputs:
+                  type: array
+                  items:
+                    type: object
+                    required:
+                    - name
+                    - shape
+                    - datatype
+                    properties:
+                      name:
+                        type: string
+                        enum:
+                        - left
+                        - right
+                      shape:
+                        type: array
+                        items:
+                          type: integer
+                      datatype:
+                        type: string
+                        enum:
+                        - UINT8
+                      data:
+                        type: array
+                      parameters:
+                        type: object
+                        properties:
+                          binary_data_size:
+                            type: integer
+                  minItems: 2
+                  maxItems: 2
+                outputs:
+                  type: array
+                  items:
+                    type: object
+                    properties:
+                      name:
+                        type: string
+                        enum:
+                        - disparity
+                        - confidence
+                      parameters:
+                        type: object
+                        properties:
+                          binary_data:
+                            type: boolean
+                parameters:
+                  type: object
+                  properties:
+                    binary_data_output:
+                      type: boolean
+          application/octet-stream:
+            schema:
+              type: string
+              format: binary
   /metrics:
     get:
       tags:
@@ -392,6 +660,43 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: Not Found
+        '422':
+          description: Validation Error
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/HTTPValidationError'
+  /:
+    get:
+      tags:
+      - page
+      summary: The evaluation page
+      operationId: page__get
+      responses:
+        '200':
+          description: HTML page
+          content:
+            text/html: {}
+  /static/{name}:
+    get:
+      tags:
+      - page
+      summary: The page's sample pair
+      operationId: static_static__name__get
+      parameters:
+      - name: name
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Name
+      responses:
+        '200':
+          description: PNG
+          content:
+            image/png: {}
+        '404':
+          description: not-found
         '422':
           description: Validation Error
           content:
@@ -441,6 +746,7 @@ components:
             enum:
             - png16
             - npy
+            - npz
           - type: 'null'
           title: Format
           description: Response format; overrides Accept
@@ -460,6 +766,15 @@ components:
           - type: 'null'
           title: Scale
           description: Downsample by this factor (0 < scale <= 1)
+        min_confidence:
+          anyOf:
+          - type: number
+            maximum: 1.0
+            minimum: 0.0
+          - type: 'null'
+          title: Min Confidence
+          description: Pixels whose confidence is below this are invalid (0 in PNG, NaN in NPY/NPZ, left
+            out of point clouds)
       type: object
       required:
       - left
@@ -493,9 +808,11 @@ components:
             enum:
             - png16
             - npy
+            - npz
+            - color
           - type: 'null'
           title: Format
-          description: Response format; overrides Accept
+          description: 'Response format; overrides Accept (color: only by this field)'
         max_side:
           anyOf:
           - type: integer
@@ -512,11 +829,134 @@ components:
           - type: 'null'
           title: Scale
           description: Downsample by this factor (0 < scale <= 1)
+        min_confidence:
+          anyOf:
+          - type: number
+            maximum: 1.0
+            minimum: 0.0
+          - type: 'null'
+          title: Min Confidence
+          description: Pixels whose confidence is below this are invalid (0 in PNG, NaN in NPY/NPZ, left
+            out of point clouds)
+        color_min:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Color Min
+          description: 'format=color: disparity shown darkest (default 0)'
+        color_max:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Color Max
+          description: 'format=color: disparity shown brightest (default the model''s range)'
       type: object
       required:
       - left
       - right
       title: Body_disparity_v1_disparity_post
+    Body_pointcloud_v1_pointcloud_post:
+      properties:
+        left:
+          type: string
+          format: binary
+          contentMediaType: application/octet-stream
+          title: Left
+          description: Left image
+        right:
+          type: string
+          format: binary
+          contentMediaType: application/octet-stream
+          title: Right
+          description: Right image, same size
+        fx:
+          anyOf:
+          - type: number
+            exclusiveMinimum: 0.0
+          - type: 'null'
+          title: Fx
+          description: Focal length x (px); with cx, cy, baseline, or give Q
+        fy:
+          anyOf:
+          - type: number
+            exclusiveMinimum: 0.0
+          - type: 'null'
+          title: Fy
+          description: Focal length y (px); default fx
+        cx:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Cx
+          description: Principal point x (px)
+        cy:
+          anyOf:
+          - type: number
+          - type: 'null'
+          title: Cy
+          description: Principal point y (px)
+        baseline:
+          anyOf:
+          - type: number
+            exclusiveMinimum: 0.0
+          - type: 'null'
+          title: Baseline
+          description: Baseline in metres
+        doffs:
+          type: number
+          title: Doffs
+          description: x-difference of principal points (px)
+          default: 0.0
+        Q:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Q
+          description: OpenCV's 4x4 reprojection matrix, 16 numbers row-major; replaces fx, fy, cx, cy,
+            baseline
+        stride:
+          type: integer
+          maximum: 64.0
+          minimum: 1.0
+          title: Stride
+          description: Keep every stride-th row and column
+          default: 1
+        model:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Model
+          description: Model name; the default model if omitted
+        max_side:
+          anyOf:
+          - type: integer
+            minimum: 32.0
+          - type: 'null'
+          title: Max Side
+          description: Downsample so the longer side is at most this; the result comes back at the input
+            resolution
+        scale:
+          anyOf:
+          - type: number
+            maximum: 1.0
+            exclusiveMinimum: 0.0
+          - type: 'null'
+          title: Scale
+          description: Downsample by this factor (0 < scale <= 1)
+        min_confidence:
+          anyOf:
+          - type: number
+            maximum: 1.0
+            minimum: 0.0
+          - type: 'null'
+          title: Min Confidence
+          description: Pixels whose confidence is below this are invalid (0 in PNG, NaN in NPY/NPZ, left
+            out of point clouds)
+      type: object
+      required:
+      - left
+      - right
+      title: Body_pointcloud_v1_pointcloud_post
     HTTPValidationError:
       properties:
         detail:
@@ -575,6 +1015,7 @@ components:
           - /problems/missing-field
           - /problems/invalid-parameter
           - /problems/shape-mismatch
+          - /problems/confidence-unavailable
           - /problems/internal-error
           - /problems/not-ready
           - /problems/queue-full

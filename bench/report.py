@@ -53,6 +53,14 @@ def _accuracy_block(man: Manifest, key: str, res: dict) -> list[str]:
             r_epe = res["model"]["epe"] / res["sgbm_filled"]["epe"]
             out += ["", f"Ratios: bad-2 {up(r_bad2, 2)}x SGBM (holes as errors), EPE {up(r_epe, 2)}x SGBM (holes filled); "
                         f"SGBM density {res.get('sgbm_density_percent', float('nan')):.1f} %."]
+    sp = res["model"].get("sparsification_bad2")
+    if sp:
+        out += ["", "Confidence (the model's second output): bad-2 % of the most confident pixels, against the oracle "
+                    "that keeps the most accurate ones (`min_confidence` drops the rest):", "",
+                "| pixels kept | " + " | ".join(f"{k:g} %" for k in sp["kept_percent"]) + " |",
+                "| --- | " + " | ".join("---" for _ in sp["kept_percent"]) + " |",
+                f"| {man.name} bad-2 % | " + " | ".join(up(b, 1) for b in sp["bad"]) + " |",
+                "| oracle bad-2 % | " + " | ".join(up(o, 1) for o in sp["oracle"]) + " |"]
     return out + [""]
 
 
@@ -121,6 +129,10 @@ def render() -> str:
             "file the quoted command wrote (`python -m bench.report` renders this section), rounded against us: "
             "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
     body += accuracy_section() + latency_section() + service_section()
+    if (ROOT / "docs/page.png").exists():
+        body += ["The page at `GET /` (headless Chromium, `tests/test_live_clients.py::test_page_in_headless_chromium`, "
+                 "which writes `runs/page.png`): the bundled sample pair, its disparity and confidence, and the "
+                 "Server-Timing breakdown, through `POST /v2/models/{name}/infer`.", "", "![page](docs/page.png)", ""]
     if (ROOT / "docs/preview-aloe.png").exists():
         body += ["The real validation pair (`dbstereo preview --model model_store/dbstereo-tiny --data "
                  "middlebury:../shared/realval/middlebury --pairs 1 --output docs/preview-aloe.png`): left | ground "

@@ -183,6 +183,9 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--pairs", type=int, default=3)
         q.set_defaults(func=func)
 
+    from .remote_infer import add_parser as add_infer
+
+    add_infer(sub)
     return p
 
 

@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 
 from .data.datasets import parse_spec
-from .metrics import METRIC_NAMES, gt_valid, mean_metrics, stereo_metrics
+from .metrics import METRIC_NAMES, gt_valid, mean_metrics, mean_sparsification, sparsification, stereo_metrics
 from .onnx_runner import OnnxStereo, prepare_views
 from .sgbm import fill_holes, sgbm_disparity
 
-Predictor = Callable[[np.ndarray, np.ndarray], np.ndarray]
+# (left, right) -> (disparity, confidence or None)
+Predictor = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None]]
 
 
 def load_predictor(path: str | Path, threads: int = 0) -> tuple[Predictor, str]:
@@ -23,7 +24,7 @@ def load_predictor(path: str | Path, threads: int = 0) -> tuple[Predictor, str]:
     path = Path(path)
     if path.suffix == ".onnx" or (path.is_dir() and (path / "model.json").exists()):
         runner = OnnxStereo(path, intra_threads=threads)
-        return runner.predict, f"{runner.manifest.name} (onnx)"
+        return runner.predict_all, f"{runner.manifest.name} (onnx)"
     import torch
 
     from .net.model import DIVISOR
@@ -33,11 +34,12 @@ def load_predictor(path: str | Path, threads: int = 0) -> tuple[Predictor, str]:
     if threads:
         torch.set_num_threads(threads)
 
-    def predict(left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    def predict(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         lt, rt, (h, w) = prepare_views(left, right, DIVISOR)  # the network's own range: RGB in [0, 1]
         with torch.no_grad():
             out = model(torch.from_numpy(lt)[None], torch.from_numpy(rt)[None])
-        return out["disp_final"][0, :h, :w].numpy()
+        conf = out["confidence"][0, :h, :w].numpy() if "confidence" in out else None
+        return out["disp_final"][0, :h, :w].numpy(), conf
 
     return predict, f"{path.name} (checkpoint)"
 
@@ -64,9 +66,11 @@ def evaluate(
             row: dict = {"source": src.name, "index": i}
             if predict:
                 t0 = time.perf_counter()
-                pred = predict(s["left"], s["right"])
+                pred, conf = predict(s["left"], s["right"])
                 t_model += time.perf_counter() - t0
                 row["model"] = stereo_metrics(pred, gt, max_disparity, valid)
+                if conf is not None:
+                    row["sparsification"] = sparsification(pred, conf, gt, max_disparity, valid)
             if baseline == "sgbm":
                 ok = gt_valid(gt, max_disparity, valid)
                 nd = int(np.ceil(gt[ok].max() / 16) * 16) if ok.any() else 64
@@ -81,6 +85,10 @@ def evaluate(
     summary: dict = {"pairs": n, "data": data, "split": split, "size": [height, width], "max_disparity": max_disparity}
     if predict:
         summary["model"] = {"name": label, **mean_metrics(r["model"] for r in rows), "seconds_per_pair": t_model / n}
+        curves = [r["sparsification"] for r in rows if "sparsification" in r]
+        if curves:
+            # bad-2 (%) of the most confident kept_percent of the pixels; oracle: of the most accurate.
+            summary["model"]["sparsification_bad2"] = mean_sparsification(curves)
     if baseline == "sgbm":
         summary["sgbm_holes"] = mean_metrics(r["sgbm_holes"] for r in rows)
         summary["sgbm_filled"] = mean_metrics(r["sgbm_filled"] for r in rows)
@@ -98,6 +106,11 @@ def format_table(summary: dict) -> str:
             m = summary[key]
             name = title or m.get("name", "model")
             lines.append(f"{name:<34}" + "".join(f"{m[k]:>9.3f}" for k in METRIC_NAMES))
+    sp = summary.get("model", {}).get("sparsification_bad2")
+    if sp:
+        lines.append("bad-2 of the most confident pixels: " + ", ".join(
+            f"{k:g} %: {b:.2f} (oracle {o:.2f})" for k, b, o in zip(sp["kept_percent"], sp["bad"], sp["oracle"],
+                                                                    strict=True)))
     lines.append(f"pairs: {summary['pairs']}  data: {summary['data']} ({summary['split']})  "
                  f"size: {summary['size'][0]}x{summary['size'][1]}  EPE in px, others in %")
     return "\n".join(lines)

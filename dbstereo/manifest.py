@@ -30,6 +30,8 @@ class Manifest(BaseModel):
     max_disparity: int = Field(gt=0)
     inputs: list[dict[str, Any]]
     output: dict[str, Any]
+    # A second graph output, per-pixel confidence in [0, 1]; None for models exported without it.
+    confidence_output: dict[str, Any] | None = None
     config: dict[str, Any] = {}
     training: dict[str, Any] = {}
     metrics: dict[str, Any] = {}
@@ -37,6 +39,11 @@ class Manifest(BaseModel):
     @property
     def input_names(self) -> list[str]:
         return [i["name"] for i in self.inputs]
+
+    @property
+    def output_names(self) -> list[str]:
+        """The graph outputs the runtime fetches, disparity first."""
+        return [self.output["name"]] + ([self.confidence_output["name"]] if self.confidence_output else [])
 
     @property
     def value_range(self) -> tuple[float, float]:

@@ -44,3 +44,32 @@ def mean_metrics(per_image: Iterable[dict[str, float]]) -> dict[str, float]:
     if not rows:
         return {k: float("nan") for k in METRIC_NAMES}
     return {k: float(np.mean([r[k] for r in rows])) for k in METRIC_NAMES}
+
+
+KEPT_FRACTIONS = (0.5, 0.7, 0.9, 1.0)
+
+
+def sparsification(pred: np.ndarray, confidence: np.ndarray, gt: np.ndarray, max_disparity: float,
+                   mask: np.ndarray | None = None, threshold: float = 2.0,
+                   kept: tuple[float, ...] = KEPT_FRACTIONS) -> dict[str, list[float]]:
+    """bad-``threshold`` (%) of the most confident fraction of the valid pixels, for each fraction
+    in ``kept``, and the oracle's: the same fraction keeping the pixels with the smallest error
+    (the best any confidence could do). A useful confidence tracks the oracle."""
+    ok = gt_valid(gt, max_disparity, mask)
+    err = np.abs(np.nan_to_num(pred, nan=1e6, posinf=1e6, neginf=1e6) - gt)[ok]
+    conf = np.nan_to_num(confidence[ok], nan=0.0)
+    by_conf = err[np.argsort(-conf, kind="stable")]
+    by_err = np.sort(err)
+    out: dict[str, list[float]] = {"kept_percent": [round(100 * f, 1) for f in kept], "bad": [], "oracle": []}
+    for f in kept:
+        n = max(1, int(round(f * len(err))))
+        out["bad"].append(float((by_conf[:n] > threshold).mean() * 100))
+        out["oracle"].append(float((by_err[:n] > threshold).mean() * 100))
+    return out
+
+
+def mean_sparsification(rows: list[dict[str, list[float]]]) -> dict[str, list[float]]:
+    """Per-image curves averaged, as the other metrics are."""
+    return {"kept_percent": rows[0]["kept_percent"],
+            "bad": [float(np.mean([r["bad"][i] for r in rows])) for i in range(len(rows[0]["bad"]))],
+            "oracle": [float(np.mean([r["oracle"][i] for r in rows])) for i in range(len(rows[0]["oracle"]))]}

@@ -78,8 +78,9 @@ def open_verified(model_dir: str | Path, providers: list | None = None, intra_th
     if names != manifest.input_names:
         raise ValueError(f"graph inputs {names} differ from the manifest's {manifest.input_names}")
     outs = [o.name for o in session.get_outputs()]
-    if manifest.output["name"] not in outs:
-        raise ValueError(f"graph has no output {manifest.output['name']!r} (has {outs})")
+    for name in manifest.output_names:
+        if name not in outs:
+            raise ValueError(f"graph has no output {name!r} (has {outs})")
     return manifest, session
 
 
@@ -103,9 +104,18 @@ class OnnxStereo:
             model_dir = model_dir.parent
         self.manifest, self.session = open_verified(model_dir, providers, intra_threads)
 
+    @property
+    def has_confidence(self) -> bool:
+        return self.manifest.confidence_output is not None
+
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """left, right: (H, W[, C]) images -> (H, W) float32 disparity in pixels."""
+        return self.predict_all(left, right)[0]
+
+    def predict_all(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(disparity, confidence or None), each (H, W) float32."""
         lt, rt, (h, w) = prepare_views(left, right, self.manifest.divisor, self.manifest.value_range)
         feed = dict(zip(self.manifest.input_names, (lt[None], rt[None]), strict=True))
-        out = self.session.run([self.manifest.output["name"]], feed)[0]
-        return out[0, :h, :w]
+        outs = self.session.run(self.manifest.output_names, feed)
+        disp = outs[0][0, :h, :w]
+        return disp, (outs[1][0, :h, :w] if len(outs) > 1 else None)

@@ -36,7 +36,7 @@ def preview(model: str, data: str, output: str | Path, pairs: int = 3, height: i
     for i in range(min(pairs, len(src))):
         s = src[i]
         gt, valid = s["disparity"], gt_valid(s["disparity"], max_disparity, s["valid"])
-        pred = predict(s["left"], s["right"])
+        pred, _ = predict(s["left"], s["right"])
         vmax = float(np.nanmax(np.where(valid, gt, np.nan))) if valid.any() else float(pred.max())
         nd = int(np.ceil(vmax / 16) * 16)
         sg = sgbm_disparity(s["left"], s["right"], max(16, nd))

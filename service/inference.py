@@ -7,7 +7,7 @@ from __future__ import annotations
 import asyncio
 import math
 import time
-from collections.abc import Awaitable
+from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -16,7 +16,7 @@ from fastapi import Request, UploadFile
 from .batcher import DeadlineExceeded, Job, MicroBatcher, QueueFull, ShuttingDown
 from .engine import Engine
 from .model_store import LoadedModel
-from .pipeline import plan_pair, prepare, restore
+from .pipeline import Plan, Prepared, plan_arrays, plan_pair, prepare, prepare_arrays, restore
 from .problems import Problem
 from .settings import Settings
 
@@ -31,52 +31,87 @@ class PairRequest:
     max_side: int | None
     scale: float | None
     timeout_ms: str | None
+    needs_confidence: bool = False
 
 
 @dataclass
 class InferenceResult:
     model: LoadedModel
     disparity: np.ndarray  # (H, W) float32 pixels at the request's resolution
+    confidence: np.ndarray | None  # (H, W) float32 in [0, 1], None if the model has no confidence output
     timings: dict[str, float]  # seconds: decode, queue, infer
     started: float  # perf_counter() when the route began
     deadline: float  # time.monotonic() seconds
 
 
-async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settings: Settings) -> InferenceResult:
-    started = time.perf_counter()
+def resolve_model(engine: Engine, settings: Settings, name: str | None, needs_confidence: bool) -> LoadedModel:
+    """The model a request names (or the default), refused before any work if it cannot serve it."""
     if not engine.serving:
         raise Problem("not-ready", engine.not_ready_reason(), headers={"Retry-After": "1"})
-    name = pair.model or settings.default_model
+    name = name or settings.default_model
     model = engine.models.get(name)
     if model is None or not model.warmed:
         raise Problem("unknown-model", f"no model {name!r}; available: {sorted(engine.models)}")
-    request.state.model = name
+    if needs_confidence and model.manifest.confidence_output is None:
+        raise Problem("confidence-unavailable", f"model {name!r} has no confidence output (exported before it "
+                                                "existed); leave out min_confidence or choose another model")
+    return model
+
+
+async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settings: Settings) -> InferenceResult:
+    """An encoded pair from a multipart form."""
+    started = time.perf_counter()
+    model = resolve_model(engine, settings, pair.model, pair.needs_confidence)
+    request.state.model = model.name
     await refuse_repeated_fields(request)
     deadline = request.state.arrived + budget_ms(settings.request_timeout_ms, pair.timeout_ms) / 1000.0
     left_bytes, right_bytes = await pair.left.read(), await pair.right.read()
-    loop = asyncio.get_running_loop()
     m = model.manifest
     plan = plan_pair(left_bytes, right_bytes, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
                      divisor=m.divisor, max_side=pair.max_side, scale=pair.scale,
                      max_work_pixels=settings.max_work_pixels)
+    return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare(
+        left_bytes, right_bytes, plan, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
+        max_jpeg_scans=settings.max_jpeg_scans, divisor=m.divisor, value_range=m.value_range))
+
+
+async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, model_name: str | None,
+                       engine: Engine, settings: Settings, timeout_ms: str | None = None) -> InferenceResult:
+    """A decoded pair ((H, W) or (H, W, 3) uint8), as the Open Inference Protocol sends it."""
+    started = time.perf_counter()
+    model = resolve_model(engine, settings, model_name, False)
+    request.state.model = model.name
+    deadline = request.state.arrived + budget_ms(settings.request_timeout_ms, timeout_ms) / 1000.0
+    m = model.manifest
+    plan = plan_arrays(left, right, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
+                       divisor=m.divisor, max_side=None, scale=None, max_work_pixels=settings.max_work_pixels)
+    return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare_arrays(
+        left, right, plan, divisor=m.divisor, value_range=m.value_range))
+
+
+async def run_planned(request: Request, engine: Engine, model: LoadedModel, plan: Plan, deadline: float,
+                      started: float, make_inputs: Callable[[], Prepared]) -> InferenceResult:
+    """Admit by the plan's cost, make the inputs on the codec pool, queue, wait, restore."""
+    loop = asyncio.get_running_loop()
+    name = model.name
     reservation = engine.admission[name].reserve(plan.pixels)
     try:
-        prep = await until(deadline, "decoding", loop.run_in_executor(engine.codec_pool, lambda: prepare(
-            left_bytes, right_bytes, plan, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
-            max_jpeg_scans=settings.max_jpeg_scans, divisor=m.divisor, value_range=m.value_range)))
+        prep = await until(deadline, "decoding", loop.run_in_executor(engine.codec_pool, make_inputs))
         job = Job(prep.left, prep.right, deadline, loop.create_future())
         batcher = engine.batchers[name]
         try:
             batcher.submit(job)
         except QueueFull as e:
-            raise Problem("queue-full", str(e), headers={"Retry-After": str(settings.retry_after_s)}) from None
-        disp_padded = await await_job(request, batcher, job)
-        disp = await until(deadline, "restoring", loop.run_in_executor(engine.codec_pool, restore, disp_padded, prep))
+            retry = str(engine.settings.retry_after_s)
+            raise Problem("queue-full", str(e), headers={"Retry-After": retry}) from None
+        outputs_padded = await await_job(request, batcher, job)
+        disp, conf = await until(deadline, "restoring",
+                                 loop.run_in_executor(engine.codec_pool, restore, outputs_padded, prep))
     finally:
         reservation.release()
     timings = {"decode": prep.decode_s, "queue": (job.started or job.enqueued) - job.enqueued,
                "infer": job.infer_seconds}
-    return InferenceResult(model, disp, timings, started, deadline)
+    return InferenceResult(model, disp, conf, timings, started, deadline)
 
 
 def budget_ms(default_ms: float, header: str | None) -> float:

@@ -37,7 +37,8 @@ class LoadedModel:
         return self.providers_active[:1] != self.providers_requested[:1]
 
     def run(self, left: np.ndarray, right: np.ndarray, control: object = None) -> np.ndarray:
-        """(B, 3, H, W) float32 pairs -> (B, H, W) disparity. Called from the inference thread.
+        """(B, 3, H, W) float32 pairs -> (B, K, H, W): disparity, then confidence where the model has
+        it (K = len(manifest.output_names)). Called from the inference thread.
 
         ``control`` (an onnxruntime RunOptions from ``new_run_options``) lets another thread stop
         the run. A batch bigger than anything seen in warm-up shrinks the memory arena afterwards,
@@ -49,7 +50,8 @@ class LoadedModel:
         if left.shape[0] * left.shape[2] * left.shape[3] > self.warm_pixels:
             opts = opts or ort.RunOptions()
             opts.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
-        return self.session.run([self.manifest.output["name"]], {names[0]: left, names[1]: right}, opts)[0]
+        outs = self.session.run(self.manifest.output_names, {names[0]: left, names[1]: right}, opts)
+        return np.stack(outs, axis=1)
 
     @staticmethod
     def new_run_options() -> object:
@@ -64,6 +66,7 @@ class LoadedModel:
             "divisor": m.divisor, "parameters": m.parameters, "opset": m.opset,
             "providers": self.providers_active, "providers_requested": self.providers_requested,
             "provider_fallback": self.fallback, "ready": self.warmed, "metrics": m.metrics,
+            "outputs": m.output_names,
             "training": m.training,
         }
 

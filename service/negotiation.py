@@ -5,6 +5,7 @@ from __future__ import annotations
 from .problems import Problem
 
 _BY_MEDIA = {"image/png": "png16", "application/x-npy": "npy", "application/octet-stream": "npy",
+             "application/x-npz": "npz",
              "image/*": "png16", "*/*": "png16", "application/*": "npy"}
 
 
@@ -27,5 +28,5 @@ def choose_format(explicit: str | None, accept: str | None) -> str:
         if fmt and q > 0 and (best is None or (q, -order) > (best[0], best[1])):
             best = (q, -order, fmt)
     if best is None:
-        raise Problem("not-acceptable", f"cannot produce {accept!r}; use image/png or application/x-npy")
+        raise Problem("not-acceptable", f"cannot produce {accept!r}; use image/png, application/x-npy or application/x-npz")
     return best[2]

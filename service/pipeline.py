@@ -45,14 +45,31 @@ class Prepared:
 
 def plan_pair(left_bytes: bytes, right_bytes: bytes, *, max_pixels: int, max_side_limit: int, divisor: int,
               max_side: int | None, scale: float | None, max_work_pixels: int) -> Plan:
-    """Sizes from the headers; the working resolution: ``max_side`` / ``scale`` if asked, and
-    never above ``max_work_pixels`` (bigger pairs are downscaled: bounded time and memory, and
-    their disparities would exceed the model's range anyway)."""
+    """Sizes from the headers, then :func:`plan_size`."""
     _, lw, lh = read_header(left_bytes, "left", max_pixels, max_side_limit)
     _, rw, rh = read_header(right_bytes, "right", max_pixels, max_side_limit)
     if (lh, lw) != (rh, rw):
         raise Problem("shape-mismatch", f"left is {lw}x{lh}, right is {rw}x{rh} (width x height)")
-    h, w = lh, lw
+    return plan_size(lh, lw, divisor=divisor, max_side=max_side, scale=scale, max_work_pixels=max_work_pixels)
+
+
+def plan_arrays(left: np.ndarray, right: np.ndarray, *, max_pixels: int, max_side_limit: int, divisor: int,
+                max_side: int | None, scale: float | None, max_work_pixels: int) -> Plan:
+    """The same plan for images that arrive decoded (Open Inference Protocol tensors), under the
+    same pixel caps as encoded ones."""
+    if left.shape != right.shape:
+        raise Problem("shape-mismatch", f"left is {list(left.shape)}, right is {list(right.shape)}")
+    h, w = left.shape[:2]
+    if h * w > max_pixels or max(h, w) > max_side_limit:
+        raise Problem("image-too-large", f"{w}x{h} = {w * h} pixels; the limit is {max_pixels} pixels and "
+                                         f"{max_side_limit} per side")
+    return plan_size(h, w, divisor=divisor, max_side=max_side, scale=scale, max_work_pixels=max_work_pixels)
+
+
+def plan_size(h: int, w: int, *, divisor: int, max_side: int | None, scale: float | None, max_work_pixels: int) -> Plan:
+    """The working resolution: ``max_side`` / ``scale`` if asked, and never above
+    ``max_work_pixels`` (bigger pairs are downscaled: bounded time and memory, and their
+    disparities would exceed the model's range anyway)."""
     factor = 1.0
     if max_side is not None and max(h, w) > max_side:
         factor = max_side / max(h, w)
@@ -65,10 +82,17 @@ def plan_pair(left_bytes: bytes, right_bytes: bytes, *, max_pixels: int, max_sid
 
 def prepare(left_bytes: bytes, right_bytes: bytes, plan: Plan, *, max_pixels: int, max_side_limit: int,
             max_jpeg_scans: int, divisor: int, value_range: tuple[float, float]) -> Prepared:
-    """Decode, resize to the plan's working size, scale to the model's value range, pad."""
+    """Decode, then :func:`prepare_arrays`."""
     t0 = time.perf_counter()
     left = decode_image(left_bytes, "left", max_pixels, max_side_limit, max_jpeg_scans)
     right = decode_image(right_bytes, "right", max_pixels, max_side_limit, max_jpeg_scans)
+    return prepare_arrays(left, right, plan, divisor=divisor, value_range=value_range, started=t0)
+
+
+def prepare_arrays(left: np.ndarray, right: np.ndarray, plan: Plan, *, divisor: int, value_range: tuple[float, float],
+                   started: float | None = None) -> Prepared:
+    """Resize to the plan's working size, scale to the model's value range, pad."""
+    t0 = time.perf_counter() if started is None else started
     if plan.work != plan.size:
         left = cv2.resize(left, (plan.work[1], plan.work[0]), interpolation=cv2.INTER_AREA)
         right = cv2.resize(right, (plan.work[1], plan.work[0]), interpolation=cv2.INTER_AREA)
@@ -76,12 +100,16 @@ def prepare(left_bytes: bytes, right_bytes: bytes, plan: Plan, *, max_pixels: in
     return Prepared(lt, rt, plan.size, plan.work, time.perf_counter() - t0)
 
 
-def restore(disp_padded: np.ndarray, prep: Prepared) -> np.ndarray:
-    """Crop the padding; if the pair was downsampled, upsample and rescale the disparity so it
-    is in pixels of the request's resolution."""
+def restore(outputs_padded: np.ndarray, prep: Prepared) -> tuple[np.ndarray, np.ndarray | None]:
+    """(K, H', W') model outputs -> (disparity, confidence or None) at the request's size: crop the
+    padding; if the pair was downsampled, upsample both, and rescale the disparity so it is in
+    pixels of the request's resolution (confidence is a probability: not rescaled)."""
     h, w = prep.work
-    disp = disp_padded[:h, :w]
+    maps = [outputs_padded[k, :h, :w] for k in range(outputs_padded.shape[0])]
     if prep.resized:
         H, W = prep.size
-        disp = cv2.resize(disp, (W, H), interpolation=cv2.INTER_LINEAR) * np.float32(W / w)
-    return np.ascontiguousarray(disp, dtype=np.float32)
+        maps = [cv2.resize(m, (W, H), interpolation=cv2.INTER_LINEAR) for m in maps]
+        maps[0] = maps[0] * np.float32(W / w)
+    disp = np.ascontiguousarray(maps[0], dtype=np.float32)
+    conf = np.ascontiguousarray(np.clip(maps[1], 0.0, 1.0), dtype=np.float32) if len(maps) > 1 else None
+    return disp, conf

@@ -21,6 +21,7 @@ PROBLEMS: dict[str, tuple[int, str]] = {
     "missing-field": (422, "A required field is missing"),
     "invalid-parameter": (422, "A parameter is invalid"),
     "shape-mismatch": (422, "Left and right images differ in size"),
+    "confidence-unavailable": (422, "The model has no confidence output"),
     "internal-error": (500, "Internal error"),
     "not-ready": (503, "Service not ready"),
     "queue-full": (503, "Too many queued requests"),

@@ -86,3 +86,52 @@ def client(settings_factory):
 
     with TestClient(create_app(settings_factory())) as c:
         yield c
+
+
+def free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def wait_ready(port: int, proc, timeout: float = 90.0) -> None:
+    import time
+
+    import httpx
+
+    t_end = time.monotonic() + timeout
+    while time.monotonic() < t_end:
+        if proc.poll() is not None:
+            raise AssertionError(f"server exited early: {proc.stdout.read() if proc.stdout else ''}")
+        try:
+            if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
+                return
+        except httpx.TransportError:
+            pass
+        time.sleep(0.2)
+    raise AssertionError("server never became ready")
+
+
+@pytest.fixture(scope="session")
+def live_server(model_store):
+    """A real `dbstereo serve` (uvicorn) on a loopback port, serving the test store; its URL."""
+    import os
+    import subprocess
+    import sys
+
+    port = free_port()
+    env = {**os.environ, "DBSTEREO_MODEL_STORE": str(model_store), "DBSTEREO_HOST": "127.0.0.1",
+           "DBSTEREO_PORT": str(port), "DBSTEREO_WARMUP_SHAPES": '["64x96"]', "DBSTEREO_INTRA_OP_THREADS": "2"}
+    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], env=env, cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_ready(port, proc)
+        yield f"http://127.0.0.1:{port}"
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=40)
+        except subprocess.TimeoutExpired:
+            proc.kill()

@@ -14,7 +14,7 @@ from dbstereo.config import PAPER_PARAMS, VARIANTS, get_variant
 from dbstereo.net.cost_volume import channel2disp, groupwise_correlation
 from dbstereo.net.model import DBStereo, count_parameters
 from dbstereo.net.refinement import warp_right_to_left
-from dbstereo.net.regression import mode_soft_argmin, soft_argmin
+from dbstereo.net.regression import mode_soft_argmin, soft_argmin, windowed_regression
 from dbstereo.training.trainer import load_init_weights, param_groups
 
 
@@ -96,6 +96,25 @@ def test_loss_adds_the_upsampler_term_when_a_refinement_follows():
     assert losses["loss"].item() == pytest.approx(0.5 * 2.5)
 
 
+def test_window_mass_is_high_for_one_peak_and_low_for_a_spread_distribution():
+    d = 48
+    sharp = torch.full((1, d, 1, 1), -10.0)
+    sharp[0, 20] = 10.0
+    flat = torch.zeros(1, d, 1, 1)
+    bimodal = torch.full((1, d, 1, 1), -10.0)
+    bimodal[0, 10] = bimodal[0, 30] = 5.0
+    masses = [windowed_regression(x, 2)[1].item() for x in (sharp, flat, bimodal)]
+    # flat: the argmax is the first candidate, so its window holds candidates 0..2 only
+    assert masses[0] > 0.999 and abs(masses[1] - 3 / d) < 1e-5 and abs(masses[2] - 0.5) < 1e-3
+    # The disparity is the windowed expectation, as the masked softmax computed it before.
+    logits = torch.randn(2, d, 3, 4, generator=torch.Generator().manual_seed(0)) * 3
+    mode = logits.argmax(dim=1, keepdim=True).float()
+    cand = torch.arange(d, dtype=torch.float32).view(1, -1, 1, 1)
+    masked = torch.where((cand - mode).abs() <= 4, logits, torch.full_like(logits, -1e4))
+    expected = (torch.softmax(masked, dim=1) * cand).sum(dim=1, keepdim=True)
+    assert torch.allclose(windowed_regression(logits, 4)[0], expected, atol=1e-4)
+
+
 def test_mode_soft_argmin_picks_a_surface_where_soft_argmin_averages_two():
     logits = torch.full((1, 48, 1, 1), -20.0)
     logits[0, 10], logits[0, 30] = 5.0, 4.9  # an edge: foreground at 10, background at 30
@@ -173,12 +192,13 @@ def test_onnx_graph_is_clean_and_dynamic(tiny_export):
     ops = {n.op_type for n in graph.node}
     assert not ops & {"ScatterND", "NonZero", "Loop", "TopK"}, ops
     assert [i.name for i in graph.input] == ["left", "right"]
-    assert [o.name for o in graph.output] == ["disparity"]
+    assert [o.name for o in graph.output] == ["disparity", "confidence"]
     dims = graph.input[0].type.tensor_type.shape.dim
     assert dims[0].dim_param and dims[2].dim_param and dims[3].dim_param
     assert dims[1].dim_value == 3
-    odims = graph.output[0].type.tensor_type.shape.dim
-    assert len(odims) == 3 and all(d.dim_param for d in odims)
+    for output in graph.output:
+        odims = output.type.tensor_type.shape.dim
+        assert len(odims) == 3 and all(d.dim_param for d in odims)
     model = onnx.load(str(out / "model.onnx"))
     assert any(o.domain in ("", "ai.onnx") and o.version == 18 for o in model.opset_import)
 
@@ -192,11 +212,14 @@ def test_onnx_parity(tiny_export, hw):
     left = torch.rand(2, 3, *hw, generator=g)
     right = torch.roll(left, shifts=-7, dims=3) * 0.9 + 0.05 * torch.rand(2, 3, *hw, generator=g)
     with torch.no_grad():
-        ref = model(left, right)["disp_final"].numpy()
-    got = sess.run(None, {"left": left.numpy(), "right": right.numpy()})[0]
-    assert got.shape == (2, *hw)
+        out_ref = model(left, right)
+    ref, ref_conf = out_ref["disp_final"].numpy(), out_ref["confidence"].numpy()
+    got, got_conf = sess.run(None, {"left": left.numpy(), "right": right.numpy()})
+    assert got.shape == got_conf.shape == (2, *hw)
     assert ref.std() > 0.5, "weights without spread would make this comparison vacuous"
     assert np.abs(got - ref).max() < 1e-3
+    assert ref_conf.std() > 1e-3 and 0 <= got_conf.min() and got_conf.max() <= 1 + 1e-6
+    assert np.abs(got_conf - ref_conf).max() < 1e-4
 
 
 @pytest.mark.slow
@@ -208,6 +231,7 @@ def test_manifest_matches_file(tiny_export):
     assert m.sha256 == sha256_of(out / "model.onnx")
     assert m.divisor == 32 and m.max_disparity == 192 and m.opset == 18
     assert m.input_names == ["left", "right"] and m.output["unit"] == "pixel"
+    assert m.output_names == ["disparity", "confidence"] and m.confidence_output["range"] == [0.0, 1.0]
     assert m.inputs[0]["value_range"] == [0.0, 1.0]
     assert m.parameters == count_parameters(DBStereo("tiny"))
 

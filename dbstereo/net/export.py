@@ -1,5 +1,6 @@
-"""ONNX export: a plain-tensor wrapper (left, right) -> disparity (B, H, W), one file, opset 18,
-dynamic batch/height/width, plus the manifest the service reads."""
+"""ONNX export: a plain-tensor wrapper (left, right) -> disparity (B, H, W) and, where the variant
+regresses in a window, confidence (B, H, W); one file, opset 18, dynamic batch/height/width, plus
+the manifest the service reads."""
 
 from __future__ import annotations
 
@@ -15,15 +16,30 @@ from .model import DIVISOR, IMAGENET_MEAN, IMAGENET_STD, DBStereo, count_paramet
 OPSET = 18
 
 
-class DisparityOnly(nn.Module):
-    """What the graph computes: the final disparity, nothing else (no dicts, no logits)."""
+CONFIDENCE_OUTPUT = {
+    "name": "confidence", "layout": "NHW", "dtype": "float32", "unit": "probability", "range": [0.0, 1.0],
+    "definition": "probability mass of the 1/4-resolution regression window around the most likely "
+                  "disparity, carried to full resolution by the context upsampler's convex weights",
+}
+
+
+def has_confidence(model: DBStereo) -> bool:
+    return model.cfg.inference_radius > 0
+
+
+class PlainOutputs(nn.Module):
+    """What the graph computes: the final disparity, and the confidence where the variant has one
+    (no dicts, no logits)."""
 
     def __init__(self, model: DBStereo) -> None:
         super().__init__()
         self.model = model
 
-    def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
-        return self.model(left, right)["disp_final"]
+    def forward(self, left: torch.Tensor, right: torch.Tensor):
+        out = self.model(left, right)
+        if "confidence" in out:
+            return out["disp_final"], out["confidence"]
+        return out["disp_final"]
 
 
 def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 512)) -> float:
@@ -31,7 +47,7 @@ def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 
     from torch.export import Dim
 
     model = model.eval()
-    wrapper = DisparityOnly(model).eval()
+    wrapper = PlainOutputs(model).eval()
     h, w = sample_hw
     x = torch.rand(2, 3, h, w)
     batch = Dim("batch", min=1, max=64)
@@ -46,7 +62,7 @@ def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 
             (x, x.clone()),
             str(path),
             input_names=["left", "right"],
-            output_names=["disparity"],
+            output_names=["disparity", "confidence"] if has_confidence(model) else ["disparity"],
             dynamic_shapes={"left": spec, "right": spec},
             opset_version=OPSET,
             dynamo=True,
@@ -87,6 +103,7 @@ def build_manifest(
             for n in ("left", "right")
         ],
         output={"name": "disparity", "layout": "NHW", "dtype": "float32", "unit": "pixel"},
+        confidence_output=dict(CONFIDENCE_OUTPUT) if has_confidence(model) else None,
         config=cfg.to_dict(),
         training=training or {"weights": "random-init"},
         metrics=metrics or {},

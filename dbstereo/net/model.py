@@ -14,7 +14,7 @@ from .cost_volume import channel2disp, groupwise_correlation, normalize_groups
 from .local_search import LocalSearch
 from .loss import distribution_loss, masked_smooth_l1, valid_mask
 from .refinement import ResidualRefinement
-from .regression import mode_soft_argmin, soft_argmin
+from .regression import soft_argmin, windowed_regression
 from .upsampling import ContextUpsampler, bilinear_upsample
 
 # Inputs are RGB in [0, 1]; ImageNet normalisation happens inside the network (and the graph).
@@ -55,8 +55,10 @@ class DBStereo(nn.Module):
 
         Returns disparities in full-resolution pixels (B, H, W): ``disp_init`` (bilinear),
         ``disp_up`` (context upsampling) and ``disp_final`` (refined, then, in eval mode, the
-        full-resolution local search where the variant has one), and ``logits``
-        (B, D, H/4, W/4) for the distribution loss.
+        full-resolution local search where the variant has one), ``logits``
+        (B, D, H/4, W/4) for the distribution loss, and in eval mode with a regression window
+        ``confidence`` (B, H, W) in [0, 1]: the window's probability mass, upsampled by the
+        context weights.
         """
         if not torch.compiler.is_exporting():
             check_input_shapes(left, right)
@@ -67,19 +69,26 @@ class DBStereo(nn.Module):
         volume = groupwise_correlation(g[:b], g[b:], self.cfg.groups, self.cfg.num_candidates)
         logits = self.aggregation(channel2disp(volume), f4[:b], f8[:b], f16[:b])
         radius = self.cfg.inference_radius
-        disp4 = soft_argmin(logits) if self.training or radius <= 0 else mode_soft_argmin(logits, radius)
+        conf4 = None
+        if self.training or radius <= 0:
+            disp4 = soft_argmin(logits)
+        else:
+            disp4, conf4 = windowed_regression(logits, radius)
         size = (left.shape[-2], left.shape[-1])
         init = bilinear_upsample(disp4, size)
-        up = self.upsampler(disp4, f4[:b], images[:b])
+        up, confidence = self.upsampler(disp4, f4[:b], images[:b], conf4)
         final = self.refinement(up, images[:b], images[b:]) if self.refinement is not None else up
         if self.search is not None and not self.training:
             final = self.search(final, left, right)
-        return {
+        out = {
             "disp_init": init.squeeze(1),
             "disp_up": up.squeeze(1),
             "disp_final": final.squeeze(1),
             "logits": logits,
         }
+        if confidence is not None:
+            out["confidence"] = confidence.squeeze(1)
+        return out
 
     def loss(
         self,

@@ -42,9 +42,16 @@ class ContextUpsampler(nn.Module):
             nn.Conv2d(8, 9, 3, padding=1),
         )
 
-    def forward(self, disp4: torch.Tensor, f4: torch.Tensor, image: torch.Tensor) -> torch.Tensor:
+    def forward(self, disp4: torch.Tensor, f4: torch.Tensor, image: torch.Tensor,
+                extra4: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(disparity (B, 1, H, W) in full-resolution pixels, ``extra4`` carried to full
+        resolution by the same convex weights (the confidence), or None)."""
         size = image.shape[-2:]
         logits = F.pixel_shuffle(self.from_features(f4), 4) + self.from_image(image)
         weights = channel_softmax(logits)
-        neighbours = F.interpolate(_neighbourhood3x3(disp4 * 4.0), size=size, mode="nearest")
-        return (weights * neighbours).sum(dim=1, keepdim=True)
+
+        def carry(x4: torch.Tensor) -> torch.Tensor:
+            neighbours = F.interpolate(_neighbourhood3x3(x4), size=size, mode="nearest")
+            return (weights * neighbours).sum(dim=1, keepdim=True)
+
+        return carry(disp4 * 4.0), (carry(extra4) if extra4 is not None else None)

@@ -1,5 +1,5 @@
-"""POST /v1/disparity and /v1/depth: parse the form, run the pair (inference.py), encode the
-answer with the format's entry of an encoder table, attach timing and identity headers."""
+"""POST /v1/disparity, /v1/depth and /v1/pointcloud: parse the form, run the pair (inference.py),
+encode the answer with the format's entry of an encoder table, attach timing and identity headers."""
 
 from __future__ import annotations
 
@@ -8,96 +8,218 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Annotated, Literal
+from typing import Annotated, Literal, TypeVar
 
 import numpy as np
 from fastapi import APIRouter, File, Form, Header, Request, UploadFile
 from fastapi.responses import Response
 
-from ..codecs import depth_from_disparity, encode_depth_png, encode_disparity_png, encode_npy
+from ..codecs import decode_image, depth_from_disparity, encode_depth_png, encode_disparity_png, encode_npy
 from ..deps import EngineDep, SettingsDep
 from ..engine import Engine
-from ..inference import PairRequest, infer_pair, until
+from ..inference import InferenceResult, PairRequest, infer_pair, until
 from ..negotiation import choose_format
+from ..outputs import encode_color_png, encode_npz, encode_ply, mask_low_confidence, points_from_disparity, q_matrix, rgb8
 from ..problems import Problem
-from ..schema import INFER_RESPONSES
+from ..schema import BINARY, INFER_RESPONSES
 from ..settings import Settings
 
 router = APIRouter(tags=["inference"])
 
-MEDIA = {"png16": "image/png", "npy": "application/x-npy"}
+MEDIA = {"png16": "image/png", "npy": "application/x-npy", "npz": "application/x-npz", "color": "image/png"}
 
 LeftFile = Annotated[UploadFile, File(description="Left image")]
 RightFile = Annotated[UploadFile, File(description="Right image, same size")]
 ModelField = Annotated[str | None, Form(description="Model name; the default model if omitted")]
-FormatField = Annotated[Literal["png16", "npy"] | None, Form(description="Response format; overrides Accept")]
+FormatField = Annotated[Literal["png16", "npy", "npz", "color"] | None,
+                        Form(description="Response format; overrides Accept (color: only by this field)")]
+DepthFormatField = Annotated[Literal["png16", "npy", "npz"] | None, Form(description="Response format; overrides Accept")]
 MaxSideField = Annotated[int | None, Form(ge=32, description="Downsample so the longer side is at most this; "
                                                             "the result comes back at the input resolution")]
 ScaleField = Annotated[float | None, Form(gt=0, le=1, allow_inf_nan=False,
                                           description="Downsample by this factor (0 < scale <= 1)")]
+MinConfidenceField = Annotated[float | None, Form(ge=0, le=1, allow_inf_nan=False,
+                                                  description="Pixels whose confidence is below this are invalid "
+                                                              "(0 in PNG, NaN in NPY/NPZ, left out of point clouds)")]
+ColorMinField = Annotated[float | None, Form(allow_inf_nan=False, description="format=color: disparity shown "
+                                                                               "darkest (default 0)")]
+ColorMaxField = Annotated[float | None, Form(allow_inf_nan=False, description="format=color: disparity shown "
+                                                                               "brightest (default the model's range)")]
 TimeoutHeader = Annotated[str | None, Header(alias="X-Request-Timeout-Ms",
                                              description="Shortens the request deadline (milliseconds)")]
+
+
+@dataclass(frozen=True)
+class Maps:
+    """A result's arrays at the request's size, low-confidence pixels already invalid."""
+
+    disparity: np.ndarray
+    confidence: np.ndarray | None
+    max_disparity: float
 
 
 @dataclass(frozen=True)
 class Encoding:
     """How one response format is written: the bytes, and the headers that say how to read them."""
 
-    encode: Callable[[np.ndarray], bytes]
+    encode: Callable[[Maps], bytes]
     headers: dict[str, str]
 
 
-DISPARITY = {"png16": Encoding(encode_disparity_png, {"X-Disparity-Scale": "256"}),
-             "npy": Encoding(encode_npy, {"X-Disparity-Unit": "pixel"})}
-DEPTH = {"png16": Encoding(encode_depth_png, {"X-Depth-Unit": "millimetre", "X-Depth-Scale": "0.001"}),
-         "npy": Encoding(encode_npy, {"X-Depth-Unit": "metre"})}
+def _npz(maps: Maps, **extra: np.ndarray) -> bytes:
+    arrays = {"disparity": maps.disparity, **({"confidence": maps.confidence} if maps.confidence is not None else {})}
+    return encode_npz({**arrays, **extra})
+
+
+def disparity_table(color_min: float | None, color_max: float | None) -> dict[str, Encoding]:
+    return {
+        "png16": Encoding(lambda m: encode_disparity_png(m.disparity), {"X-Disparity-Scale": "256"}),
+        "npy": Encoding(lambda m: encode_npy(m.disparity), {"X-Disparity-Unit": "pixel"}),
+        "npz": Encoding(_npz, {"X-Disparity-Unit": "pixel"}),
+        "color": Encoding(lambda m: encode_color_png(m.disparity, color_min if color_min is not None else 0.0,
+                                                     color_max if color_max is not None else m.max_disparity),
+                          {"X-Color-Map": "turbo"}),
+    }
+
+
+def depth_table(to_depth: Callable[[np.ndarray], np.ndarray]) -> dict[str, Encoding]:
+    return {
+        "png16": Encoding(lambda m: encode_depth_png(to_depth(m.disparity)),
+                          {"X-Depth-Unit": "millimetre", "X-Depth-Scale": "0.001"}),
+        "npy": Encoding(lambda m: encode_npy(to_depth(m.disparity)), {"X-Depth-Unit": "metre"}),
+        "npz": Encoding(lambda m: _npz(m, depth=to_depth(m.disparity)), {"X-Depth-Unit": "metre"}),
+    }
+
+
+def maps_of(result: InferenceResult, min_confidence: float | None) -> Maps:
+    return Maps(mask_low_confidence(result.disparity, result.confidence, min_confidence), result.confidence,
+                float(result.model.manifest.max_disparity))
+
+
+def response_headers(result: InferenceResult, encode_s: float, extra: dict[str, str]) -> dict[str, str]:
+    timings = {**result.timings, "encode": encode_s, "total": time.perf_counter() - result.started}
+    return {"Server-Timing": ", ".join(f"{k};dur={v * 1000:.1f}" for k, v in timings.items()),
+            "X-Model-Name": result.model.name, "X-Model-Version": result.model.manifest.version, **extra}
+
+
+T = TypeVar("T")
+
+
+async def encode_on_pool(result: InferenceResult, engine: Engine, work: Callable[[], T]) -> tuple[T, float]:
+    t0 = time.perf_counter()
+    body = await until(result.deadline, "encoding", asyncio.get_running_loop().run_in_executor(engine.codec_pool, work))
+    return body, time.perf_counter() - t0
 
 
 async def serve_pair(request: Request, pair: PairRequest, fmt_field: str | None, table: dict[str, Encoding],
-                     engine: Engine, settings: Settings, to_output: Callable[[np.ndarray], np.ndarray] | None = None,
+                     engine: Engine, settings: Settings, min_confidence: float | None = None,
                      extra_headers: dict[str, str] | None = None) -> Response:
-    """Negotiate, infer, convert and encode on the codec pool, attach the timing/identity headers."""
+    """Negotiate, infer, mask, convert and encode on the codec pool, attach the timing/identity headers."""
     fmt = choose_format(fmt_field, request.headers.get("accept"))
+    if fmt not in table:
+        raise Problem("not-acceptable", f"format {fmt!r} is not offered here; use one of {sorted(table)}")
     result = await infer_pair(request, pair, engine, settings)
     encoding = table[fmt]
-
-    def encode() -> bytes:
-        out = to_output(result.disparity) if to_output else result.disparity
-        return encoding.encode(out)
-
-    t0 = time.perf_counter()
-    body = await until(result.deadline, "encoding", asyncio.get_running_loop().run_in_executor(engine.codec_pool,
-                                                                                               encode))
-    timings = {**result.timings, "encode": time.perf_counter() - t0, "total": time.perf_counter() - result.started}
-    headers = {"Server-Timing": ", ".join(f"{k};dur={v * 1000:.1f}" for k, v in timings.items()),
-               "X-Model-Name": result.model.name, "X-Model-Version": result.model.manifest.version,
-               **encoding.headers, **(extra_headers or {})}
-    return Response(body, media_type=MEDIA[fmt], headers=headers)
+    body, encode_s = await encode_on_pool(result, engine, lambda: encoding.encode(maps_of(result, min_confidence)))
+    extra = {**encoding.headers, **(extra_headers or {})}
+    if min_confidence is not None:
+        extra["X-Min-Confidence"] = str(min_confidence)
+    return Response(body, media_type=MEDIA[fmt], headers=response_headers(result, encode_s, extra))
 
 
 @router.post("/v1/disparity", response_class=Response, responses=INFER_RESPONSES,
              summary="Dense disparity of a rectified pair (left view, pixels)")
 async def disparity(request: Request, engine: EngineDep, settings: SettingsDep, left: LeftFile, right: RightFile,
                     model: ModelField = None, format: FormatField = None, max_side: MaxSideField = None,
-                    scale: ScaleField = None, timeout_ms: TimeoutHeader = None) -> Response:
-    pair = PairRequest(left, right, model, max_side, scale, timeout_ms)
-    return await serve_pair(request, pair, format, DISPARITY, engine, settings)
+                    scale: ScaleField = None, min_confidence: MinConfidenceField = None,
+                    color_min: ColorMinField = None, color_max: ColorMaxField = None,
+                    timeout_ms: TimeoutHeader = None) -> Response:
+    pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None)
+    return await serve_pair(request, pair, format, disparity_table(color_min, color_max), engine, settings,
+                            min_confidence)
+
+
+FxField = Annotated[float, Form(gt=0, allow_inf_nan=False, description="Focal length in pixels (at the input size)")]
+BaselineField = Annotated[float, Form(gt=0, allow_inf_nan=False, description="Baseline in metres")]
+DoffsField = Annotated[float, Form(allow_inf_nan=False, description="x-difference of principal points (px)")]
 
 
 @router.post("/v1/depth", response_class=Response, responses=INFER_RESPONSES,
              summary="Metric depth of a rectified pair: Z = fx * baseline / (d + doffs)")
 async def depth(request: Request, engine: EngineDep, settings: SettingsDep, left: LeftFile, right: RightFile,
-                fx: Annotated[float, Form(gt=0, allow_inf_nan=False,
-                                          description="Focal length in pixels (at the input size)")],
-                baseline: Annotated[float, Form(gt=0, allow_inf_nan=False, description="Baseline in metres")],
-                doffs: Annotated[float, Form(allow_inf_nan=False,
-                                             description="x-difference of principal points (px)")] = 0.0,
-                model: ModelField = None, format: FormatField = None, max_side: MaxSideField = None,
-                scale: ScaleField = None, timeout_ms: TimeoutHeader = None) -> Response:
+                fx: FxField, baseline: BaselineField, doffs: DoffsField = 0.0,
+                model: ModelField = None, format: DepthFormatField = None, max_side: MaxSideField = None,
+                scale: ScaleField = None, min_confidence: MinConfidenceField = None,
+                timeout_ms: TimeoutHeader = None) -> Response:
     if not math.isfinite(fx * baseline):
         raise Problem("invalid-parameter", f"fx * baseline = {fx!r} * {baseline!r} is not a finite number")
-    pair = PairRequest(left, right, model, max_side, scale, timeout_ms)
+    pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None)
     min_disp = settings.min_depth_disparity
-    return await serve_pair(request, pair, format, DEPTH, engine, settings,
-                            to_output=lambda d: depth_from_disparity(d, fx, baseline, doffs, min_disp),
+    table = depth_table(lambda d: depth_from_disparity(d, fx, baseline, doffs, min_disp))
+    return await serve_pair(request, pair, format, table, engine, settings, min_confidence,
                             extra_headers={"X-Min-Disparity": str(min_disp)})
+
+
+def parse_q(text: str) -> np.ndarray:
+    """OpenCV's 4x4 Q (stereoRectify) as 16 numbers, row-major, separated by commas or spaces."""
+    try:
+        values = [float(v) for v in text.replace(",", " ").split()]
+    except ValueError:
+        raise Problem("invalid-parameter", "Q must be 16 numbers separated by commas or spaces") from None
+    if len(values) != 16 or not all(math.isfinite(v) for v in values):
+        raise Problem("invalid-parameter", f"Q must be 16 finite numbers; got {len(values)}")
+    return np.array(values).reshape(4, 4)
+
+
+PLY_RESPONSES = {**INFER_RESPONSES, 200: {"content": {"application/x-ply": BINARY},
+                                          "description": "Binary little-endian PLY: float x, y, z in metres, "
+                                                         "uchar red, green, blue from the left image",
+                                          "headers": {**INFER_RESPONSES[200]["headers"],
+                                                      "X-Point-Count": {"schema": {"type": "integer"}}}}}
+
+
+@router.post("/v1/pointcloud", response_class=Response, responses=PLY_RESPONSES,
+             summary="3D points of a rectified pair (binary PLY, metres, left camera frame)")
+async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep, left: LeftFile, right: RightFile,
+                     fx: Annotated[float | None, Form(gt=0, allow_inf_nan=False,
+                                                      description="Focal length x (px); with cx, cy, baseline, "
+                                                                  "or give Q")] = None,
+                     fy: Annotated[float | None, Form(gt=0, allow_inf_nan=False,
+                                                      description="Focal length y (px); default fx")] = None,
+                     cx: Annotated[float | None, Form(allow_inf_nan=False, description="Principal point x (px)")] = None,
+                     cy: Annotated[float | None, Form(allow_inf_nan=False, description="Principal point y (px)")] = None,
+                     baseline: Annotated[float | None, Form(gt=0, allow_inf_nan=False,
+                                                            description="Baseline in metres")] = None,
+                     doffs: DoffsField = 0.0,
+                     Q: Annotated[str | None, Form(description="OpenCV's 4x4 reprojection matrix, 16 numbers "
+                                                               "row-major; replaces fx, fy, cx, cy, baseline")] = None,
+                     stride: Annotated[int, Form(ge=1, le=64, description="Keep every stride-th row and column")] = 1,
+                     model: ModelField = None, max_side: MaxSideField = None, scale: ScaleField = None,
+                     min_confidence: MinConfidenceField = None, timeout_ms: TimeoutHeader = None) -> Response:
+    if Q is not None:
+        q = parse_q(Q)
+    else:
+        missing = [n for n, v in (("fx", fx), ("cx", cx), ("cy", cy), ("baseline", baseline)) if v is None]
+        if missing:
+            raise Problem("missing-field", f"give Q, or fx, cx, cy and baseline (missing: {', '.join(missing)})")
+        assert fx is not None and cx is not None and cy is not None and baseline is not None
+        q = q_matrix(fx, fy or fx, cx, cy, baseline, doffs)
+    pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None)
+    result = await infer_pair(request, pair, engine, settings)
+    await left.seek(0)
+    left_bytes = await left.read()
+
+    def encode() -> tuple[bytes, int]:
+        maps = maps_of(result, min_confidence)
+        pts, where = points_from_disparity(maps.disparity, q=q, min_disparity=settings.min_depth_disparity,
+                                           stride=stride)
+        image = rgb8(decode_image(left_bytes, "left", settings.max_pixels, settings.max_side_limit,
+                                  settings.max_jpeg_scans))
+        colors = image[where[:, 0], where[:, 1]] if image.ndim == 3 else None
+        return encode_ply(pts, colors), len(pts)
+
+    (body, count), encode_s = await encode_on_pool(result, engine, encode)
+    extra = {"X-Point-Count": str(count), "X-Min-Disparity": str(settings.min_depth_disparity)}
+    if min_confidence is not None:
+        extra["X-Min-Confidence"] = str(min_confidence)
+    return Response(body, media_type="application/x-ply", headers=response_headers(result, encode_s, extra))

@@ -35,8 +35,9 @@ async def oip_model(name: str, engine: EngineDep) -> dict:
     man = m.manifest
     return {
         "name": man.name, "versions": [man.version], "platform": "onnxruntime_onnx",
-        "inputs": [{"name": i["name"], "datatype": "FP32", "shape": [-1, 3, -1, -1]} for i in man.inputs],
-        "outputs": [{"name": man.output["name"], "datatype": "FP32", "shape": [-1, -1, -1]}],
+        # The contract of POST /v2/models/{name}/infer (RGB bytes in, maps out), not the ONNX graph's.
+        "inputs": [{"name": i["name"], "datatype": "UINT8", "shape": [-1, -1, 3]} for i in man.inputs],
+        "outputs": [{"name": n, "datatype": "FP32", "shape": [-1, -1]} for n in man.output_names],
         "parameters": {"providers": m.providers_active, "providers_requested": m.providers_requested,
                        "provider_fallback": m.fallback, "divisor": man.divisor,
                        "max_disparity": man.max_disparity, "variant": man.variant},

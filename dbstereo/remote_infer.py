@@ -1,0 +1,117 @@
+"""``dbstereo infer``: one pair, or a folder of pairs, through a running service (the client in
+client.py), with bounded parallel jobs, a progress bar and a summary of what failed. Torch-free."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import threading
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from pathlib import Path
+
+from .client import StereoClient, StereoError
+
+EXT = {"png16": ".png", "npy": ".npy", "npz": ".npz", "color": ".png"}
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
+
+
+def find_pairs(folder: Path) -> list[tuple[str, Path, Path]]:
+    """(name, left, right) in a folder, in any of three layouts: ``left/`` and ``right/`` with the
+    same file names; ``NAME_left.*`` beside ``NAME_right.*``; Middlebury's ``NAME/im0.png`` and
+    ``NAME/im1.png``."""
+    pairs: list[tuple[str, Path, Path]] = []
+    if (folder / "left").is_dir() and (folder / "right").is_dir():
+        for lp in sorted((folder / "left").iterdir()):
+            rp = folder / "right" / lp.name
+            if lp.suffix.lower() in IMAGE_SUFFIXES and rp.exists():
+                pairs.append((lp.stem, lp, rp))
+    for lp in sorted(folder.glob("*_left.*")):
+        rp = lp.with_name(lp.name.replace("_left.", "_right."))
+        if lp.suffix.lower() in IMAGE_SUFFIXES and rp.exists():
+            pairs.append((lp.name.split("_left.")[0], lp, rp))
+    for lp in sorted(folder.glob("*/im0.png")):
+        rp = lp.with_name("im1.png")
+        if rp.exists():
+            pairs.append((lp.parent.name, lp, rp))
+    return pairs
+
+
+class Progress:
+    """A one-line text bar on stderr: done/total and failures so far."""
+
+    def __init__(self, total: int, width: int = 30) -> None:
+        self.total, self.width, self.done, self.failed = total, width, 0, 0
+        self._lock = threading.Lock()
+
+    def step(self, ok: bool) -> None:
+        with self._lock:
+            self.done += 1
+            self.failed += 0 if ok else 1
+            filled = self.width * self.done // max(self.total, 1)
+            sys.stderr.write(f"\r[{'#' * filled}{'.' * (self.width - filled)}] {self.done}/{self.total}"
+                             f"  failed {self.failed}")
+            if self.done == self.total:
+                sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def _fields(args: argparse.Namespace) -> dict:
+    return {k: v for k, v in {"format": args.format, "model": args.model, "min_confidence": args.min_confidence,
+                              "max_side": args.max_side}.items() if v is not None}
+
+
+def run(args: argparse.Namespace) -> int:
+    route = "/v1/disparity"
+    with StereoClient(args.url, timeout=args.timeout, retries=args.retries) as client:
+        if args.pairs is None:
+            if args.left is None or args.right is None:
+                raise SystemExit("give LEFT RIGHT, or --pairs DIR")
+            try:
+                body = client.raw(route, Path(args.left), Path(args.right), **_fields(args))
+            except StereoError as e:
+                print(f"error: {e}", file=sys.stderr)
+                return 1
+            Path(args.output).write_bytes(body)
+            return 0
+        pairs = find_pairs(Path(args.pairs))
+        if not pairs:
+            print(f"no pairs in {args.pairs} (left/ + right/, NAME_left.* + NAME_right.*, or NAME/im0.png + "
+                  "im1.png)", file=sys.stderr)
+            return 1
+        out = Path(args.output)
+        out.mkdir(parents=True, exist_ok=True)
+        progress = Progress(len(pairs))
+        failures: dict[str, str] = {}
+
+        def one(name: str, lp: Path, rp: Path) -> None:
+            body = client.raw(route, lp, rp, **_fields(args))
+            (out / f"{name}{EXT[args.format or 'png16']}").write_bytes(body)
+
+        with ThreadPoolExecutor(max_workers=args.jobs) as pool:
+            futures = {pool.submit(one, *p): p[0] for p in pairs}
+            for fut in as_completed(futures):
+                err = fut.exception()
+                if err is not None:
+                    failures[futures[fut]] = str(err)
+                progress.step(err is None)
+        print(f"{len(pairs) - len(failures)} of {len(pairs)} pairs written to {out}")
+        for name, why in sorted(failures.items()):
+            print(f"  failed {name}: {why}")
+        return 1 if failures else 0
+
+
+def add_parser(sub) -> None:
+    q = sub.add_parser("infer", help="disparity of a pair or a folder of pairs from a running service")
+    q.add_argument("left", nargs="?")
+    q.add_argument("right", nargs="?")
+    q.add_argument("--pairs", help="folder of pairs instead of LEFT RIGHT")
+    q.add_argument("-o", "--output", required=True, help="output file (one pair) or folder (--pairs)")
+    q.add_argument("--url", default="http://127.0.0.1:8000")
+    q.add_argument("--format", choices=sorted(EXT), help="png16 (default), npy, npz or color")
+    q.add_argument("--model")
+    q.add_argument("--min-confidence", dest="min_confidence", type=float)
+    q.add_argument("--max-side", dest="max_side", type=int)
+    q.add_argument("--jobs", type=int, default=2, help="pairs in flight at once (--pairs)")
+    q.add_argument("--timeout", type=float, default=30.0, help="per-request deadline, seconds")
+    q.add_argument("--retries", type=int, default=3, help="retries of 503 and refused connections")
+    q.set_defaults(func=run)

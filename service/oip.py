@@ -1,0 +1,158 @@
+"""The Open Inference Protocol's (KServe v2, Triton) inference request and response, with the
+binary tensor data extension: parsing into numpy arrays and writing answers. No routing here.
+
+A request is JSON, or, with an ``Inference-Header-Content-Length: N`` header, N bytes of JSON
+followed by the raw tensors of the inputs that declare ``parameters.binary_data_size``, in input
+order. The answer mirrors it: outputs asked for with ``binary_data`` (or every output with
+``binary_data_output``) come as raw little-endian bytes after the JSON header.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+INPUTS = ("left", "right")
+HEADER_LENGTH = "inference-header-content-length"
+
+
+class ProtocolError(ValueError):
+    """A request the protocol (or our model's contract) does not allow: 400 {"error": ...}."""
+
+
+@dataclass
+class InferRequest:
+    id: str | None
+    left: np.ndarray  # (H, W) or (H, W, 3) uint8
+    right: np.ndarray
+    outputs: list[str]  # names, in the order asked
+    binary: dict[str, bool] = field(default_factory=dict)  # output name -> raw bytes in the answer
+
+
+def _json(body: bytes, header_length: str | None) -> tuple[dict, bytes]:
+    if header_length is None:
+        head, rest = body, b""
+    else:
+        try:
+            n = int(header_length)
+        except ValueError:
+            raise ProtocolError(f"Inference-Header-Content-Length {header_length!r} is not an integer") from None
+        if not 0 < n <= len(body):
+            raise ProtocolError(f"Inference-Header-Content-Length {n} is outside the body's {len(body)} bytes")
+        head, rest = body[:n], body[n:]
+    try:
+        doc = json.loads(head)
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise ProtocolError(f"the inference header is not JSON: {e}") from None
+    if not isinstance(doc, dict):
+        raise ProtocolError("the inference header must be a JSON object")
+    return doc, rest
+
+
+def _shape(spec: dict, max_pixels: int, max_side: int) -> tuple[int, ...]:
+    name = spec.get("name")
+    shape = spec.get("shape")
+    if not (isinstance(shape, list) and all(isinstance(s, int) and not isinstance(s, bool) for s in shape)):
+        raise ProtocolError(f"input {name!r}: shape must be a list of integers")
+    if not (len(shape) == 2 or (len(shape) == 3 and shape[2] == 3)):
+        raise ProtocolError(f"input {name!r}: shape must be [H, W, 3] (RGB) or [H, W]; got {shape}")
+    h, w = shape[0], shape[1]
+    if h <= 0 or w <= 0:
+        raise ProtocolError(f"input {name!r}: shape {shape} has an empty side")
+    if h * w > max_pixels or max(h, w) > max_side:
+        raise ProtocolError(f"input {name!r}: {w}x{h} = {w * h} pixels; the limit is {max_pixels} pixels "
+                            f"and {max_side} per side")
+    if spec.get("datatype") != "UINT8":
+        raise ProtocolError(f"input {name!r}: datatype must be UINT8; got {spec.get('datatype')!r}")
+    return tuple(shape)
+
+
+def parse_request(body: bytes, header_length: str | None, available_outputs: list[str], *, max_pixels: int,
+                  max_side: int) -> InferRequest:
+    """Validate shapes and sizes from the JSON first (limits before any array is built), then read
+    the tensors from the JSON ``data`` or the binary part."""
+    doc, rest = _json(body, header_length)
+    inputs = doc.get("inputs")
+    if not isinstance(inputs, list) or not all(isinstance(i, dict) for i in inputs):
+        raise ProtocolError("'inputs' must be a list of tensor objects")
+    names = [i.get("name") for i in inputs]
+    if sorted(n for n in names if isinstance(n, str)) != sorted(INPUTS) or len(names) != 2:
+        raise ProtocolError(f"inputs must be exactly 'left' and 'right'; got {names}")
+    shapes = {i["name"]: _shape(i, max_pixels, max_side) for i in inputs}
+    if shapes["left"] != shapes["right"]:
+        raise ProtocolError(f"left has shape {list(shapes['left'])}, right {list(shapes['right'])}")
+    arrays: dict[str, np.ndarray] = {}
+    offset = 0
+    for spec in inputs:
+        name, shape = spec["name"], shapes[spec["name"]]
+        count = math.prod(shape)
+        params = spec.get("parameters") or {}
+        if not isinstance(params, dict):
+            raise ProtocolError(f"input {name!r}: parameters must be an object")
+        size = params.get("binary_data_size")
+        if size is not None:
+            if size != count:
+                raise ProtocolError(f"input {name!r}: binary_data_size {size} is not {count} (the shape's UINT8 count)")
+            if offset + count > len(rest):
+                raise ProtocolError(f"input {name!r}: the body holds {len(rest) - offset} binary bytes, "
+                                    f"{count} needed")
+            arrays[name] = np.frombuffer(rest, np.uint8, count, offset).reshape(shape)
+            offset += count
+        else:
+            data = spec.get("data")
+            if data is None:
+                raise ProtocolError(f"input {name!r} has neither 'data' nor parameters.binary_data_size")
+            try:
+                flat = np.asarray(data, dtype=np.int64).reshape(-1)
+            except (ValueError, TypeError, OverflowError):
+                raise ProtocolError(f"input {name!r}: 'data' must be integers") from None
+            if flat.size != count:
+                raise ProtocolError(f"input {name!r}: {flat.size} values for shape {list(shape)} ({count})")
+            if flat.size and (flat.min() < 0 or flat.max() > 255):
+                raise ProtocolError(f"input {name!r}: UINT8 values must lie in 0..255")
+            arrays[name] = flat.astype(np.uint8).reshape(shape)
+    if offset != len(rest):
+        raise ProtocolError(f"{len(rest) - offset} binary bytes after the last declared tensor")
+
+    default_binary = bool((doc.get("parameters") or {}).get("binary_data_output", False))
+    requested = doc.get("outputs")
+    if requested is None:
+        outputs, binary = list(available_outputs), {n: default_binary for n in available_outputs}
+    else:
+        if not isinstance(requested, list) or not all(isinstance(o, dict) for o in requested):
+            raise ProtocolError("'outputs' must be a list of objects")
+        outputs, binary = [], {}
+        for o in requested:
+            name = o.get("name")
+            if name not in available_outputs:
+                raise ProtocolError(f"unknown output {name!r}; this model has {available_outputs}")
+            outputs.append(name)
+            binary[name] = bool((o.get("parameters") or {}).get("binary_data", default_binary))
+    rid = doc.get("id")
+    return InferRequest(rid if isinstance(rid, str) else None, arrays["left"], arrays["right"], outputs, binary)
+
+
+def write_response(req: InferRequest, model: str, version: str, tensors: dict[str, np.ndarray]
+                   ) -> tuple[bytes, dict[str, str], str]:
+    """(body, headers, media type) of the answer: FP32 tensors, binary where asked."""
+    outs, blobs = [], []
+    for name in req.outputs:
+        arr = np.ascontiguousarray(tensors[name], dtype="<f4")
+        entry: dict = {"name": name, "datatype": "FP32", "shape": list(arr.shape)}
+        if req.binary.get(name):
+            raw = arr.tobytes()
+            entry["parameters"] = {"binary_data_size": len(raw)}
+            blobs.append(raw)
+        else:
+            entry["data"] = [None if not math.isfinite(v) else v for v in arr.reshape(-1).tolist()]
+        outs.append(entry)
+    doc: dict = {"model_name": model, "model_version": version, "outputs": outs}
+    if req.id is not None:
+        doc["id"] = req.id
+    head = json.dumps(doc, separators=(",", ":")).encode()
+    if not blobs:
+        return head, {}, "application/json"
+    return head + b"".join(blobs), {"Inference-Header-Content-Length": str(len(head))}, "application/octet-stream"
