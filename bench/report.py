@@ -124,11 +124,31 @@ def service_section() -> list[str]:
     return out + [""]
 
 
+def deploy_section() -> list[str]:
+    path = ROOT / "bench/results/deploy.json"
+    if not path.exists():
+        return []
+    d = json.loads(path.read_text())
+    img = d["image"]
+    out = [f"Deployment, `python deploy/rollout_check.py --record` (what `make deploy-test` runs): the image "
+           f"({up(img['size_mb'], 1)} MB on base `{img['base']}`, uid {img['uid']}, no pip, no torch), two compose "
+           f"replicas and nginx on loopback, {d['clients']} clients posting the 320x277 sample pair through nginx; "
+           "lost = no HTTP answer, or one other than 200 and 503:", "",
+           "| phase | sent | 200 | 503 | lost |", "| --- | --- | --- | --- | --- |"]
+    titles = {"steady": "steady", "rolling-restart": "rolling restart (each replica: docker stop -t 40, start, ready)",
+              "hard-kill": "hard kill of one replica (docker kill, then start)"}
+    for key, title in titles.items():
+        p = d["phases"].get(key, {})
+        out.append(f"| {title} | {p.get('sent', 0)} | {p.get('200', 0)} | {p.get('503', 0)} | {p.get('lost', 0)} |")
+    stops = ", ".join(f"{up(r['stop_s'], 1)} s (exit {r['exit_code']})" for r in d["restarts"])
+    return out + ["", f"`docker stop` of each replica: {stops}.", ""]
+
+
 def render() -> str:
     body = ["## Results", "", "Measured on the 2-core development machine; every number below is read from the "
             "file the quoted command wrote (`python -m bench.report` renders this section), rounded against us: "
             "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
-    body += accuracy_section() + latency_section() + service_section()
+    body += accuracy_section() + latency_section() + service_section() + deploy_section()
     if (ROOT / "docs/page.png").exists():
         body += ["The page at `GET /` (headless Chromium, `tests/test_live_clients.py::test_page_in_headless_chromium`, "
                  "which writes `runs/page.png`): the bundled sample pair, its disparity and confidence, and the "
