@@ -183,10 +183,24 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--pairs", type=int, default=3)
         q.set_defaults(func=func)
 
+    q = sub.add_parser("rewrite-onnx", help="exp/sum softmaxes and a confidence output for an exported model "
+                                            "(same results, no checkpoint needed)")
+    q.add_argument("--model", required=True, help="model folder (model.onnx + model.json)")
+    q.add_argument("--output", required=True)
+    q.add_argument("--version", help="the rewritten model's version")
+    q.set_defaults(func=_cmd_rewrite)
+
     from .remote_infer import add_parser as add_infer
 
     add_infer(sub)
     return p
+
+
+def _cmd_rewrite(args: argparse.Namespace) -> int:
+    from .graph_rewrite import rewrite
+
+    print(json.dumps(rewrite(Path(args.model), Path(args.output), args.version)))
+    return 0
 
 
 def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> int:

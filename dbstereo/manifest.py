@@ -14,6 +14,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 MANIFEST_SCHEMA = 1
 
+# The second graph output, where a model has it (net/export.py, graph_rewrite.py).
+CONFIDENCE_OUTPUT: dict[str, Any] = {
+    "name": "confidence", "layout": "NHW", "dtype": "float32", "unit": "probability", "range": [0.0, 1.0],
+    "definition": "probability mass of the 1/4-resolution regression window around the most likely "
+                  "disparity, carried to full resolution by the context upsampler's convex weights",
+}
+
 
 class Manifest(BaseModel):
     model_config = ConfigDict(extra="forbid")

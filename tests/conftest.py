@@ -135,3 +135,34 @@ def live_server(model_store):
             proc.wait(timeout=40)
         except subprocess.TimeoutExpired:
             proc.kill()
+
+
+def strip_confidence(src: Path, dst: Path) -> Path:
+    """A copy of the model folder ``src`` as an export without a confidence output would be: the
+    output, the nodes that only fed it and the manifest entry removed (sha256 updated)."""
+    import onnx
+
+    from dbstereo.manifest import Manifest, sha256_of
+
+    dst.mkdir(parents=True)
+    model = onnx.load(str(src / "model.onnx"))
+    keep = [o for o in model.graph.output if o.name != "confidence"]
+    del model.graph.output[:]
+    model.graph.output.extend(keep)
+    producer = {o: n for n in model.graph.node for o in n.output}
+    live, todo = set(), [o.name for o in keep]
+    while todo:
+        n = producer.get(todo.pop())
+        if n is not None and id(n) not in live:
+            live.add(id(n))
+            todo.extend(n.input)
+    nodes = [n for n in model.graph.node if id(n) in live]
+    assert len(nodes) < len(model.graph.node), "the source had no confidence output to strip"
+    del model.graph.node[:]
+    model.graph.node.extend(nodes)
+    onnx.save(model, str(dst / "model.onnx"))
+    man = Manifest.read(src / "model.json")
+    man.confidence_output = None
+    man.sha256 = sha256_of(dst / "model.onnx")
+    man.write(dst / "model.json")
+    return dst

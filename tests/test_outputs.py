@@ -1,12 +1,11 @@
 """Confidence, NPZ, the colour PNG and the point cloud, through the real app and the shipped model."""
 
 import io
-import shutil
 
 import cv2
 import numpy as np
 import pytest
-from conftest import ROOT, png_bytes, stereo_pair
+from conftest import ROOT, png_bytes, stereo_pair, strip_confidence
 from fastapi.testclient import TestClient
 
 from dbstereo.client import parse_ply
@@ -58,8 +57,8 @@ def test_min_confidence_marks_pixels_invalid_in_every_format(client, pair):
 
 def test_min_confidence_on_a_model_without_confidence_is_refused(tmp_path, settings_factory, pair):
     store = tmp_path / "store"
-    shutil.copytree(ROOT / "model_store" / "dbstereo-s", store / "dbstereo-s")  # exported before confidence
-    app = create_app(settings_factory(model_store=store, default_model="dbstereo-s"))
+    strip_confidence(ROOT / "model_store" / "dbstereo-tiny", store / "dbstereo-tiny")  # as exported before it
+    app = create_app(settings_factory(model_store=store))
     with TestClient(app) as c:
         z = _npz(c.post("/v1/disparity", files=pair, data={"format": "npz"}))
         assert set(z) == {"disparity"}

@@ -10,17 +10,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from ..manifest import Manifest, sha256_of
+from ..manifest import CONFIDENCE_OUTPUT, Manifest, sha256_of
 from .model import DIVISOR, IMAGENET_MEAN, IMAGENET_STD, DBStereo, count_parameters
 
 OPSET = 18
-
-
-CONFIDENCE_OUTPUT = {
-    "name": "confidence", "layout": "NHW", "dtype": "float32", "unit": "probability", "range": [0.0, 1.0],
-    "definition": "probability mass of the 1/4-resolution regression window around the most likely "
-                  "disparity, carried to full resolution by the context upsampler's convex weights",
-}
 
 
 def has_confidence(model: DBStereo) -> bool:

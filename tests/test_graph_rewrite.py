@@ -1,0 +1,70 @@
+"""dbstereo rewrite-onnx on the shipped models, through onnxruntime: exp/sum softmaxes and the grafted
+confidence change nothing the graph computed, and the graft reproduces what the PyTorch export of
+the confidence gives."""
+
+import shutil
+
+import numpy as np
+import onnx
+import pytest
+from conftest import ROOT, stereo_pair, strip_confidence
+
+from dbstereo.graph_rewrite import rewrite, softmax_as_exp
+from dbstereo.manifest import Manifest
+from dbstereo.onnx_runner import OnnxStereo
+
+STORE = ROOT / "model_store"
+
+
+@pytest.fixture(scope="module")
+def pair():
+    return stereo_pair(96, 160, shift=6)
+
+
+def test_grafted_confidence_equals_the_exported_one(tmp_path, pair):
+    """Strip the confidence output from the shipped tiny, graft it back, compare."""
+    src = STORE / "dbstereo-tiny"
+    stripped = strip_confidence(src, tmp_path / "stripped")
+    done = rewrite(stripped, tmp_path / "grafted")
+    assert done["confidence"] is True
+    left, right = pair
+    d0, c0 = OnnxStereo(src).predict_all(left, right)
+    d1, c1 = OnnxStereo(tmp_path / "grafted").predict_all(left, right)
+    np.testing.assert_array_equal(d1, d0)
+    assert c0.std() > 1e-3
+    np.testing.assert_allclose(c1, c0, atol=1e-6)
+
+
+def test_softmax_rewrite_keeps_the_disparity(tmp_path, pair):
+    """On a graph with Softmax nodes over the channel axis (built here), exp/sum gives the same."""
+    from onnx import TensorProto, helper
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 9, 4, 5])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 9, 4, 5])
+    graph = helper.make_graph([helper.make_node("Softmax", ["x"], ["y"], axis=1)], "g", [x], [y])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)])
+    before = onnx.ModelProto()
+    before.CopyFrom(model)
+    assert softmax_as_exp(model) == 1
+    assert "Softmax" not in {n.op_type for n in model.graph.node}
+    import onnxruntime as ort
+
+    v = np.random.default_rng(0).normal(0, 4, (1, 9, 4, 5)).astype(np.float32)
+    run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, {"x": v})[0]
+    np.testing.assert_allclose(run(model), run(before), atol=1e-6)
+
+
+def test_shipped_s_is_the_rewrite_of_its_predecessor_when_present(tmp_path, pair):
+    """dbstereo-s 1.1.0 records its rewrites in the card; rewriting it again changes nothing."""
+    man = Manifest.read(STORE / "dbstereo-s" / "model.json")
+    if "graph_rewrites" not in man.training:
+        pytest.skip("the shipped dbstereo-s was exported without rewrites")
+    assert man.confidence_output is not None
+    shutil.copytree(STORE / "dbstereo-s", tmp_path / "s")
+    done = rewrite(tmp_path / "s", tmp_path / "again")
+    assert done == {"softmax_as_exp": 0}
+    left, right = pair
+    d0, c0 = OnnxStereo(STORE / "dbstereo-s").predict_all(left, right)
+    d1, c1 = OnnxStereo(tmp_path / "again").predict_all(left, right)
+    np.testing.assert_array_equal(d0, d1)
+    np.testing.assert_array_equal(c0, c1)
