@@ -1,0 +1,78 @@
+"""Choose what to ship from a checkpoint, on validation data only: the synthetic val split (40
+pairs) and the real validation pair, with the refinement and the local search each in or out of
+the graph, evaluated in PyTorch exactly as ``dbstereo evaluate`` does.
+
+    python -m bench.choose_graph CHECKPOINT [--threads 2]        (writes CHECKPOINT.choose.json)
+    python -m bench.choose_graph --average A.pt B.pt --output SOUP.pt   (uniform weight average)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from dbstereo.data.datasets import parse_spec
+from dbstereo.metrics import mean_metrics, stereo_metrics
+from dbstereo.onnx_runner import prepare_views
+from dbstereo.training.checkpoints import load_model_from_checkpoint
+
+REALVAL = "middlebury:../shared/realval/middlebury"
+
+
+def average(a: Path, b: Path, out: Path) -> None:
+    """0.5 * a + 0.5 * b for every floating-point tensor of the two checkpoints' models (BatchNorm
+    statistics included); the rest, and the config, from b. No optimizer state."""
+    ca, cb = (torch.load(p, map_location="cpu", weights_only=False) for p in (a, b))
+    sa, sb = ca["model"], cb["model"]
+    soup = {k: (0.5 * sa[k].float() + 0.5 * v.float()).to(v.dtype) if v.is_floating_point() else v for k, v in sb.items()}
+    torch.save({k: v for k, v in cb.items() if k not in ("optimizer", "scheduler", "scaler")} | {"model": soup}, out)
+
+
+def choose(checkpoint: Path, threads: int) -> dict:
+    torch.set_num_threads(threads)
+    base = load_model_from_checkpoint(checkpoint).eval()
+    search, refinement = base.search, base.refinement
+    sets = {"val40": parse_spec("synthetic", split="val", count=40, height=384, width=768, max_disparity=192),
+            "aloe": parse_spec(REALVAL, split="val", max_disparity=192)}
+    out: dict = {}
+    for ref in (True, False):
+        for srch in (True, False):
+            base.refinement = refinement if ref else None
+            base.search = search if srch else None
+            key = f"ref={int(ref)} search={int(srch)}"
+            out[key] = {}
+            for name, sources in sets.items():
+                rows = []
+                for src in sources:
+                    for i in range(len(src)):
+                        s = src[i]
+                        lt, rt, (h, w) = prepare_views(s["left"], s["right"], 32)
+                        with torch.no_grad():
+                            d = base(torch.from_numpy(lt)[None], torch.from_numpy(rt)[None])["disp_final"]
+                        rows.append(stereo_metrics(np.asarray(d[0, :h, :w]), s["disparity"], 192, s["valid"]))
+                m = mean_metrics(rows)
+                out[key][name] = {k: round(float(m[k]), 3) for k in ("epe", "bad1", "bad2")}
+            print(key, out[key], flush=True)
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("checkpoint", nargs="?", type=Path)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--average", nargs=2, type=Path, metavar=("A", "B"))
+    ap.add_argument("--output", type=Path)
+    args = ap.parse_args()
+    if args.average:
+        average(*args.average, args.output)
+        return
+    result = choose(args.checkpoint, args.threads)
+    Path(str(args.checkpoint) + ".choose.json").write_text(json.dumps(result, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
