@@ -14,7 +14,7 @@ from ..deps import EngineDep, SettingsDep
 from ..inference import infer_arrays
 from ..oip import HEADER_LENGTH, ProtocolError, parse_request, write_response
 from ..problems import Problem
-from ..routes.inference import response_headers
+from .inference import response_headers
 
 router = APIRouter(tags=["open-inference-protocol"])
 
