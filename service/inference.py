@@ -32,6 +32,9 @@ class PairRequest:
     scale: float | None
     timeout_ms: str | None
     needs_confidence: bool = False
+    # Called with the request's (h, w) once the headers are read, before any decoding: a route's
+    # own limit on what it will build from the result (the point cloud's point count).
+    check_size: Callable[[tuple[int, int]], None] | None = None
 
 
 @dataclass
@@ -70,6 +73,8 @@ async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settin
     plan = plan_pair(left_bytes, right_bytes, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
                      divisor=m.divisor, max_side=pair.max_side, scale=pair.scale,
                      max_work_pixels=settings.max_work_pixels)
+    if pair.check_size is not None:
+        pair.check_size(plan.size)
     return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare(
         left_bytes, right_bytes, plan, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
         max_jpeg_scans=settings.max_jpeg_scans, divisor=m.divisor, value_range=m.value_range))

@@ -49,12 +49,12 @@ def points_from_disparity(disp: np.ndarray, *, q: np.ndarray, min_disparity: flo
     rows = np.arange(0, disp.shape[0], stride)
     cols = np.arange(0, disp.shape[1], stride)
     d = disp[np.ix_(rows, cols)]
-    v, u = np.meshgrid(rows.astype(np.float64), cols.astype(np.float64), indexing="ij")
+    v, u = np.meshgrid(rows.astype(np.float32), cols.astype(np.float32), indexing="ij")
     ok = np.isfinite(d) & (d >= min_disparity)
     if keep is not None:
         ok &= keep[np.ix_(rows, cols)]
-    uvd1 = np.stack([u[ok], v[ok], d[ok].astype(np.float64), np.ones(int(ok.sum()))], axis=0)
-    xyzw = q.astype(np.float64) @ uvd1
+    uvd1 = np.stack([u[ok], v[ok], d[ok].astype(np.float32), np.ones(int(ok.sum()), np.float32)], axis=0)
+    xyzw = q.astype(np.float32) @ uvd1  # float32: at the pixel cap, float64 would need 0.4 GB here
     w = xyzw[3]
     front = w > 0
     pts = (xyzw[:3, front] / w[front]).T.astype(np.float32)

@@ -112,3 +112,19 @@ def test_pointcloud_is_the_depth_reprojected(client, pair):
 def test_pointcloud_parameters_are_checked(client, pair, data, slug):
     r = client.post("/v1/pointcloud", files=pair, data=data)
     assert r.status_code == 422 and r.json()["type"] == f"/problems/{slug}"
+
+
+def test_pointcloud_point_count_is_limited_before_decoding(settings_factory, pair):
+    """The limit is checked from the image headers: a corrupt body behind a valid header shows
+    that nothing was decoded before the refusal."""
+    app = create_app(settings_factory(max_work_pixels=1000))
+    with TestClient(app) as c:
+        data = {"fx": "100", "cx": "80", "cy": "48", "baseline": "0.1"}
+        r = c.post("/v1/pointcloud", files=pair, data=data)
+        assert r.status_code == 422 and "use stride >= 4" in r.json()["detail"]
+        header_only = pair["left"][1][:64]  # the PNG header and IHDR, no pixel data
+        files = {"left": ("l.png", header_only, "image/png"), "right": ("r.png", header_only, "image/png")}
+        r = c.post("/v1/pointcloud", files=files, data=data)
+        assert r.status_code == 422 and "points; the limit is 1000" in r.json()["detail"]
+        ok = c.post("/v1/pointcloud", files=pair, data={**data, "stride": "4"})
+        assert ok.status_code == 200, ok.text

@@ -204,7 +204,17 @@ async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep,
             raise Problem("missing-field", f"give Q, or fx, cx, cy and baseline (missing: {', '.join(missing)})")
         assert fx is not None and cx is not None and cy is not None and baseline is not None
         q = q_matrix(fx, fy or fx, cx, cy, baseline, doffs)
-    pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None)
+    limit = settings.max_work_pixels
+
+    def check_points(size: tuple[int, int]) -> None:
+        n = -(-size[0] // stride) * -(-size[1] // stride)
+        if n > limit:
+            need = math.ceil(math.sqrt(size[0] * size[1] / limit))
+            raise Problem("invalid-parameter", f"{size[1]}x{size[0]} at stride {stride} is {n} points; the limit is "
+                                               f"{limit} (DBSTEREO_MAX_WORK_PIXELS): use stride >= {need}")
+
+    pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None,
+                       check_size=check_points)
     result = await infer_pair(request, pair, engine, settings)
     await left.seek(0)
     left_bytes = await left.read()
