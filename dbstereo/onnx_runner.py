@@ -104,10 +104,6 @@ class OnnxStereo:
             model_dir = model_dir.parent
         self.manifest, self.session = open_verified(model_dir, providers, intra_threads)
 
-    @property
-    def has_confidence(self) -> bool:
-        return self.manifest.confidence_output is not None
-
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """left, right: (H, W[, C]) images -> (H, W) float32 disparity in pixels."""
         return self.predict_all(left, right)[0]

@@ -13,7 +13,7 @@ import numpy as np
 
 from dbstereo.formats import encode_kitti_png
 
-from .image_header import HeaderError, image_size, sniff_format
+from .image_header import HeaderError, image_size, jpeg_markers, sniff_format
 from .problems import Problem
 
 
@@ -43,34 +43,11 @@ def jpeg_scan_count(data: bytes, stop_after: int) -> int:
     """Start-of-scan segments in a JPEG, counted by walking its markers (no decoding); stops
     counting past ``stop_after``. A progressive file has a handful of scans; a "scan bomb"
     repeats one thousands of times, and each repeat costs a full pass of the decoder."""
-    i, n, scans = 2, len(data), 0
-    while i + 4 <= n and data[i] == 0xFF:
-        marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
-        if marker == 0xD9:  # end of image
-            break
-        if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # markers without a length
-            i += 2
-            continue
-        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
-        if marker != 0xDA:
-            continue
-        scans += 1
-        if scans > stop_after:
-            break
-        while True:  # entropy-coded data runs to the next marker that is not 0xFF00 or a restart
-            j = data.find(b"\xff", i)
-            if j < 0 or j + 1 >= n:
-                return scans
-            nxt = data[j + 1]
-            if nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
-                i = j + 2
-            elif nxt == 0xFF:
-                i = j + 1
-            else:
-                i = j
+    scans = 0
+    for marker, _ in jpeg_markers(data):
+        if marker == 0xDA:
+            scans += 1
+            if scans > stop_after:
                 break
     return scans
 

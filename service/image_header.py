@@ -8,8 +8,7 @@ allocates more than the header. (This replaced Pillow, a 22 MB dependency used f
 from __future__ import annotations
 
 import struct
-
-FORMATS = ("PNG", "JPEG", "BMP", "TIFF", "WEBP")
+from collections.abc import Iterator
 
 
 class HeaderError(ValueError):
@@ -48,18 +47,46 @@ def _png(data: bytes) -> tuple[int, int]:
 _SOF = frozenset((0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD, 0xCE, 0xCF))
 
 
-def _jpeg(data: bytes) -> tuple[int, int]:
+def jpeg_markers(data: bytes) -> Iterator[tuple[int | None, int]]:
+    """(marker, offset of its 0xFF) for each segment after SOI, in file order, the entropy-coded
+    data after each start-of-scan skipped; ends after EOI or at the end of the data, and yields
+    (None, offset) first if it meets a byte that is not a marker. Reads no pixel data."""
     i, n = 2, len(data)
     while i + 4 <= n:
         if data[i] != 0xFF:
-            raise HeaderError(f"expected a marker at byte {i}")
+            yield None, i
+            return
         marker = data[i + 1]
         if marker == 0xFF:  # fill byte
             i += 1
             continue
-        if 0xD0 <= marker <= 0xD7 or marker == 0x01:
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # markers without a length
             i += 2
             continue
+        yield marker, i
+        if marker == 0xD9:  # end of image
+            return
+        i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
+        if marker != 0xDA:
+            continue
+        while True:  # entropy-coded data runs to the next marker that is not 0xFF00 or a restart
+            j = data.find(b"\xff", i)
+            if j < 0 or j + 1 >= n:
+                return
+            nxt = data[j + 1]
+            if nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
+                i = j + 2
+            elif nxt == 0xFF:
+                i = j + 1
+            else:
+                i = j
+                break
+
+
+def _jpeg(data: bytes) -> tuple[int, int]:
+    for marker, i in jpeg_markers(data):
+        if marker is None:
+            raise HeaderError(f"expected a marker at byte {i}")
         if marker in (0xD9, 0xDA):
             raise HeaderError("no frame header before the image data")
         length = int.from_bytes(data[i + 2 : i + 4], "big")
@@ -69,7 +96,6 @@ def _jpeg(data: bytes) -> tuple[int, int]:
             _need(data, i + 9, "frame header")
             h, w = struct.unpack(">HH", data[i + 5 : i + 9])
             return w, h
-        i += 2 + length
     raise HeaderError("truncated before the frame header")
 
 
