@@ -80,16 +80,17 @@ async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settin
         max_jpeg_scans=settings.max_jpeg_scans, divisor=m.divisor, value_range=m.value_range))
 
 
-async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, model_name: str | None,
+async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, model: LoadedModel,
                        engine: Engine, settings: Settings, timeout_ms: str | None = None) -> InferenceResult:
-    """A decoded pair ((H, W) or (H, W, 3) uint8), as the Open Inference Protocol sends it."""
+    """A decoded pair ((H, W) or (H, W, 3) uint8), as the Open Inference Protocol sends it, for a
+    model the caller resolved (``resolve_model``) before reading the body, and sizes it checked
+    before building the arrays (oip.parse_request)."""
     started = time.perf_counter()
-    model = resolve_model(engine, settings, model_name, False)
     request.state.model = model.name
     deadline = request.state.arrived + budget_ms(settings.request_timeout_ms, timeout_ms) / 1000.0
     m = model.manifest
-    plan = plan_arrays(left, right, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
-                       divisor=m.divisor, max_side=None, scale=None, max_work_pixels=settings.max_work_pixels)
+    plan = plan_arrays(left, right, divisor=m.divisor, max_side=None, scale=None,
+                       max_work_pixels=settings.max_work_pixels)
     return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare_arrays(
         left, right, plan, divisor=m.divisor, value_range=m.value_range))
 

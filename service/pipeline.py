@@ -53,16 +53,14 @@ def plan_pair(left_bytes: bytes, right_bytes: bytes, *, max_pixels: int, max_sid
     return plan_size(lh, lw, divisor=divisor, max_side=max_side, scale=scale, max_work_pixels=max_work_pixels)
 
 
-def plan_arrays(left: np.ndarray, right: np.ndarray, *, max_pixels: int, max_side_limit: int, divisor: int,
-                max_side: int | None, scale: float | None, max_work_pixels: int) -> Plan:
-    """The same plan for images that arrive decoded (Open Inference Protocol tensors), under the
-    same pixel caps as encoded ones."""
+def plan_arrays(left: np.ndarray, right: np.ndarray, *, divisor: int, max_side: int | None, scale: float | None,
+                max_work_pixels: int) -> Plan:
+    """The same plan for images that arrive decoded (Open Inference Protocol tensors). Their pixel
+    caps were checked from the declared shapes before the arrays were built (oip.parse_request),
+    as read_header checks encoded ones before decoding."""
     if left.shape != right.shape:
         raise Problem("shape-mismatch", f"left is {list(left.shape)}, right is {list(right.shape)}")
     h, w = left.shape[:2]
-    if h * w > max_pixels or max(h, w) > max_side_limit:
-        raise Problem("image-too-large", f"{w}x{h} = {w * h} pixels; the limit is {max_pixels} pixels and "
-                                         f"{max_side_limit} per side")
     return plan_size(h, w, divisor=divisor, max_side=max_side, scale=scale, max_work_pixels=max_work_pixels)
 
 

@@ -11,7 +11,7 @@ from fastapi import APIRouter, Header, Request
 from fastapi.responses import JSONResponse, Response
 
 from ..deps import EngineDep, SettingsDep
-from ..inference import infer_arrays
+from ..inference import infer_arrays, resolve_model
 from ..oip import HEADER_LENGTH, ProtocolError, parse_request, write_response
 from ..problems import Problem
 from .inference import response_headers
@@ -64,14 +64,12 @@ def error(status: int, message: str, headers: dict[str, str] | None = None) -> J
              summary="Open Inference Protocol inference (JSON or binary tensors)")
 async def oip_infer(name: str, request: Request, engine: EngineDep, settings: SettingsDep,
                     timeout_ms: Annotated[str | None, Header(alias="X-Request-Timeout-Ms")] = None) -> Response:
-    model = engine.models.get(name)
     try:
-        if model is None:
-            raise Problem("unknown-model", f"no model {name!r}; available: {sorted(engine.models)}")
+        model = resolve_model(engine, settings, name, needs_confidence=False)
         body = await request.body()
         req = parse_request(body, request.headers.get(HEADER_LENGTH), model.manifest.output_names,
                             max_pixels=settings.max_pixels, max_side=settings.max_side_limit)
-        result = await infer_arrays(request, req.left, req.right, name, engine, settings, timeout_ms)
+        result = await infer_arrays(request, req.left, req.right, model, engine, settings, timeout_ms)
     except ProtocolError as e:
         request.state.problem = "invalid-parameter"
         return error(400, str(e))
