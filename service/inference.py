@@ -35,6 +35,7 @@ class PairRequest:
     # Called with the request's (h, w) once the headers are read, before any decoding: a route's
     # own limit on what it will build from the result (the point cloud's point count).
     check_size: Callable[[tuple[int, int]], None] | None = None
+    keep_left: bool = False  # hand the decoded left view back with the result
 
 
 @dataclass
@@ -45,6 +46,7 @@ class InferenceResult:
     timings: dict[str, float]  # seconds: decode, queue, infer
     started: float  # perf_counter() when the route began
     deadline: float  # time.monotonic() seconds
+    left_image: np.ndarray | None = None  # the decoded left view, where the request asked to keep it
 
 
 def resolve_model(engine: Engine, settings: Settings, name: str | None, needs_confidence: bool) -> LoadedModel:
@@ -77,7 +79,8 @@ async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settin
         pair.check_size(plan.size)
     return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare(
         left_bytes, right_bytes, plan, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
-        max_jpeg_scans=settings.max_jpeg_scans, divisor=m.divisor, value_range=m.value_range))
+        max_jpeg_scans=settings.max_jpeg_scans, divisor=m.divisor, value_range=m.value_range,
+        keep_left=pair.keep_left))
 
 
 async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, model: LoadedModel,
@@ -117,7 +120,7 @@ async def run_planned(request: Request, engine: Engine, model: LoadedModel, plan
         reservation.release()
     timings = {"decode": prep.decode_s, "queue": (job.started or job.enqueued) - job.enqueued,
                "infer": job.infer_seconds}
-    return InferenceResult(model, disp, conf, timings, started, deadline)
+    return InferenceResult(model, disp, conf, timings, started, deadline, prep.left_image)
 
 
 def budget_ms(default_ms: float, header: str | None) -> float:

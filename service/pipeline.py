@@ -37,6 +37,7 @@ class Prepared:
     size: tuple[int, int]  # the request's (h, w)
     work: tuple[int, int]  # (h, w) the network saw, before padding
     decode_s: float
+    left_image: np.ndarray | None = None  # the decoded left view at the request's size, where asked for
 
     @property
     def resized(self) -> bool:
@@ -79,12 +80,16 @@ def plan_size(h: int, w: int, *, divisor: int, max_side: int | None, scale: floa
 
 
 def prepare(left_bytes: bytes, right_bytes: bytes, plan: Plan, *, max_pixels: int, max_side_limit: int,
-            max_jpeg_scans: int, divisor: int, value_range: tuple[float, float]) -> Prepared:
-    """Decode, then :func:`prepare_arrays`."""
+            max_jpeg_scans: int, divisor: int, value_range: tuple[float, float], keep_left: bool = False) -> Prepared:
+    """Decode, then :func:`prepare_arrays`; ``keep_left`` keeps the decoded left view (the point
+    cloud's colours) so nothing decodes it twice."""
     t0 = time.perf_counter()
     left = decode_image(left_bytes, "left", max_pixels, max_side_limit, max_jpeg_scans)
     right = decode_image(right_bytes, "right", max_pixels, max_side_limit, max_jpeg_scans)
-    return prepare_arrays(left, right, plan, divisor=divisor, value_range=value_range, started=t0)
+    prep = prepare_arrays(left, right, plan, divisor=divisor, value_range=value_range, started=t0)
+    if keep_left:
+        prep.left_image = left
+    return prep
 
 
 def prepare_arrays(left: np.ndarray, right: np.ndarray, plan: Plan, *, divisor: int, value_range: tuple[float, float],

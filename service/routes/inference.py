@@ -14,7 +14,7 @@ import numpy as np
 from fastapi import APIRouter, File, Form, Header, Request, UploadFile
 from fastapi.responses import Response
 
-from ..codecs import decode_image, depth_from_disparity, encode_depth_png, encode_disparity_png, encode_npy
+from ..codecs import depth_from_disparity, encode_depth_png, encode_disparity_png, encode_npy
 from ..deps import EngineDep, SettingsDep
 from ..engine import Engine
 from ..inference import InferenceResult, PairRequest, infer_pair, until
@@ -214,18 +214,16 @@ async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep,
                                                f"{limit} (DBSTEREO_MAX_WORK_PIXELS): use stride >= {need}")
 
     pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None,
-                       check_size=check_points)
+                       check_size=check_points, keep_left=True)
     result = await infer_pair(request, pair, engine, settings)
-    await left.seek(0)
-    left_bytes = await left.read()
+    left_image = result.left_image
+    assert left_image is not None  # kept by keep_left=True
 
     def encode() -> tuple[bytes, int]:
         maps = maps_of(result, min_confidence)
         pts, where = points_from_disparity(maps.disparity, q=q, min_disparity=settings.min_depth_disparity,
                                            stride=stride)
-        image = rgb8(decode_image(left_bytes, "left", settings.max_pixels, settings.max_side_limit,
-                                  settings.max_jpeg_scans))
-        colors = image[where[:, 0], where[:, 1]] if image.ndim == 3 else None
+        colors = rgb8(left_image)[where[:, 0], where[:, 1]]
         return encode_ply(pts, colors), len(pts)
 
     (body, count), encode_s = await encode_on_pool(result, engine, encode)
