@@ -134,7 +134,8 @@ def build_parser() -> argparse.ArgumentParser:
     d = TrainConfig()
     q = sub.add_parser("train", help="train a variant (torchrun for several GPUs)")
     q.add_argument("--variant", default=d.variant, choices=sorted(VARIANTS))
-    q.add_argument("--data", default=d.data, help="synthetic | sceneflow:PATH | kitti:PATH | middlebury:PATH | "
+    q.add_argument("--data", default=d.data, help="synthetic | photos | photo-scenes | sceneflow:PATH | kitti:PATH | "
+                   "middlebury:PATH | "
                                                   "eth3d:PATH, comma-separated to mix")
     q.add_argument("--steps", type=int, default=d.steps)
     q.add_argument("--batch", type=int, default=d.batch, help="per process")

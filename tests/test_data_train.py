@@ -250,3 +250,39 @@ def test_realistic_corruptions_change_the_views_reproducibly():
     changed = [not np.array_equal(r, pair["right"]) for _, r in outs]
     assert any(changed) and not all(np.array_equal(r, outs[0][1]) for _, r in outs)
     assert all(r.shape == pair["right"].shape and r.dtype == np.uint8 for _, r in outs)
+
+
+def test_photo_scenes_keep_the_photo_as_left_view_and_warp_exactly():
+    from dbstereo.data import textures
+    from dbstereo.data.photo_scenes import generate_photo_pair
+
+    if not textures.photo_library():
+        pytest.skip("scikit-image's photographs are not installed")
+    spec = SceneSpec(96, 192, max_disparity=64, augment=False, textures="photo-scenes")
+    errs, depth_edges = [], 0
+    for i in range(5):
+        p = generate_photo_pair(pair_rng("val", i), spec)
+        d, nonocc = p["disparity"], p["nonocc"]
+        assert d.dtype == np.float32 and np.isfinite(d).all() and (d > 0).all() and d.max() < 64
+        errs.append(np.median(np.abs(warp_right_to_left(p["right"], d) - p["left"]).mean(-1)[nonocc]))
+        depth_edges += int((np.abs(np.diff(d, axis=1)) > 1).sum())
+        # The left view is the photo crop itself: replay the generator's first draws.
+        rng = pair_rng("val", i)
+        d_max = float(np.exp(rng.uniform(np.log(8.0), np.log(max(9.0, min(63.0, 96.0))))))
+        photo = textures.photo_crop(rng, 96, 192 + int(np.ceil(d_max)) + 2)[:, :192]
+        np.testing.assert_allclose(p["left"], (np.clip(photo, 0, 1) * 255 + 0.5).astype(np.uint8), atol=1)
+    assert np.median(errs) < 3.0, errs
+    assert depth_edges > 0, "objects must come forward of the background somewhere"
+
+
+def test_training_stream_draws_from_each_named_generator():
+    from dbstereo.data.photo_scenes import generate_photo_pair
+    from dbstereo.training.trainer import TrainStream
+
+    schedule = [(0, 64, 128)]
+    a = TrainStream("photo-scenes", schedule, global_batch=1, max_disparity=32, seed=0)[3]
+    want = generate_photo_pair(pair_rng("train", 3), SceneSpec(64, 128, 32, textures="photo-scenes"))
+    np.testing.assert_array_equal(a["disparity"].numpy(), want["disparity"])
+    b = TrainStream("synthetic", schedule, global_batch=1, max_disparity=32, seed=0)[3]
+    want = generate_pair(pair_rng("train", 3), SceneSpec(64, 128, 32))
+    np.testing.assert_array_equal(b["disparity"].numpy(), want["disparity"])

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from ..formats import read_kitti_png, read_middlebury_disparity, read_pfm
+from .photo_scenes import generate_photo_pair
 from .synthetic import SceneSpec, generate_pair, pair_rng
 
 Sample = dict[str, np.ndarray]
@@ -118,7 +119,8 @@ class SyntheticSplit:
         return self.sample(i, self.spec)
 
     def sample(self, i: int, spec: SceneSpec) -> Sample:
-        p = generate_pair(pair_rng(self.split, i, self.seed), spec)
+        make = generate_photo_pair if spec.textures == "photo-scenes" else generate_pair
+        p = make(pair_rng(self.split, i, self.seed), spec)
         return {"left": p["left"], "right": p["right"], "disparity": p["disparity"],
                 "valid": np.ones_like(p["nonocc"]), "nonocc": p["nonocc"]}
 
@@ -128,21 +130,22 @@ _LOADERS = {"sceneflow": sceneflow, "kitti": kitti, "middlebury": middlebury, "e
 
 def parse_spec(spec: str, split: str = "train", count: int = 200, height: int = 384, width: int = 768,
                max_disparity: int = 192) -> list:
-    """``synthetic[:N]``, ``photos[:N]`` (scenes built only from photographs), ``sceneflow:PATH``,
+    """``synthetic[:N]``, ``photos[:N]`` (layered scenes textured only with photographs),
+    ``photo-scenes[:N]`` (left view = a photograph, cut into objects along its edges), ``sceneflow:PATH``,
     ``kitti:PATH``, ``middlebury:PATH``, ``eth3d:PATH``; comma-separated to mix."""
     sources: list[SyntheticSplit | PairList] = []
     for part in filter(None, (p.strip() for p in spec.split(","))):
         kind, _, arg = part.partition(":")
-        if kind in ("synthetic", "photos"):
+        if kind in ("synthetic", "photos", "photo-scenes"):
             n = int(arg) if arg else count
-            textures = "mixed" if kind == "synthetic" else "photos"
+            textures = "mixed" if kind == "synthetic" else kind
             sources.append(SyntheticSplit(split, n, height, width, max_disparity, textures=textures))
         elif kind in _LOADERS:
             if not arg:
                 raise ValueError(f"{kind} needs a path: {kind}:PATH")
             sources.append(_LOADERS[kind](arg, split))
         else:
-            raise ValueError(f"unknown data source {kind!r}; use synthetic, photos or one of {sorted(_LOADERS)}")
+            raise ValueError(f"unknown data source {kind!r}; use synthetic, photos, photo-scenes or one of {sorted(_LOADERS)}")
     if not sources:
         raise ValueError("empty data spec")
     return sources

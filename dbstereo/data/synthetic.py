@@ -28,7 +28,8 @@ class SceneSpec:
     max_objects: int = 18
     augment: bool = True
     # "photos": every surface is a crop of an ordinary photograph (for looking at real-image
-    # behaviour); the default mixes procedural textures and photos.
+    # behaviour); "photo-scenes": photo_scenes.py's generator; the default mixes procedural
+    # textures and photos.
     textures: str = "mixed"
 
 

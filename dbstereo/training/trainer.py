@@ -47,7 +47,7 @@ class TrainStream(Dataset):
         rng = np.random.default_rng([self.seed, index])
         src = self.sources[int(rng.integers(len(self.sources)))]
         if isinstance(src, SyntheticSplit):
-            s = src.sample(index, SceneSpec(h, w, self.max_disparity))
+            s = src.sample(index, SceneSpec(h, w, self.max_disparity, textures=src.spec.textures))
         else:
             s = random_crop(src[int(rng.integers(len(src)))], rng, h, w)
         if self.realistic:

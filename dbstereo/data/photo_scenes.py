@@ -1,0 +1,97 @@
+"""Stereo pairs whose left view is an ordinary photograph, unchanged.
+
+Why: the layered generator pastes a texture on each floating plane, so every object boundary
+is also a texture boundary and the image statistics across edges are our own. Real pairs look
+like photographs everywhere. Here the left view *is* a photo crop; it is cut into objects
+along its own edges (graph-based segments, grouped into a few connected-looking regions), each
+object gets a plane in front of a slanted background plane, and the right view is rendered
+from those planes with the same exact z-buffer as the layered generator. What the right view
+sees behind an object (disocclusion) is filled with another texture, as in Watson et al.,
+"Learning Stereo from Single Images" (2020), but without a monocular depth network: depth
+follows segment boundaries, which is where real depth edges usually are.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from . import textures
+from .synthetic import SceneSpec, _augment_view, _Layer, _plane, _render, _specular
+
+
+def _segments(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
+    """(h, w) int labels of graph-based segments, computed at half size for speed."""
+    from skimage.segmentation import felzenszwalb
+
+    h, w = img.shape[:2]
+    small = cv2.resize(img, (max(8, w // 2), max(8, h // 2)), interpolation=cv2.INTER_AREA)
+    labels = felzenszwalb(small, scale=float(rng.uniform(100, 800)), sigma=0.8,
+                          min_size=max(20, small.shape[0] * small.shape[1] // 400))
+    return cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+
+
+def _objects(rng: np.random.Generator, labels: np.ndarray, count: int) -> list[np.ndarray]:
+    """Group segments into ``count`` objects by the nearest of ``count`` random seeds to each
+    segment's centroid, so an object is several segments (a leaf and its shadowed side) and
+    its outline follows the photo's edges. Returns the object masks, largest first."""
+    h, w = labels.shape
+    n = int(labels.max()) + 1
+    ys, xs = np.mgrid[0:h, 0:w]
+    area = np.bincount(labels.ravel(), minlength=n).astype(np.float64)
+    cy = np.bincount(labels.ravel(), ys.ravel(), minlength=n) / np.maximum(area, 1)
+    cx = np.bincount(labels.ravel(), xs.ravel(), minlength=n) / np.maximum(area, 1)
+    seeds = np.stack([rng.uniform(0, h, count), rng.uniform(0, w, count)], 1)
+    owner = np.argmin((cy[:, None] - seeds[None, :, 0]) ** 2 + (cx[:, None] - seeds[None, :, 1]) ** 2, 1)
+    object_of_pixel = owner[labels]
+    masks = [(object_of_pixel == k) for k in range(count)]
+    return sorted((m for m in masks if m.any()), key=lambda m: -int(m.sum()))
+
+
+def generate_photo_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec()) -> dict[str, np.ndarray]:
+    """Same contract as ``synthetic.generate_pair``: uint8 RGB ``left``/``right``, dense float32
+    ``disparity`` on the left view, bool ``nonocc``."""
+    h, w = spec.height, spec.width
+    d_cap = max(9.0, min(spec.max_disparity - 1.0, 0.5 * w))
+    d_max = float(np.exp(rng.uniform(np.log(8.0), np.log(d_cap))))
+    pad = int(np.ceil(d_max)) + 2
+    wp = w + pad
+    photo = textures.photo_crop(rng, h, wp)
+    # Background plane: far, gently slanted, often like a floor (disparity growing downwards).
+    bd0, bgx, bgy = _plane(rng, 0.5, max(1.0, 0.4 * d_max), h, w, slant=0.2)
+    if rng.random() < 0.4:
+        bgy = abs(bgy)
+    masks = _objects(rng, _segments(rng, photo), int(rng.integers(3, 12)))
+    # The largest group stays on the background plane; the others come forward.
+    objects = [m for m in masks[1:] if rng.random() < 0.8]
+    hidden = np.zeros((h, wp), bool)
+    for m in objects:
+        hidden |= m
+    # What the background holds behind the objects: only the right view ever sees it there.
+    fill = textures.random_texture(rng, h, wp)
+    background = np.where(hidden[..., None], fill, photo).astype(np.float32)
+    layers = [_Layer(bd0, bgx, bgy, w / 2, h / 2, 0, 0, np.ones((h, wp), np.float32), background)]
+    for m in objects:
+        ys, xs = np.nonzero(m)
+        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+        ocx, ocy = float(xs.mean()), float(ys.mean())
+        # In front of the background everywhere on its box, so the left view stays the photo.
+        corners = [(x, y) for x in (x0, x1) for y in (y0, y1)]
+        floor = max(bd0 + bgx * (x - w / 2) + bgy * (y - h / 2) for x, y in corners) + 1.0
+        if floor >= d_max - 1.0:
+            continue
+        d0, gx, gy = _plane(rng, floor, d_max, h, w, slant=float(rng.choice([0.0, 0.05, 0.2])))
+        # _plane's slopes keep d within [floor, d_max] for any |x - cx| <= w, so on this box too.
+        layers.append(_Layer(d0, gx, gy, ocx, ocy, int(x0), int(y0),
+                             m[y0:y1, x0:x1].astype(np.float32), photo[y0:y1, x0:x1].copy()))
+    left, right, disp, nonocc = _render(layers, h, w)
+    if spec.augment:
+        if rng.random() < 0.15:
+            _specular(rng, left, right)
+        left, right = _augment_view(rng, left), _augment_view(rng, right)
+    return {
+        "left": (np.clip(left, 0, 1) * 255 + 0.5).astype(np.uint8),
+        "right": (np.clip(right, 0, 1) * 255 + 0.5).astype(np.uint8),
+        "disparity": disp.astype(np.float32),
+        "nonocc": nonocc,
+    }
