@@ -135,8 +135,7 @@ def build_parser() -> argparse.ArgumentParser:
     q = sub.add_parser("train", help="train a variant (torchrun for several GPUs)")
     q.add_argument("--variant", default=d.variant, choices=sorted(VARIANTS))
     q.add_argument("--data", default=d.data, help="synthetic | photos | photo-scenes | sceneflow:PATH | kitti:PATH | "
-                   "middlebury:PATH | "
-                                                  "eth3d:PATH, comma-separated to mix")
+                   "middlebury:PATH | eth3d:PATH, comma-separated to mix")
     q.add_argument("--steps", type=int, default=d.steps)
     q.add_argument("--batch", type=int, default=d.batch, help="per process")
     q.add_argument("--crop", default=d.crop, help="HxW, or a schedule such as 192x384,256x512@3000")
