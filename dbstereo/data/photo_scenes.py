@@ -19,6 +19,10 @@ import numpy as np
 from . import textures
 from .synthetic import SceneSpec, _augment_view, _Layer, _plane, _render, _specular
 
+# Mean |horizontal Sobel| of a segment's pixels (grey in [0, 1]) below which it stays on the
+# background plane: about the 25th percentile of the objects this generator cuts.
+MIN_SEGMENT_TEXTURE = 0.04
+
 
 def _segments(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     """(h, w) int labels of graph-based segments, computed at half size for speed."""
@@ -31,18 +35,24 @@ def _segments(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     return cv2.resize(labels.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
 
 
-def _objects(rng: np.random.Generator, labels: np.ndarray, count: int) -> list[np.ndarray]:
-    """Group segments into ``count`` objects by the nearest of ``count`` random seeds to each
-    segment's centroid, so an object is several segments (a leaf and its shadowed side) and
-    its outline follows the photo's edges. Returns the object masks, largest first."""
+def _objects(rng: np.random.Generator, labels: np.ndarray, texture: np.ndarray, count: int) -> list[np.ndarray]:
+    """Group segments into up to ``count`` objects by the nearest of ``count`` random seeds to
+    each segment's centroid, so an object is several segments (a leaf and its shadowed side)
+    and its outline follows the photo's edges. Nearly featureless segments (a black sky, a
+    blown-out wall) join no object: nothing in either view could say how far such a segment
+    is, and a loss on it only teaches guessing; on the background plane it is at least
+    continuous with its surroundings. Returns the object masks, largest first."""
     h, w = labels.shape
     n = int(labels.max()) + 1
+    flat = labels.ravel()
     ys, xs = np.mgrid[0:h, 0:w]
-    area = np.bincount(labels.ravel(), minlength=n).astype(np.float64)
-    cy = np.bincount(labels.ravel(), ys.ravel(), minlength=n) / np.maximum(area, 1)
-    cx = np.bincount(labels.ravel(), xs.ravel(), minlength=n) / np.maximum(area, 1)
+    area = np.maximum(np.bincount(flat, minlength=n).astype(np.float64), 1)
+    cy = np.bincount(flat, ys.ravel(), minlength=n) / area
+    cx = np.bincount(flat, xs.ravel(), minlength=n) / area
+    textured = np.bincount(flat, texture.ravel(), minlength=n) / area >= MIN_SEGMENT_TEXTURE
     seeds = np.stack([rng.uniform(0, h, count), rng.uniform(0, w, count)], 1)
     owner = np.argmin((cy[:, None] - seeds[None, :, 0]) ** 2 + (cx[:, None] - seeds[None, :, 1]) ** 2, 1)
+    owner[~textured] = -1
     object_of_pixel = owner[labels]
     masks = [(object_of_pixel == k) for k in range(count)]
     return sorted((m for m in masks if m.any()), key=lambda m: -int(m.sum()))
@@ -61,8 +71,9 @@ def generate_photo_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec())
     bd0, bgx, bgy = _plane(rng, 0.5, max(1.0, 0.4 * d_max), h, w, slant=0.2)
     if rng.random() < 0.4:
         bgy = abs(bgy)
-    masks = _objects(rng, _segments(rng, photo), int(rng.integers(3, 12)))
-    # The largest group stays on the background plane; the others come forward.
+    texture = np.abs(cv2.Sobel(cv2.cvtColor(photo, cv2.COLOR_RGB2GRAY), cv2.CV_32F, 1, 0, ksize=3))
+    masks = _objects(rng, _segments(rng, photo), texture, int(rng.integers(3, 12)))
+    # The largest group stays on the background plane; most others come forward.
     objects = [m for m in masks[1:] if rng.random() < 0.8]
     hidden = np.zeros((h, wp), bool)
     for m in objects:
