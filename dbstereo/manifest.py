@@ -42,6 +42,8 @@ class Manifest(BaseModel):
     config: dict[str, Any] = {}
     training: dict[str, Any] = {}
     metrics: dict[str, Any] = {}
+    # Reduced-precision variants measured against this model (bench/quantize.py --card).
+    quantization: dict[str, Any] = {}
 
     @property
     def input_names(self) -> list[str]:
