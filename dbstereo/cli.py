@@ -148,6 +148,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="learning-rate multiplier of the feature trunk (e.g. 0.2 for a pretrained one)")
     q.add_argument("--realistic-augment", dest="realistic_augment", action="store_true",
                    help="real-rig corruptions in training: vertical misalignment, rotation, JPEG, eraser")
+    q.add_argument("--floors", type=float, default=d.floors,
+                   help="chance that a generated scene's background is a steep ground plane (training only)")
     q.add_argument("--weight-decay", dest="weight_decay", type=float, default=d.weight_decay)
     q.add_argument("--distribution-weight", dest="distribution_weight", type=float, default=d.distribution_weight)
     q.add_argument("--max-disparity", dest="max_disparity", type=int, default=d.max_disparity)

@@ -286,3 +286,18 @@ def test_training_stream_draws_from_each_named_generator():
     b = TrainStream("synthetic", schedule, global_batch=1, max_disparity=32, seed=0)[3]
     want = generate_pair(pair_rng("train", 3), SceneSpec(64, 128, 32))
     np.testing.assert_array_equal(b["disparity"].numpy(), want["disparity"])
+
+
+def test_floor_backgrounds_are_training_only_and_steep():
+    plain = generate_pair(pair_rng("test", 2), SPEC)
+    again = generate_pair(pair_rng("test", 2), SceneSpec(96, 192, max_disparity=64, augment=False, floors=0.0))
+    np.testing.assert_array_equal(plain["disparity"], again["disparity"])  # the default draws nothing extra
+    spec = SceneSpec(96, 192, max_disparity=64, augment=False, floors=1.0, min_objects=0, max_objects=0)
+    for i in range(4):
+        p = generate_pair(pair_rng("train", i), spec)
+        d = p["disparity"]
+        rows = d.mean(axis=1)
+        assert (np.diff(rows) > 0).all(), "a floor's disparity grows towards the bottom rows"
+        assert rows[-1] - rows[0] >= 0.3 * rows[-1]
+        err = np.abs(warp_right_to_left(p["right"], d) - p["left"]).mean(-1)[p["nonocc"]]
+        assert np.median(err) < 3.0

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from . import textures
-from .synthetic import SceneSpec, _augment_view, _Layer, _plane, _render, _specular
+from .synthetic import SceneSpec, _augment_view, _Layer, _plane, _render, _specular, background_plane
 
 # Mean |horizontal Sobel| of a segment's pixels (grey in [0, 1]) below which it stays on the
 # background plane: about the 25th percentile of the objects this generator cuts.
@@ -68,7 +68,7 @@ def generate_photo_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec())
     wp = w + pad
     photo = textures.photo_crop(rng, h, wp)
     # Background plane: far, gently slanted, often like a floor (disparity growing downwards).
-    bd0, bgx, bgy = _plane(rng, 0.5, max(1.0, 0.4 * d_max), h, w, slant=0.2)
+    bd0, bgx, bgy = background_plane(rng, spec, d_max, 0.4, slant=0.2)
     if rng.random() < 0.4:
         bgy = abs(bgy)
     texture = np.abs(cv2.Sobel(cv2.cvtColor(photo, cv2.COLOR_RGB2GRAY), cv2.CV_32F, 1, 0, ksize=3))

@@ -31,6 +31,10 @@ class SceneSpec:
     # behaviour); "photo-scenes": photo_scenes.py's generator; the default mixes procedural
     # textures and photos.
     textures: str = "mixed"
+    # Chance that the background is a floor seen from above: disparity growing steeply towards
+    # the bottom rows, as the ground in front of a robot. Training streams only: at 0 (the
+    # default) no extra random draw is made, so the fixed val/test splits stay the same pairs.
+    floors: float = 0.0
 
 
 @dataclass
@@ -68,6 +72,27 @@ def _plane(rng: np.random.Generator, d_lo: float, d_hi: float, h: int, w: int, s
     gx = rng.uniform(-1, 1) * min(slant, room / w * 0.9)
     gy = rng.uniform(-1, 1) * min(slant, room / h * 0.9)
     return d0, gx, gy
+
+
+def _floor(rng: np.random.Generator, d_max: float, h: int, w: int) -> tuple[float, float, float]:
+    """(d0, gx, gy) of a ground plane centred on the image: from d_top at the top row to
+    d_bottom at the bottom (up to d_max, so up to about 0.7 px per row at 256 rows), a
+    slight roll in x."""
+    d_bottom = rng.uniform(0.5, 1.0) * d_max
+    d_top = rng.uniform(0.05, 0.4) * d_bottom
+    gy = (d_bottom - d_top) / h
+    gx = rng.uniform(-1, 1) * min(0.05, d_top / w)
+    return 0.5 * (d_top + d_bottom), gx, gy
+
+
+def background_plane(rng: np.random.Generator, spec: SceneSpec, d_max: float, hi_share: float,
+                     slant: float) -> tuple[float, float, float]:
+    """The background's (d0, gx, gy): a floor with chance ``spec.floors``, else a far, gently
+    slanted plane (a wall) with disparities up to ``hi_share * d_max``."""
+    h, w = spec.height, spec.width
+    if spec.floors > 0 and rng.random() < spec.floors:
+        return _floor(rng, d_max, h, w)
+    return _plane(rng, 0.5, max(1.0, hi_share * d_max), h, w, slant=slant)
 
 
 def _shape_mask(rng: np.random.Generator, h: int, wp: int, scale: float) -> np.ndarray:
@@ -218,7 +243,7 @@ def generate_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec()) -> di
     wp = w + pad
     layers: list[_Layer] = []
     # Background: far, gently slanted (a floor or wall), textured, covering the whole canvas.
-    bd0, bgx, bgy = _plane(rng, 0.5, max(1.0, 0.3 * d_max), h, w, slant=0.15)
+    bd0, bgx, bgy = background_plane(rng, spec, d_max, 0.3, slant=0.15)
     photos = spec.textures == "photos"
     background = _shaded_texture(rng, h, wp, photos)
     layers.append(_Layer(bd0, bgx, bgy, w / 2, h / 2, 0, 0, np.ones((h, wp), np.float32), background))

@@ -24,6 +24,8 @@ class TrainConfig:
     backbone_lr_scale: float = 1.0
     # Real-rig corruptions in the training stream (data/augment.py): misalignment, JPEG, eraser.
     realistic_augment: bool = False
+    # Chance that a generated training scene's background is a steep ground plane (SceneSpec.floors).
+    floors: float = 0.0
     weight_decay: float = 1e-5
     pct_start: float = 0.05
     clip: float = 1.0

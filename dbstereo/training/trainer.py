@@ -33,9 +33,9 @@ class TrainStream(Dataset):
     """Global index -> training sample (tensors), reproducible from (seed, index)."""
 
     def __init__(self, spec: str, schedule, global_batch: int, max_disparity: int, seed: int,
-                 realistic: bool = False) -> None:
+                 realistic: bool = False, floors: float = 0.0) -> None:
         self.sources = parse_spec(spec, split="train", max_disparity=max_disparity)
-        self.realistic = realistic
+        self.realistic, self.floors = realistic, floors
         self.schedule, self.global_batch = schedule, global_batch
         self.max_disparity, self.seed = max_disparity, seed
 
@@ -47,7 +47,8 @@ class TrainStream(Dataset):
         rng = np.random.default_rng([self.seed, index])
         src = self.sources[int(rng.integers(len(self.sources)))]
         if isinstance(src, SyntheticSplit):
-            s = src.sample(index, SceneSpec(h, w, self.max_disparity, textures=src.spec.textures))
+            s = src.sample(index, SceneSpec(h, w, self.max_disparity, textures=src.spec.textures,
+                                             floors=self.floors))
         else:
             s = random_crop(src[int(rng.integers(len(src)))], rng, h, w)
         if self.realistic:
@@ -143,7 +144,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         saved = state["train_config"]
         for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale", "backbone_lr_scale",
-                    "realistic_augment"):
+                    "realistic_augment", "floors"):
             was = saved.get(key, getattr(TrainConfig, key))
             if was != getattr(cfg, key):
                 raise ValueError(f"--resume with a different {key}: checkpoint has {was!r}")
@@ -179,7 +180,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         scaler.load_state_dict(state["scaler"])
         start = state["step"]
 
-    stream = TrainStream(cfg.data, schedule, cfg.batch * world, cfg.max_disparity, cfg.seed, cfg.realistic_augment)
+    stream = TrainStream(cfg.data, schedule, cfg.batch * world, cfg.max_disparity, cfg.seed, cfg.realistic_augment,
+                         cfg.floors)
     loader = DataLoader(
         stream, batch_size=cfg.batch, sampler=StepSampler(start, cfg.steps, cfg.batch, rank, world),
         num_workers=cfg.workers, pin_memory=use_cuda, persistent_workers=False,
