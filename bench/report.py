@@ -32,7 +32,7 @@ def _fmt(m: dict, rnd: Callable[[float, int], str] = up) -> str:
 
 def _is_real(key: str) -> bool:
     """Metrics keys of real scenes (Middlebury, KITTI, ETH3D files), as opposed to our generator."""
-    return not key.startswith(("synthetic", "photos"))
+    return not key.startswith(("synthetic", "photos", "photo-scenes"))
 
 
 def _accuracy_block(man: Manifest, key: str, res: dict) -> list[str]:
@@ -124,6 +124,34 @@ def service_section() -> list[str]:
     return out + [""]
 
 
+def quantization_section() -> list[str]:
+    path = ROOT / "bench/results/quantize.json"
+    if not path.exists():
+        return []
+    d = json.loads(path.read_text())
+    if "variants" not in d:
+        return []
+    data = [k for k in next(iter(d["variants"].values())) if isinstance(next(iter(d["variants"].values()))[k], dict)]
+    out = [f"Reduced precision, `{d['command']}` ({d['model']}, 640x480, {d['threads']} threads, latency rounds "
+           f"interleaved with the float model; int8 calibrated on {d['calibration']}). Drift = the variant's "
+           "metric minus the float model's on the same pairs; the budget to ship one is faster and at most "
+           f"+{d['budget']['epe_px']} px EPE and +{d['budget']['bad2_points']} points bad-2 on every set:", "",
+           "| variant | ms per pair | x float speed | " + " | ".join(f"{k} EPE / bad-2 drift" for k in data)
+           + " | within budget |", "| --- " * (4 + len(data)) + "|"]
+    for name, v in d["variants"].items():
+        drifts = " | ".join("-" if name == "fp32" else f"{v[k]['epe_drift']:+.3f} / {v[k]['bad2_drift']:+.2f}" for k in data)
+        verdict = "-" if name == "fp32" else ("yes" if v["within_budget"] else "no")
+        out.append(f"| {name} | {up(v['latency_ms'], 1)} | {down(v['speedup'], 2)} | {drifts} | {verdict} |")
+    probe = d["precision_probe"]
+    kinds = []
+    for k in ("fp32", "fp16", "bf16"):
+        r = probe[k]
+        kinds.append(f"{k} {up(r['median_ms'], 1)} ms" if r["runs"] else f"{k} refused ({r['error']})")
+    out += ["", f"One Conv ({probe['conv']}, {probe['threads']} threads) on onnxruntime's CPU provider: "
+            + "; ".join(kinds) + ".", "", f"Verdict: {d['verdict']}.", ""]
+    return out
+
+
 def deploy_section() -> list[str]:
     path = ROOT / "bench/results/deploy.json"
     if not path.exists():
@@ -148,7 +176,8 @@ def render() -> str:
     body = ["## Results", "", "Measured on the 2-core development machine; every number below is read from the "
             "file the quoted command wrote (`python -m bench.report` renders this section), rounded against us: "
             "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
-    body += accuracy_section() + latency_section() + service_section() + deploy_section()
+    body += accuracy_section() + latency_section() + quantization_section() + service_section()
+    body += deploy_section()
     if (ROOT / "docs/page.png").exists():
         body += ["The page at `GET /` (headless Chromium, `tests/test_live_clients.py::test_page_in_headless_chromium`, "
                  "which writes `runs/page.png`): the bundled sample pair, its disparity and confidence, and the "
