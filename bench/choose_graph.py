@@ -3,7 +3,7 @@ pairs) and the real validation pair, with the refinement and the local search ea
 the graph, evaluated in PyTorch exactly as ``dbstereo evaluate`` does.
 
     python -m bench.choose_graph CHECKPOINT [--threads 2]        (writes CHECKPOINT.choose.json)
-    python -m bench.choose_graph --average A.pt B.pt --output SOUP.pt   (uniform weight average)
+    python -m bench.choose_graph --average A.pt B.pt [C.pt ...] --output SOUP.pt   (uniform weight average)
 """
 
 from __future__ import annotations
@@ -23,13 +23,14 @@ from dbstereo.training.checkpoints import load_model_from_checkpoint
 REALVAL = "middlebury:../shared/realval/middlebury"
 
 
-def average(a: Path, b: Path, out: Path) -> None:
-    """0.5 * a + 0.5 * b for every floating-point tensor of the two checkpoints' models (BatchNorm
-    statistics included); the rest, and the config, from b. No optimizer state."""
-    ca, cb = (torch.load(p, map_location="cpu", weights_only=False) for p in (a, b))
-    sa, sb = ca["model"], cb["model"]
-    soup = {k: (0.5 * sa[k].float() + 0.5 * v.float()).to(v.dtype) if v.is_floating_point() else v for k, v in sb.items()}
-    torch.save({k: v for k, v in cb.items() if k not in ("optimizer", "scheduler", "scaler")} | {"model": soup}, out)
+def average(inputs: list[Path], out: Path) -> None:
+    """The uniform mean of every floating-point tensor of the checkpoints' models (BatchNorm
+    statistics included); the rest, and the config, from the last. No optimizer state."""
+    states = [torch.load(p, map_location="cpu", weights_only=False) for p in inputs]
+    last = states[-1]
+    soup = {k: (sum(s["model"][k].float() for s in states) / len(states)).to(v.dtype) if v.is_floating_point() else v
+            for k, v in last["model"].items()}
+    torch.save({k: v for k, v in last.items() if k not in ("optimizer", "scheduler", "scaler")} | {"model": soup}, out)
 
 
 def choose(checkpoint: Path, threads: int) -> dict:
@@ -64,11 +65,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", nargs="?", type=Path)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--average", nargs=2, type=Path, metavar=("A", "B"))
+    ap.add_argument("--average", nargs="+", type=Path, metavar="CHECKPOINT")
     ap.add_argument("--output", type=Path)
     args = ap.parse_args()
     if args.average:
-        average(*args.average, args.output)
+        average(args.average, args.output)
         return
     result = choose(args.checkpoint, args.threads)
     Path(str(args.checkpoint) + ".choose.json").write_text(json.dumps(result, indent=1) + "\n")

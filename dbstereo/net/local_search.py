@@ -22,6 +22,28 @@ import torch.nn.functional as F
 from torch import nn
 
 
+def box_mean(x: torch.Tensor, window: int) -> torch.Tensor:
+    """Mean over a window x window box, separably (1 x n then n x 1: the same numbers as an
+    n x n mean over the in-image pixels, in 2n instead of n^2 operations per pixel)."""
+    n, p = window, window // 2
+    x = F.avg_pool2d(x, (1, n), stride=1, padding=(0, p), count_include_pad=False)
+    return F.avg_pool2d(x, (n, 1), stride=1, padding=(p, 0), count_include_pad=False)
+
+
+def zncc_cost(gray_left: torch.Tensor, warped_right: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """1 - zero-mean normalised cross-correlation of (B, 1, H, W) left gray windows with each of
+    the (B, K, H, W) warped right planes (blind to the gain and offset differences between real
+    cameras), and the left window's standard deviation (B, 1, H, W)."""
+    box = lambda x: box_mean(x, window)  # noqa: E731
+    ml = box(gray_left)
+    var_l = (box(gray_left * gray_left) - ml * ml).clamp(min=0)
+    mr = box(warped_right)
+    cov = box(gray_left * warped_right) - ml * mr
+    var_r = (box(warped_right * warped_right) - mr * mr).clamp(min=0)
+    zncc = cov / torch.sqrt(var_l * var_r + 1e-6)
+    return 1.0 - zncc, torch.sqrt(var_l + 1e-12)
+
+
 class LocalSearch(nn.Module):
     def __init__(self, radius: int = 3, window: int = 7, min_texture: float = 0.02, margin: float = 0.0) -> None:
         super().__init__()
@@ -31,26 +53,11 @@ class LocalSearch(nn.Module):
         self.min_texture, self.margin = min_texture, margin
         self.register_buffer("offsets", torch.arange(-radius, radius + 1, dtype=torch.float32), persistent=False)
 
-    def _box(self, x: torch.Tensor) -> torch.Tensor:
-        """Mean over the window, separably (1 x n then n x 1: the same numbers as an n x n mean
-        over the in-image pixels, in 2n instead of n^2 operations per pixel)."""
-        n, p = self.window, self.window // 2
-        x = F.avg_pool2d(x, (1, n), stride=1, padding=(0, p), count_include_pad=False)
-        return F.avg_pool2d(x, (n, 1), stride=1, padding=(p, 0), count_include_pad=False)
-
     def cost(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(B, K, H, W) matching cost at d + offsets[k], 1 - zero-mean normalised cross-correlation
-        of gray windows (blind to the gain and offset differences between real cameras), and
-        the left window's standard deviation (B, 1, H, W). Images RGB in [0, 1]."""
+        """(B, K, H, W) matching cost at d + offsets[k] (``zncc_cost`` of gray windows) and the
+        left window's standard deviation (B, 1, H, W). Images RGB in [0, 1]."""
         gl, gr = left.mean(dim=1, keepdim=True), right.mean(dim=1, keepdim=True)
-        ml = self._box(gl)
-        var_l = (self._box(gl * gl) - ml * ml).clamp(min=0)
-        wr = self._warp_at_offsets(gr, disp)
-        mr = self._box(wr)
-        cov = self._box(gl * wr) - ml * mr
-        var_r = (self._box(wr * wr) - mr * mr).clamp(min=0)
-        zncc = cov / torch.sqrt(var_l * var_r + 1e-6)
-        return 1.0 - zncc, torch.sqrt(var_l + 1e-12)
+        return zncc_cost(gl, self._warp_at_offsets(gr, disp), self.window)
 
     def _warp_at_offsets(self, gray_right: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
         """(B, K, H, W): the right gray image sampled at x - (d + o) for every offset o, linearly
