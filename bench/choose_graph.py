@@ -1,6 +1,7 @@
 """Choose what to ship from a checkpoint, on validation data only: the synthetic val split (40
-pairs) and the real validation pair, with the refinement and the local search each in or out of
-the graph, evaluated in PyTorch exactly as ``dbstereo evaluate`` does.
+pairs) and the real validation pair, with the refinement in or out of the graph and the
+full-resolution stages none / local search / propagation + local search, evaluated in PyTorch
+exactly as ``dbstereo evaluate`` does.
 
     python -m bench.choose_graph CHECKPOINT [--threads 2]        (writes CHECKPOINT.choose.json)
     python -m bench.choose_graph --average A.pt B.pt [C.pt ...] --output SOUP.pt   (uniform weight average)
@@ -33,18 +34,21 @@ def average(inputs: list[Path], out: Path) -> None:
     torch.save({k: v for k, v in last.items() if k not in ("optimizer", "scheduler", "scaler")} | {"model": soup}, out)
 
 
-def choose(checkpoint: Path, threads: int) -> dict:
+def choose(checkpoint: Path, threads: int, refinement_options: tuple[bool, ...] = (True, False)) -> dict:
     torch.set_num_threads(threads)
     base = load_model_from_checkpoint(checkpoint).eval()
-    search, refinement = base.search, base.refinement
+    search, refinement, propagation = base.search, base.refinement, base.propagation
     sets = {"val40": parse_spec("synthetic", split="val", count=40, height=384, width=768, max_disparity=192),
             "aloe": parse_spec(REALVAL, split="val", max_disparity=192)}
     out: dict = {}
-    for ref in (True, False):
-        for srch in (True, False):
+    for ref in refinement_options:
+        for srch, prop in ((False, False), (True, False), (True, True)):
+            if prop and propagation is None:
+                continue
             base.refinement = refinement if ref else None
             base.search = search if srch else None
-            key = f"ref={int(ref)} search={int(srch)}"
+            base.propagation = propagation if prop else None
+            key = f"ref={int(ref)} search={int(srch)} propagation={int(prop)}"
             out[key] = {}
             for name, sources in sets.items():
                 rows = []
@@ -65,13 +69,14 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("checkpoint", nargs="?", type=Path)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--without-refinement", action="store_true", help="only the graphs without the refinement")
     ap.add_argument("--average", nargs="+", type=Path, metavar="CHECKPOINT")
     ap.add_argument("--output", type=Path)
     args = ap.parse_args()
     if args.average:
         average(args.average, args.output)
         return
-    result = choose(args.checkpoint, args.threads)
+    result = choose(args.checkpoint, args.threads, (False,) if args.without_refinement else (True, False))
     Path(str(args.checkpoint) + ".choose.json").write_text(json.dumps(result, indent=1) + "\n")
 
 

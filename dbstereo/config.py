@@ -43,6 +43,10 @@ class VariantConfig:
     # (local_search.py; 0 = none). Settings chosen on the synthetic val split and the real
     # validation pair together: it must help on both.
     search_radius: int = 0
+    # Inference only: before the search, each pixel also tries the disparities found this many
+    # px to its left, right, above and below (propagation.py; () = none): depth edges that the
+    # 1/4-resolution decision smeared over several pixels snap back to one side.
+    propagation_steps: tuple[int, ...] = ()
     extra: dict = field(default_factory=dict)
 
     @property
@@ -100,11 +104,11 @@ VARIANTS: dict[str, VariantConfig] = {
     ),
 }
 
-# tiny on the ImageNet-pretrained Lite0 trunk (1/4..1/16) with the full-resolution search at
-# inference; about 1.15M parameters, above the MobileNetV2 tiny's 0.84M: the pretrained trunk is
+# tiny on the ImageNet-pretrained Lite0 trunk (1/4..1/16) with the full-resolution propagation
+# and search at inference; about 1.15M parameters, above the MobileNetV2 tiny's 0.84M: the pretrained trunk is
 # the price of real-scene accuracy.
 VARIANTS["tiny-lite0"] = replace(VARIANTS["tiny"], name="tiny-lite0", backbone="lite0", freeze_backbone_bn=True,
-                                 search_radius=3)
+                                 search_radius=3, propagation_steps=(4, 8))
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "m": 30.2e6, "l": 68.49e6}

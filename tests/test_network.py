@@ -317,6 +317,40 @@ def test_local_search_recovers_the_disparity_near_a_wrong_prior_and_keeps_it_in_
     assert torch.equal(search(prior, flat, flat), prior), "no texture: the prior must be kept"
 
 
+def test_propagation_snaps_a_wrong_band_to_its_neighbours_answer_and_keeps_right_pixels():
+    from dbstereo.net.propagation import Propagation
+
+    left, right = _textured_shift_pair(shift=5.0, seed=2)
+    prior = torch.full((1, 1, 64, 96), 5.0)
+    prior[..., 40:46] = 13.0  # a smeared band, far beyond a +-3 px search
+    out = Propagation(steps=(4, 8), window=7, margin=0.05, min_texture=0.01, max_cost=0.5)(prior, left, right)
+    band = out[..., 8:-8, 40:46]
+    assert ((band - 5.0).abs() < 0.01).float().mean() > 0.9, band
+    assert torch.equal(out[..., :, 60:], prior[..., :, 60:]), "pixels whose own answer is best keep it"
+    flat = torch.full_like(left, 0.5)
+    assert torch.equal(Propagation()(prior, flat, flat), prior), "no texture: nothing is propagated"
+
+
+@pytest.mark.slow
+def test_propagation_exports_to_plain_onnx_ops_with_parity(tmp_path):
+    from dbstereo.net.propagation import Propagation
+
+    left, right = _textured_shift_pair(shift=4.6, seed=3)
+    prior = torch.full((1, 1, 64, 96), 4.6) + torch.rand(1, 1, 64, 96) * 0.3
+    prior[..., 30:36] = 11.0
+    path = tmp_path / "propagation.onnx"
+    torch.onnx.export(Propagation(min_texture=0.01).eval(), (prior, left, right), str(path), dynamo=True,
+                      opset_version=18, external_data=False, verbose=False)
+    ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+    assert not ops & {"ScatterND", "NonZero", "Loop", "TopK", "GridSample"}, ops
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+        None, {"disp": prior.numpy(), "left": left.numpy(), "right": right.numpy()})[0]
+    with torch.no_grad():
+        want = Propagation(min_texture=0.01).eval()(prior, left, right).numpy()
+    assert (np.abs(want - prior.numpy()) > 1).mean() > 0.02, "the band should have been replaced"
+    assert (np.abs(got - want) > 1e-3).mean() < 0.001
+
+
 @pytest.mark.slow
 def test_local_search_exports_to_plain_onnx_ops_with_parity(tmp_path):
     from dbstereo.net.local_search import LocalSearch

@@ -13,6 +13,7 @@ from .backbone import FeatureExtractor
 from .cost_volume import channel2disp, groupwise_correlation, normalize_groups
 from .local_search import LocalSearch
 from .loss import distribution_loss, masked_smooth_l1, valid_mask
+from .propagation import Propagation
 from .refinement import ResidualRefinement
 from .regression import soft_argmin, windowed_regression
 from .upsampling import ContextUpsampler, bilinear_upsample
@@ -47,6 +48,8 @@ class DBStereo(nn.Module):
             ResidualRefinement(c.refine_channels, c.refine_dilations) if c.refine_channels > 0 else None
         )
         self.search = LocalSearch(c.search_radius, window=7, min_texture=0.02, margin=0.05) if c.search_radius else None
+        self.propagation = Propagation(c.propagation_steps, window=7, margin=0.05, min_texture=0.04,
+                                       max_cost=0.5) if c.propagation_steps else None
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -78,6 +81,8 @@ class DBStereo(nn.Module):
         init = bilinear_upsample(disp4, size)
         up, confidence = self.upsampler(disp4, f4[:b], images[:b], conf4)
         final = self.refinement(up, images[:b], images[b:]) if self.refinement is not None else up
+        if self.propagation is not None and not self.training:
+            final = self.propagation(final, left, right)
         if self.search is not None and not self.training:
             final = self.search(final, left, right)
         out = {
