@@ -1,7 +1,9 @@
 """Per-pair latency of each shipped model at 640x480 on 2 threads, raw (``session.run`` through
 the runtime contract) and through the service (the real app in-process: PNG upload, decode,
 queue, inference, 16-bit PNG encode; Server-Timing's ``infer`` beside it), next to OpenCV SGBM
-3-way with 192 disparities on the same pair, in the same run. ``python -m bench.latency``"""
+3-way with 192 disparities on the same pair, in the same run. ``python -m bench.latency
+[--stages DIR ...]``: with --stages, also the default model's weights exported with a
+full-resolution stage left out, so each stage's cost is a difference within one run."""
 
 from __future__ import annotations
 
@@ -73,6 +75,9 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--stages", nargs="*", default=[], metavar="MODEL_DIR",
+                    help="model folders of the default model's weights with a stage left out "
+                         "(dbstereo export --without-propagation / --without-search), timed raw beside it")
     args = ap.parse_args()
     left, right = textured_pair(args.height, args.width)
     rows = {}
@@ -85,6 +90,14 @@ def main() -> None:
         del runner
         rows[model_dir.name]["service"] = through_service(Path(args.store), model_dir.name, left, right, args.threads,
                                                           args.repeats)
+    stages = {}
+    for model_dir in map(Path, args.stages):
+        runner = OnnxStereo(model_dir, intra_threads=args.threads)
+        t = time_it(lambda r=runner: r.predict(left, right), args.repeats)
+        stages[model_dir.name] = {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000),
+                                  "config": {k: runner.manifest.config.get(k) for k in ("search_radius",
+                                                                                         "propagation_steps")}}
+        del runner
     base = rows["opencv-sgbm-3way"]["median_ms"]
     print(f"{args.width}x{args.height}, onnxruntime CPU, {args.threads} threads, median of {args.repeats}")
     print(f"{'method':<22}{'raw ms':>9}{'x SGBM':>9}{'service ms':>12}{'infer ms':>10}{'decode':>8}{'encode':>8}")
@@ -94,8 +107,11 @@ def main() -> None:
         extra = (f"{sv['median_ms']:>12.1f}{sv['infer_ms']:>10.1f}{sv['decode_ms']:>8.1f}{sv['encode_ms']:>8.1f}"
                  if sv else "")
         print(f"{name:<22}{r['median_ms']:>9.1f}{r['ratio_to_sgbm']:>9.2f}{extra}")
+    for name, r in stages.items():
+        print(f"{name:<22}{r['median_ms']:>9.1f}{r['median_ms'] / base:>9.2f}  (stage ablation {r['config']})")
     path = write("latency", {"size": [args.height, args.width], "threads": args.threads, "repeats": args.repeats,
-                             "sgbm_num_disparities": 192, "machine": machine(), "results": rows}, args.record)
+                             "sgbm_num_disparities": 192, "machine": machine(), "results": rows,
+                             "stages": stages}, args.record)
     print(f"wrote {path}")
 
 

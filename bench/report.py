@@ -100,6 +100,22 @@ def latency_section() -> list[str]:
         sv = r.get("service")
         tail = f"{up(sv['median_ms'], 1)} | {up(sv['infer_ms'], 1)}" if sv else "- | -"
         out.append(f"| {name} | {rnd(r['median_ms'], 1)} | {up(r['ratio_to_sgbm'], 2)} | {tail} |")
+    stages = d.get("stages") or {}
+    if stages:
+        default = next((k for k in d["results"] if k == "dbstereo-tiny"), None)
+        full = d["results"][default]["median_ms"] if default else None
+        out += ["", "What each full-resolution stage costs, in the same run (`--stages`: the shipped weights exported "
+                "with `dbstereo export --without-propagation` / `--without-search`, raw `session.run`):", "",
+                "| graph | propagation steps | search radius | raw ms per pair | vs shipped |",
+                "| --- | --- | --- | --- | --- |"]
+        if full is not None:
+            cfg = json.loads((ROOT / "model_store" / default / "model.json").read_text())["config"]
+            out.append(f"| {default} (shipped) | {cfg.get('propagation_steps') or '-'} | {cfg.get('search_radius') or '-'} "
+                       f"| {up(full, 1)} | - |")
+        for name, r in stages.items():
+            diff = f"{up(full - r['median_ms'], 1)} ms less" if full is not None else "-"
+            out.append(f"| {name} | {r['config'].get('propagation_steps') or '-'} | {r['config'].get('search_radius') or '-'} "
+                       f"| {up(r['median_ms'], 1)} | {diff} |")
     return out + [""]
 
 

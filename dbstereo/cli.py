@@ -49,6 +49,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
         if args.without_search and model.search is not None:
             model.search = None
             model.cfg = model.cfg.with_overrides(search_radius=0)
+        if (args.without_propagation or args.without_search) and model.propagation is not None:
+            model.propagation = None
+            model.cfg = model.cfg.with_overrides(propagation_steps=())
     else:
         if not args.variant:
             print("error: --random-init needs --variant", file=sys.stderr)
@@ -128,7 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--without-refinement", action="store_true",
                    help="leave the refinement stage out of the graph (the context-upsampled disparity is the output)")
     q.add_argument("--without-search", action="store_true",
-                   help="leave the full-resolution local search (local_search.py) out of the graph")
+                   help="leave the full-resolution stages (propagation.py and local_search.py) out of the graph")
+    q.add_argument("--without-propagation", action="store_true",
+                   help="leave the full-resolution propagation (propagation.py) out of the graph")
     q.set_defaults(func=_cmd_export)
 
     d = TrainConfig()

@@ -50,7 +50,10 @@ async def test_concurrent_mixed_shapes_each_get_their_own_answer(settings_factor
     results, batches = await _with_app(settings_factory(max_batch=4, max_batch_pixels=4 * 96 * 128), run)
     for i, disp in results:
         assert disp.shape == shapes[i]
-        assert np.abs(disp - expected[i]).max() < 1e-3, f"request {i} got someone else's answer"
+        # Batched and single runs differ by float noise (~1e-6 px), which the full-resolution
+        # stages' discrete choices (argmin, margins) can turn into a whole-pixel jump at a rare
+        # near-tie pixel; someone else's answer differs almost everywhere.
+        assert (np.abs(disp - expected[i]) > 1e-3).mean() < 0.005, f"request {i} got someone else's answer"
     assert batches < len(pairs), "concurrent same-shape requests should have shared batches"
 
 

@@ -140,7 +140,8 @@ def test_depth_matches_formula(client):
     assert r.headers["content-type"] == "image/png" and r.headers["x-depth-scale"] == "0.001"
     mm = read_png16(r.content).astype(np.float64)
     valid = mm > 0
-    assert np.abs(mm[valid] / 1000.0 - depth[valid]).max() <= 0.0005 + 1e-6
+    # Half a millimetre of rounding, plus float32's relative precision of the depth in metres.
+    assert (np.abs(mm[valid] / 1000.0 - depth[valid]) <= 0.0005 + 2.5e-7 * depth[valid]).all()
 
 
 def test_depth_requires_calibration(client):
