@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from . import textures
-from .synthetic import SceneSpec, _augment_view, _Layer, _plane, _render, _specular, background_plane
+from .synthetic import SceneSpec, _Layer, _plane, background_plane, render_pair
 
 # Mean |horizontal Sobel| of a segment's pixels (grey in [0, 1]) below which it stays on the
 # background plane: about the 25th percentile of the objects this generator cuts.
@@ -95,14 +95,4 @@ def generate_photo_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec())
         # _plane's slopes keep d within [floor, d_max] for any |x - cx| <= w, so on this box too.
         layers.append(_Layer(d0, gx, gy, ocx, ocy, int(x0), int(y0),
                              m[y0:y1, x0:x1].astype(np.float32), photo[y0:y1, x0:x1].copy()))
-    left, right, disp, nonocc = _render(layers, h, w)
-    if spec.augment:
-        if rng.random() < 0.15:
-            _specular(rng, left, right)
-        left, right = _augment_view(rng, left), _augment_view(rng, right)
-    return {
-        "left": (np.clip(left, 0, 1) * 255 + 0.5).astype(np.uint8),
-        "right": (np.clip(right, 0, 1) * 255 + 0.5).astype(np.uint8),
-        "disparity": disp.astype(np.float32),
-        "nonocc": nonocc,
-    }
+    return render_pair(rng, layers, spec, specular_chance=0.15)

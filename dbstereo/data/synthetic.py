@@ -257,9 +257,17 @@ def generate_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec()) -> di
         d0, gx, gy = _plane(rng, 0.5, d_max, h, w, slant=rng.choice([0.0, 0.05, 0.3]))
         tex = _shaded_texture(rng, int(y1 - y0), int(x1 - x0), photos)
         layers.append(_Layer(d0, gx, gy, cx, cy, int(x0), int(y0), mask[y0:y1, x0:x1].copy(), tex))
-    left, right, disp, nonocc = _render(layers, h, w)
+    return render_pair(rng, layers, spec, specular_chance=0.25)
+
+
+def render_pair(rng: np.random.Generator, layers: list[_Layer], spec: SceneSpec,
+                specular_chance: float) -> dict[str, np.ndarray]:
+    """Both views and the ground truth of a layer stack, then (with ``spec.augment``) moving
+    highlights at that chance and each view's own photometric change: the generators' common
+    last step, so every generator returns the same contract."""
+    left, right, disp, nonocc = _render(layers, spec.height, spec.width)
     if spec.augment:
-        if rng.random() < 0.25:
+        if rng.random() < specular_chance:
             _specular(rng, left, right)
         left, right = _augment_view(rng, left), _augment_view(rng, right)
     return {
