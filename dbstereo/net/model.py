@@ -58,7 +58,7 @@ class DBStereo(nn.Module):
 
         Returns disparities in full-resolution pixels (B, H, W): ``disp_init`` (bilinear),
         ``disp_up`` (context upsampling) and ``disp_final`` (refined, then, in eval mode, the
-        full-resolution local search where the variant has one), ``logits``
+        full-resolution propagation and local search where the variant has them), ``logits``
         (B, D, H/4, W/4) for the distribution loss, and in eval mode with a regression window
         ``confidence`` (B, H, W) in [0, 1]: the window's probability mass, upsampled by the
         context weights.
