@@ -84,11 +84,16 @@ def accuracy_section() -> list[str]:
     return out
 
 
+def _result(name: str) -> dict | None:
+    """What ``python -m bench.NAME --record`` wrote (bench/results/NAME.json), None before it ran."""
+    path = ROOT / "bench/results" / f"{name}.json"
+    return json.loads(path.read_text()) if path.exists() else None
+
+
 def latency_section() -> list[str]:
-    path = ROOT / "bench/results/latency.json"
-    if not path.exists():
+    d = _result("latency")
+    if d is None:
         return []
-    d = json.loads(path.read_text())
     out = [f"Latency, `python -m bench.latency` ({d['size'][1]}x{d['size'][0]}, onnxruntime CPU, {d['threads']} threads, "
            f"median of {d['repeats']}, one run; {d['machine']['cores_usable']} usable cores). Raw: `session.run` "
            "on the prepared pair. Service: the whole request through the real app (PNG upload and decode, queue, "
@@ -120,10 +125,9 @@ def latency_section() -> list[str]:
 
 
 def service_section() -> list[str]:
-    path = ROOT / "bench/results/service.json"
-    if not path.exists():
+    d = _result("service")
+    if d is None:
         return []
-    d = json.loads(path.read_text())
     raw = d["raw"]
     out = [f"Service vs raw onnxruntime, `make bench` / `python -m bench.service` ({d['model']}, 640x480, "
            f"{d['threads']} threads): raw `session.run` p50 {up(raw['infer']['p50_ms'], 1)} ms, codec (two PNG decodes + "
@@ -141,13 +145,11 @@ def service_section() -> list[str]:
 
 
 def quantization_section() -> list[str]:
-    path = ROOT / "bench/results/quantize.json"
-    if not path.exists():
+    d = _result("quantize")
+    if d is None or "variants" not in d:
         return []
-    d = json.loads(path.read_text())
-    if "variants" not in d:
-        return []
-    data = [k for k in next(iter(d["variants"].values())) if isinstance(next(iter(d["variants"].values()))[k], dict)]
+    first = next(iter(d["variants"].values()))
+    data = [k for k, v in first.items() if isinstance(v, dict)]  # the scored data sets
     out = [f"Reduced precision, `{d['command']}` ({d['model']}, 640x480, {d['threads']} threads, latency rounds "
            f"interleaved with the float model; int8 calibrated on {d['calibration']}). Drift = the variant's "
            "metric minus the float model's on the same pairs; the budget to ship one is faster and at most "
@@ -169,10 +171,9 @@ def quantization_section() -> list[str]:
 
 
 def deploy_section() -> list[str]:
-    path = ROOT / "bench/results/deploy.json"
-    if not path.exists():
+    d = _result("deploy")
+    if d is None:
         return []
-    d = json.loads(path.read_text())
     img = d["image"]
     out = [f"Deployment, `python deploy/rollout_check.py --record` (what `make deploy-test` runs): the image "
            f"({up(img['size_mb'], 1)} MB on base `{img['base']}`, uid {img['uid']}, no pip, no torch), two compose "
