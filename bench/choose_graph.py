@@ -1,6 +1,6 @@
 """Choose what to ship from a checkpoint, on validation data only: the synthetic val split (40
 pairs) and the real validation pair, with the refinement in or out of the graph and the
-full-resolution stages none / local search / propagation + local search, evaluated in PyTorch
+full-resolution stages none / ZNCC search / ZNCC propagation + search / guided (STAGES), evaluated in PyTorch
 exactly as ``dbstereo evaluate`` does.
 
     python -m bench.choose_graph CHECKPOINT [--threads 2]        (writes CHECKPOINT.choose.json)
@@ -16,8 +16,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from dbstereo.config import GUIDED_MATCHING
 from dbstereo.data.datasets import parse_spec
 from dbstereo.metrics import mean_metrics, stereo_metrics
+from dbstereo.net.export import with_stage_settings, without_refinement
 from dbstereo.onnx_runner import prepare_views
 from dbstereo.training.checkpoints import load_model_from_checkpoint
 
@@ -34,21 +36,28 @@ def average(inputs: list[Path], out: Path) -> None:
     torch.save({k: v for k, v in last.items() if k not in ("optimizer", "scheduler", "scaler")} | {"model": soup}, out)
 
 
+# Full-resolution stage settings compared (inference only: the weights are the same).
+STAGES = {
+    "none": {"search_radius": 0, "propagation_steps": ()},
+    "zncc search": {"full_res_matching": "zncc", "search_radius": 3, "propagation_steps": ()},
+    "zncc propagation+search": {"full_res_matching": "zncc", "search_radius": 3, "propagation_steps": (4, 8),
+                                "propagation_rounds": 1},
+    "guided": GUIDED_MATCHING,
+}
+
+
 def choose(checkpoint: Path, threads: int, refinement_options: tuple[bool, ...] = (True, False)) -> dict:
     torch.set_num_threads(threads)
-    base = load_model_from_checkpoint(checkpoint).eval()
-    search, refinement, propagation = base.search, base.refinement, base.propagation
+    loaded = load_model_from_checkpoint(checkpoint).eval()
     sets = {"val40": parse_spec("synthetic", split="val", count=40, height=384, width=768, max_disparity=192),
             "aloe": parse_spec(REALVAL, split="val", max_disparity=192)}
     out: dict = {}
     for ref in refinement_options:
-        for srch, prop in ((False, False), (True, False), (True, True)):
-            if prop and propagation is None:
-                continue
-            base.refinement = refinement if ref else None
-            base.search = search if srch else None
-            base.propagation = propagation if prop else None
-            key = f"ref={int(ref)} search={int(srch)} propagation={int(prop)}"
+        for stage, settings in STAGES.items():
+            base = with_stage_settings(loaded, **settings)
+            if not ref:
+                base = without_refinement(base)
+            key = f"ref={int(ref)} stages={stage}"
             out[key] = {}
             for name, sources in sets.items():
                 rows = []

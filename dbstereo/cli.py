@@ -28,7 +28,8 @@ def _cmd_params(args: argparse.Namespace) -> int:
 def _cmd_export(args: argparse.Namespace) -> int:
     import torch
 
-    from .net.export import build_manifest, export_onnx, without_refinement
+    from .config import GUIDED_MATCHING
+    from .net.export import build_manifest, export_onnx, with_stage_settings, without_refinement
     from .net.model import DBStereo
     from .training.checkpoints import load_model_from_checkpoint, training_phases
 
@@ -46,12 +47,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
         if args.without_refinement and model.refinement is not None:
             model = without_refinement(model)
             training["exported_without"] = "refinement (trained, left out of the graph by --without-refinement)"
-        if args.without_search and model.search is not None:
-            model.search = None
-            model.cfg = model.cfg.with_overrides(search_radius=0)
-        if (args.without_propagation or args.without_search) and model.propagation is not None:
-            model.propagation = None
-            model.cfg = model.cfg.with_overrides(propagation_steps=())
+        if args.matching == "guided":
+            model = with_stage_settings(model, **GUIDED_MATCHING)
+        if args.without_search:
+            model = with_stage_settings(model, search_radius=0, propagation_steps=())
+        elif args.without_propagation:
+            model = with_stage_settings(model, propagation_steps=())
     else:
         if not args.variant:
             print("error: --random-init needs --variant", file=sys.stderr)
@@ -131,9 +132,12 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--without-refinement", action="store_true",
                    help="leave the refinement stage out of the graph (the context-upsampled disparity is the output)")
     q.add_argument("--without-search", action="store_true",
-                   help="leave the full-resolution stages (propagation.py and local_search.py) out of the graph")
+                   help="leave the full-resolution stages (propagation and search) out of the graph")
     q.add_argument("--without-propagation", action="store_true",
-                   help="leave the full-resolution propagation (propagation.py) out of the graph")
+                   help="leave the full-resolution propagation out of the graph")
+    q.add_argument("--matching", choices=("checkpoint", "guided"), default="checkpoint",
+                   help="full-resolution stages: as the checkpoint's config has them, or config.GUIDED_MATCHING "
+                        "(guided_matching.py: edge-aware aggregation)")
     q.set_defaults(func=_cmd_export)
 
     d = TrainConfig()

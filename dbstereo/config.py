@@ -47,6 +47,12 @@ class VariantConfig:
     # px to its left, right, above and below (propagation.py; () = none): depth edges that the
     # 1/4-resolution decision smeared over several pixels snap back to one side.
     propagation_steps: tuple[int, ...] = ()
+    # Inference only: how the full-resolution stages score hypotheses. "zncc": one propagation
+    # round and the search, each over a 7x7 box ZNCC (propagation.py, local_search.py).
+    # "guided": ``propagation_rounds`` rounds over ``propagation_steps`` then the +-search_radius
+    # search, all on an edge-aware (guided-filter) aggregated cost (guided_matching.py).
+    full_res_matching: str = "zncc"
+    propagation_rounds: int = 1
     extra: dict = field(default_factory=dict)
 
     @property
@@ -109,6 +115,11 @@ VARIANTS: dict[str, VariantConfig] = {
 # the price of real-scene accuracy.
 VARIANTS["tiny-lite0"] = replace(VARIANTS["tiny"], name="tiny-lite0", backbone="lite0", freeze_backbone_bn=True,
                                  search_radius=3, propagation_steps=(4, 8))
+
+# The full-resolution stage settings ``dbstereo export --matching guided`` (and choose_graph)
+# apply to a checkpoint: chosen on the synthetic val split and the real validation pair together.
+GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (2, 4, 8, 16), "propagation_rounds": 3,
+                   "search_radius": 5}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "m": 30.2e6, "l": 68.49e6}

@@ -331,6 +331,43 @@ def test_propagation_snaps_a_wrong_band_to_its_neighbours_answer_and_keeps_right
     assert torch.equal(Propagation()(prior, flat, flat), prior), "no texture: nothing is propagated"
 
 
+def _edge_pair(h: int = 64, w: int = 128, near: float = 12.0, far: float = 4.0, seed: int = 5):
+    """A textured foreground strip (columns 48..79 of the left view, disparity ``near``) in
+    front of a textured background (disparity ``far``): a pair with two depth edges."""
+    g = torch.Generator().manual_seed(seed)
+    def texture(width: int) -> torch.Tensor:
+        base = torch.rand(1, 3, h // 2, width // 2, generator=g)
+        return torch.nn.functional.interpolate(base, size=(h, width), mode="bicubic", align_corners=False).clamp(0, 1)
+    back, front = texture(w + 32), texture(w)
+    xs = torch.arange(w)
+    left = back[..., xs + 16].clone()  # right(x - far) = left(x) on the background
+    right = back[..., xs + 16 + int(far)].clone()
+    left[..., 48:80] = front[..., 48:80]
+    right[..., 48 - int(near) : 80 - int(near)] = front[..., 48:80]
+    gt = torch.full((1, 1, h, w), far)
+    gt[..., 48:80] = near
+    return left.contiguous(), right.contiguous(), gt
+
+
+def test_guided_matching_sharpens_a_smeared_depth_edge_and_keeps_right_pixels():
+    from dbstereo.net.guided_matching import GuidedMatching
+
+    left, right, gt = _edge_pair()
+    prior = torch.nn.functional.avg_pool2d(gt, (1, 13), stride=1, padding=(0, 6), count_include_pad=False)
+    stage = GuidedMatching(steps=(2, 4, 8), rounds=3, radius=3, prior_weight=0.002)
+    out = stage(prior, left, right)
+    # Away from the image borders and from columns 40..47, the background the strip hides in
+    # the right view (no right pixel matches them).
+    seen = torch.zeros_like(gt, dtype=torch.bool)
+    seen[..., 8:-8, 24:40] = seen[..., 8:-8, 48:100] = True
+    before = ((prior - gt).abs()[seen] > 1).float().mean()
+    after = ((out - gt).abs()[seen] > 1).float().mean()
+    assert before > 0.1 and after < 0.1 * before, (before, after)
+    assert ((out - gt).abs()[..., 8:-8, 56:72] < 0.5).float().mean() > 0.95, "the strip's middle stays right"
+    flat = torch.full_like(left, 0.5)
+    assert torch.equal(stage(prior, flat, flat), prior), "no texture: nothing can beat the prior"
+
+
 @pytest.mark.slow
 def test_propagation_exports_to_plain_onnx_ops_with_parity(tmp_path):
     from dbstereo.net.propagation import Propagation
@@ -348,6 +385,47 @@ def test_propagation_exports_to_plain_onnx_ops_with_parity(tmp_path):
     with torch.no_grad():
         want = Propagation(min_texture=0.01).eval()(prior, left, right).numpy()
     assert (np.abs(want - prior.numpy()) > 1).mean() > 0.02, "the band should have been replaced"
+    assert (np.abs(got - want) > 1e-3).mean() < 0.001
+
+
+def test_stage_settings_swap_the_full_resolution_stages_and_keep_the_weights():
+    from dbstereo.config import GUIDED_MATCHING
+    from dbstereo.net.export import with_stage_settings
+
+    zncc = DBStereo("tiny-lite0").eval()
+    guided = with_stage_settings(zncc, **GUIDED_MATCHING)
+    assert zncc.propagation is not None and zncc.search is not None and zncc.matching is None
+    assert guided.propagation is None and guided.search is None and guided.matching is not None
+    assert guided.matching.rounds == 3 and guided.matching.neighbours.steps == (2, 4, 8, 16)
+    for k, v in zncc.state_dict().items():
+        assert torch.equal(v, guided.state_dict()[k]), k
+    bare = with_stage_settings(guided, search_radius=0, propagation_steps=())
+    assert bare.matching is None and not guided.training
+    left, right, _ = _edge_pair(h=64, w=128)
+    with torch.no_grad():
+        a, b = bare(left, right)["disp_final"], guided(left, right)["disp_final"]
+    assert not torch.equal(a, b), "the guided stage changes the answer"
+    with pytest.raises(ValueError, match="full_res_matching"):
+        DBStereo(get_variant("tiny", full_res_matching="sgm"))
+
+
+@pytest.mark.slow
+def test_guided_matching_exports_to_plain_onnx_ops_with_parity(tmp_path):
+    from dbstereo.net.guided_matching import GuidedMatching
+
+    left, right, gt = _edge_pair()
+    prior = torch.nn.functional.avg_pool2d(gt, (1, 13), stride=1, padding=(0, 6), count_include_pad=False)
+    stage = GuidedMatching(steps=(2, 4, 8), rounds=2, radius=3, prior_weight=0.002).eval()
+    path = tmp_path / "guided.onnx"
+    torch.onnx.export(stage, (prior, left, right), str(path), dynamo=True, opset_version=18,
+                      external_data=False, verbose=False)
+    ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+    assert not ops & {"ScatterND", "NonZero", "Loop", "TopK", "GridSample"}, ops
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
+        None, {"disp": prior.numpy(), "left": left.numpy(), "right": right.numpy()})[0]
+    with torch.no_grad():
+        want = stage(prior, left, right).numpy()
+    assert (np.abs(want - prior.numpy()) > 1).mean() > 0.05, "the smeared edges should have moved"
     assert (np.abs(got - want) > 1e-3).mean() < 0.001
 
 

@@ -109,3 +109,12 @@ def without_refinement(model: DBStereo) -> DBStereo:
     model.refinement = None
     model.cfg = model.cfg.with_overrides(refine_channels=0)
     return model
+
+
+def with_stage_settings(model: DBStereo, **settings) -> DBStereo:
+    """The same weights under other inference-only stage settings (config.GUIDED_MATCHING, a
+    stage left out): the stages have no parameters, so the model is rebuilt and the state dict
+    carried over."""
+    rebuilt = DBStereo(model.cfg.with_overrides(**settings))
+    rebuilt.load_state_dict(model.state_dict())
+    return rebuilt.train(model.training)

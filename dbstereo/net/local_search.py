@@ -90,17 +90,24 @@ class LocalSearch(nn.Module):
     def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """disp (B, 1, H, W) in pixels -> corrected disparity (B, 1, H, W)."""
         cost, texture = self.cost(disp, left, right)
-        k = cost.shape[1]
-        best = cost.argmin(dim=1, keepdim=True)
-        onehot = (torch.arange(k, device=disp.device).view(1, k, 1, 1) == best).to(cost.dtype)
-        big = torch.full_like(cost[:, :1], 1e4)
-        c0 = (cost * onehot).sum(dim=1, keepdim=True)
-        c_minus = (torch.cat([big, cost[:, :-1]], dim=1) * onehot).sum(dim=1, keepdim=True)
-        c_plus = (torch.cat([cost[:, 1:], big], dim=1) * onehot).sum(dim=1, keepdim=True)
-        curvature = c_minus - 2.0 * c0 + c_plus
-        c_prior = cost[:, self.radius : self.radius + 1]
-        interior = (best > 0) & (best < k - 1) & (curvature > 1e-6) & (texture > self.min_texture)
-        interior = interior & (c0 < c_prior - self.margin)
-        delta = (0.5 * (c_minus - c_plus) / torch.where(interior, curvature, torch.ones_like(curvature))).clamp(-0.5, 0.5)
-        offset = best.to(disp.dtype) - float(self.radius) + delta
-        return torch.where(interior, torch.relu(disp + offset), disp)
+        return subpixel_step(disp, cost, self.radius, texture > self.min_texture, self.margin)
+
+
+def subpixel_step(disp: torch.Tensor, cost: torch.Tensor, radius: int, usable: torch.Tensor,
+                  margin: float) -> torch.Tensor:
+    """disp + the best of the offsets -radius..radius in ``cost`` (B, 2R + 1, H, W), refined by
+    a parabola through its neighbours; ``disp`` is kept where ``usable`` is False, where the
+    best offset is not an interior minimum, or where it does not beat offset 0 by ``margin``."""
+    k = cost.shape[1]
+    best = cost.argmin(dim=1, keepdim=True)
+    onehot = (torch.arange(k, device=disp.device).view(1, k, 1, 1) == best).to(cost.dtype)
+    big = torch.full_like(cost[:, :1], 1e4)
+    c0 = (cost * onehot).sum(dim=1, keepdim=True)
+    c_minus = (torch.cat([big, cost[:, :-1]], dim=1) * onehot).sum(dim=1, keepdim=True)
+    c_plus = (torch.cat([cost[:, 1:], big], dim=1) * onehot).sum(dim=1, keepdim=True)
+    curvature = c_minus - 2.0 * c0 + c_plus
+    c_prior = cost[:, radius : radius + 1]
+    interior = (best > 0) & (best < k - 1) & (curvature > 1e-6) & usable & (c0 < c_prior - margin)
+    delta = (0.5 * (c_minus - c_plus) / torch.where(interior, curvature, torch.ones_like(curvature))).clamp(-0.5, 0.5)
+    offset = best.to(disp.dtype) - float(radius) + delta
+    return torch.where(interior, torch.relu(disp + offset), disp)

@@ -11,6 +11,7 @@ from ..config import VariantConfig, get_variant
 from .aggregation import BGAAggregation
 from .backbone import FeatureExtractor
 from .cost_volume import channel2disp, groupwise_correlation, normalize_groups
+from .guided_matching import GuidedMatching
 from .local_search import LocalSearch
 from .loss import distribution_loss, masked_smooth_l1, valid_mask
 from .propagation import Propagation
@@ -22,6 +23,9 @@ from .upsampling import ContextUpsampler, bilinear_upsample
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 DIVISOR = 32
+# guided_matching's pull towards the network's own disparity, per px of distance (cost units:
+# contrast-normalised intensity), chosen with GUIDED_MATCHING's other settings.
+GUIDED_PRIOR_WEIGHT = 0.005
 
 
 class DBStereo(nn.Module):
@@ -47,9 +51,17 @@ class DBStereo(nn.Module):
         self.refinement = (
             ResidualRefinement(c.refine_channels, c.refine_dilations) if c.refine_channels > 0 else None
         )
-        self.search = LocalSearch(c.search_radius, window=7, min_texture=0.02, margin=0.05) if c.search_radius else None
-        self.propagation = Propagation(c.propagation_steps, window=7, margin=0.05, min_texture=0.04,
-                                       max_cost=0.5) if c.propagation_steps else None
+        self.search = self.propagation = self.matching = None
+        if c.full_res_matching == "guided":
+            if c.search_radius:
+                self.matching = GuidedMatching(c.propagation_steps, c.propagation_rounds if c.propagation_steps else 0,
+                                               c.search_radius, prior_weight=GUIDED_PRIOR_WEIGHT)
+        elif c.full_res_matching == "zncc":
+            self.search = LocalSearch(c.search_radius, window=7, min_texture=0.02, margin=0.05) if c.search_radius else None
+            self.propagation = Propagation(c.propagation_steps, window=7, margin=0.05, min_texture=0.04,
+                                           max_cost=0.5) if c.propagation_steps else None
+        else:
+            raise ValueError(f"full_res_matching is 'zncc' or 'guided', not {c.full_res_matching!r}")
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -85,6 +97,8 @@ class DBStereo(nn.Module):
             final = self.propagation(final, left, right)
         if self.search is not None and not self.training:
             final = self.search(final, left, right)
+        if self.matching is not None and not self.training:
+            final = self.matching(final, left, right)
         out = {
             "disp_init": init.squeeze(1),
             "disp_up": up.squeeze(1),

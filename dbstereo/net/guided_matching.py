@@ -1,0 +1,110 @@
+"""Full-resolution matching with edge-aware aggregation: propagation rounds, then a search.
+
+Why: the ZNCC propagation + search (propagation.py, local_search.py) score every hypothesis
+over a 7x7 box. At a depth edge that box straddles both surfaces, so the foreground's
+disparity wins on the background side (edges grow fat), and a thin leaf in front of a
+textured cloth loses to the cloth. Here the per-pixel cost is aggregated with a guided filter
+(He et al.; as in Rhemann et al.'s cost-volume filtering): a box filter whose weights follow
+the left image's edges, so a window only averages the surface its centre pixel lies on. That
+costs a few box filters per hypothesis plane, which is why it runs only on a handful of
+hypotheses (the pixel's own disparity and its neighbours'), never on a full cost volume.
+
+The per-pixel cost is truncated absolute difference of intensity and of horizontal gradient,
+on images first normalised by their local mean and standard deviation (local contrast
+normalisation), which makes it blind to gain and offset differences between the cameras,
+as ZNCC is. A small penalty on the distance from the network's own disparity keeps the
+network's answer where the images cannot tell hypotheses apart (occlusions, no texture).
+
+Each round gives every pixel the best of its own disparity and those found ``s`` pixels to its
+left, right, above and below for every step s; after the rounds, an integer search of +-radius
+px with a parabola fit refines to sub-pixel (local_search.subpixel_step). Not learned, not
+trained: inference only, inside the exported graph as plain tensor ops (Pad, Slice,
+GatherElements, AveragePool, ArgMin): TensorRT-friendly.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from .local_search import box_mean, subpixel_step
+from .propagation import Propagation
+
+
+def contrast_normalize(gray: torch.Tensor, window: int, eps: float) -> torch.Tensor:
+    """(x - local mean) / (local std + eps) over a window x window box."""
+    mean = box_mean(gray, window)
+    std = (box_mean(gray * gray, window) - mean * mean).clamp(min=0).sqrt()
+    return (gray - mean) / (std + eps)
+
+
+def gradient_x(x: torch.Tensor) -> torch.Tensor:
+    """Forward difference along x, zero in the last column."""
+    return F.pad(x[..., 1:] - x[..., :-1], (0, 1))
+
+
+class GuidedFilter(nn.Module):
+    """Guided filter of many planes with one gray guide: the guide's statistics once, then
+    four box filters per plane."""
+
+    def __init__(self, radius: int = 4, eps: float = 1e-4) -> None:
+        super().__init__()
+        self.window, self.eps = 2 * radius + 1, eps
+
+    def forward(self, guide: torch.Tensor, planes: torch.Tensor) -> torch.Tensor:
+        box = lambda x: box_mean(x, self.window)  # noqa: E731
+        mean_i = box(guide)
+        var_i = box(guide * guide) - mean_i * mean_i
+        mean_p = box(planes)
+        a = (box(guide * planes) - mean_i * mean_p) / (var_i + self.eps)
+        b = mean_p - a * mean_i
+        return box(a) * guide + box(b)
+
+
+class GuidedMatching(nn.Module):
+    def __init__(self, steps: tuple[int, ...] = (2, 4, 8, 16), rounds: int = 3, radius: int = 5,
+                 filter_radius: int = 4, filter_eps: float = 1e-4, gradient_weight: float = 0.9,
+                 max_intensity: float = 1.0, max_gradient: float = 0.3, normalize_window: int = 15,
+                 normalize_eps: float = 0.02, prior_weight: float = 0.0, prior_cap: float = 8.0,
+                 min_texture: float = 0.02) -> None:
+        super().__init__()
+        if rounds < 0 or radius < 1:
+            raise ValueError("propagation rounds >= 0 and a search radius >= 1")
+        self.neighbours = Propagation(steps)
+        self.rounds, self.radius = rounds, radius
+        self.aggregate = GuidedFilter(filter_radius, filter_eps)
+        self.gradient_weight = gradient_weight
+        self.max_intensity, self.max_gradient = max_intensity, max_gradient
+        self.normalize_window, self.normalize_eps = normalize_window, normalize_eps
+        self.prior_weight, self.prior_cap = prior_weight, prior_cap
+        self.min_texture = min_texture
+        self.register_buffer("offsets", torch.arange(-radius, radius + 1, dtype=torch.float32).view(1, -1, 1, 1),
+                             persistent=False)
+
+    def cost(self, hyp: torch.Tensor, gray_left: torch.Tensor, norm_left: torch.Tensor,
+             grad_left: torch.Tensor, norm_right: torch.Tensor) -> torch.Tensor:
+        """(B, K, H, W) aggregated cost of the K disparity hypotheses per pixel."""
+        warped = Propagation.warp(norm_right, hyp)
+        w = self.gradient_weight
+        pixel = (1.0 - w) * (norm_left - warped).abs().clamp(max=self.max_intensity) + \
+            w * (grad_left - gradient_x(warped)).abs().clamp(max=self.max_gradient)
+        return self.aggregate(gray_left, pixel)
+
+    def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        """disp (B, 1, H, W) in pixels -> refined disparity (B, 1, H, W). Images RGB in [0, 1]."""
+        gl, gr = left.mean(dim=1, keepdim=True), right.mean(dim=1, keepdim=True)
+        nl = contrast_normalize(gl, self.normalize_window, self.normalize_eps)
+        nr = contrast_normalize(gr, self.normalize_window, self.normalize_eps)
+        views = (gl, nl, gradient_x(nl), nr)
+        prior = disp
+        for _ in range(self.rounds):
+            hyp = self.neighbours.candidates(disp)
+            cost = self.cost(hyp, *views)
+            if self.prior_weight > 0:
+                cost = cost + self.prior_weight * (hyp - prior).abs().clamp(max=self.prior_cap)
+            # Plane 0 is the pixel's own disparity: ArgMin keeps it on ties.
+            disp = torch.gather(hyp, 1, cost.argmin(dim=1, keepdim=True))
+        cost = self.cost(disp + self.offsets, *views)
+        texture = (box_mean(gl * gl, 7) - box_mean(gl, 7) ** 2).clamp(min=0).add(1e-12).sqrt()
+        return subpixel_step(disp, cost, self.radius, texture > self.min_texture, margin=0.0)
