@@ -118,8 +118,8 @@ VARIANTS["tiny-lite0"] = replace(VARIANTS["tiny"], name="tiny-lite0", backbone="
 
 # The full-resolution stage settings ``dbstereo export --matching guided`` (and choose_graph)
 # apply to a checkpoint: chosen on the synthetic val split and the real validation pair together.
-GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (2, 4, 8, 16), "propagation_rounds": 3,
-                   "search_radius": 5}
+GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (4, 8, 16, 32, 64), "propagation_rounds": 2,
+                   "search_radius": 3}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "m": 30.2e6, "l": 68.49e6}

@@ -396,7 +396,7 @@ def test_stage_settings_swap_the_full_resolution_stages_and_keep_the_weights():
     guided = with_stage_settings(zncc, **GUIDED_MATCHING)
     assert zncc.propagation is not None and zncc.search is not None and zncc.matching is None
     assert guided.propagation is None and guided.search is None and guided.matching is not None
-    assert guided.matching.rounds == 3 and guided.matching.neighbours.steps == (2, 4, 8, 16)
+    assert guided.matching.rounds == 2 and guided.matching.neighbours.steps == (4, 8, 16, 32, 64)
     for k, v in zncc.state_dict().items():
         assert torch.equal(v, guided.state_dict()[k]), k
     bare = with_stage_settings(guided, search_radius=0, propagation_steps=())

@@ -63,16 +63,16 @@ class GuidedFilter(nn.Module):
 
 
 class GuidedMatching(nn.Module):
-    def __init__(self, steps: tuple[int, ...] = (2, 4, 8, 16), rounds: int = 3, radius: int = 5,
+    def __init__(self, steps: tuple[int, ...] = (4, 8, 16, 32, 64), rounds: int = 2, radius: int = 3,
                  filter_radius: int = 4, filter_eps: float = 1e-4, gradient_weight: float = 0.9,
                  max_intensity: float = 1.0, max_gradient: float = 0.3, normalize_window: int = 15,
-                 normalize_eps: float = 0.02, prior_weight: float = 0.0, prior_cap: float = 8.0,
+                 normalize_eps: float = 0.02, prior_weight: float = 0.002, prior_cap: float = 8.0,
                  min_texture: float = 0.02) -> None:
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
-        self.neighbours = Propagation(steps)
-        self.rounds, self.radius = rounds, radius
+        self.neighbours = Propagation(steps) if steps and rounds else None
+        self.rounds, self.radius = (rounds if self.neighbours is not None else 0), radius
         self.aggregate = GuidedFilter(filter_radius, filter_eps)
         self.gradient_weight = gradient_weight
         self.max_intensity, self.max_gradient = max_intensity, max_gradient

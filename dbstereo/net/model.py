@@ -23,9 +23,6 @@ from .upsampling import ContextUpsampler, bilinear_upsample
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 DIVISOR = 32
-# guided_matching's pull towards the network's own disparity, per px of distance (cost units:
-# contrast-normalised intensity), chosen with GUIDED_MATCHING's other settings.
-GUIDED_PRIOR_WEIGHT = 0.005
 
 
 class DBStereo(nn.Module):
@@ -55,7 +52,7 @@ class DBStereo(nn.Module):
         if c.full_res_matching == "guided":
             if c.search_radius:
                 self.matching = GuidedMatching(c.propagation_steps, c.propagation_rounds if c.propagation_steps else 0,
-                                               c.search_radius, prior_weight=GUIDED_PRIOR_WEIGHT)
+                                               c.search_radius)
         elif c.full_res_matching == "zncc":
             self.search = LocalSearch(c.search_radius, window=7, min_texture=0.02, margin=0.05) if c.search_radius else None
             self.propagation = Propagation(c.propagation_steps, window=7, margin=0.05, min_texture=0.04,

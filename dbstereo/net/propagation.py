@@ -53,12 +53,14 @@ class Propagation(nn.Module):
         pos = torch.arange(w, dtype=hyp.dtype, device=hyp.device).view(1, 1, 1, w) - hyp
         base = torch.floor(pos)
         frac = pos - base
-        padded = F.pad(gray_right, (1, 1)).expand(b, k, h, w + 2)
-        # Column c of the image is column c + 1 of the padded row; any index clamped to either
-        # end lands on a zero column.
-        i0 = (base + 1).clamp(0, w + 1).to(torch.int64)
-        i1 = (base + 2).clamp(0, w + 1).to(torch.int64)
-        return torch.gather(padded, 3, i0) * (1.0 - frac) + torch.gather(padded, 3, i1) * frac
+        # Column c of the image is column c + 2 of the padded row, and both taps of an index
+        # clamped to either end land on zero columns. One index serves both taps: the right-hand
+        # tap reads the same index in the row shifted left by one (one Cast per plane, not two).
+        padded = F.pad(gray_right, (2, 2))
+        index = (base + 2).clamp(0, w + 2).to(torch.int64)
+        left_tap = torch.gather(padded[..., : w + 3].expand(b, k, h, w + 3), 3, index)
+        right_tap = torch.gather(padded[..., 1:].expand(b, k, h, w + 3), 3, index)
+        return left_tap * (1.0 - frac) + right_tap * frac
 
     def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """disp (B, 1, H, W) -> per pixel, the best-scoring of its own and its neighbours'
