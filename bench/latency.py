@@ -67,6 +67,10 @@ def through_service(store: Path, name: str, left: np.ndarray, right: np.ndarray,
     return asyncio.run(run())
 
 
+# The manifest config fields that say which full-resolution stages a graph has.
+STAGE_KEYS = ("full_res_matching", "propagation_steps", "propagation_rounds", "search_radius")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     add_record_flag(ap)
@@ -95,8 +99,7 @@ def main() -> None:
         runner = OnnxStereo(model_dir, intra_threads=args.threads)
         t = time_it(lambda r=runner: r.predict(left, right), args.repeats)
         stages[model_dir.name] = {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000),
-                                  "config": {k: runner.manifest.config.get(k) for k in ("search_radius",
-                                                                                         "propagation_steps")}}
+                                  "config": {k: runner.manifest.config.get(k) for k in STAGE_KEYS}}
         del runner
     base = rows["opencv-sgbm-3way"]["median_ms"]
     print(f"{args.width}x{args.height}, onnxruntime CPU, {args.threads} threads, median of {args.repeats}")

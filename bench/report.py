@@ -90,6 +90,15 @@ def _result(name: str) -> dict | None:
     return json.loads(path.read_text()) if path.exists() else None
 
 
+def _stages(cfg: dict) -> str:
+    """Matching cost | propagation steps x rounds | search radius, from a manifest config."""
+    if not cfg.get("search_radius"):
+        return "- | - | -"
+    steps = cfg.get("propagation_steps")
+    prop = f"{list(steps)} x {cfg.get('propagation_rounds') or 1}" if steps else "-"
+    return f"{cfg.get('full_res_matching') or 'zncc'} | {prop} | {cfg['search_radius']}"
+
+
 def latency_section() -> list[str]:
     d = _result("latency")
     if d is None:
@@ -111,16 +120,14 @@ def latency_section() -> list[str]:
         full = d["results"][default]["median_ms"] if default else None
         out += ["", "What each full-resolution stage costs, in the same run (`--stages`: the shipped weights exported "
                 "with `dbstereo export --without-propagation` / `--without-search`, raw `session.run`):", "",
-                "| graph | propagation steps | search radius | raw ms per pair | vs shipped |",
-                "| --- | --- | --- | --- | --- |"]
+                "| graph | matching cost | propagation steps x rounds | search radius | raw ms per pair | vs shipped |",
+                "| --- | --- | --- | --- | --- | --- |"]
         if full is not None:
             cfg = json.loads((ROOT / "model_store" / default / "model.json").read_text())["config"]
-            out.append(f"| {default} (shipped) | {cfg.get('propagation_steps') or '-'} | {cfg.get('search_radius') or '-'} "
-                       f"| {up(full, 1)} | - |")
+            out.append(f"| {default} (shipped) | {_stages(cfg)} | {up(full, 1)} | - |")
         for name, r in stages.items():
             diff = f"{up(full - r['median_ms'], 1)} ms less" if full is not None else "-"
-            out.append(f"| {name} | {r['config'].get('propagation_steps') or '-'} | {r['config'].get('search_radius') or '-'} "
-                       f"| {up(r['median_ms'], 1)} | {diff} |")
+            out.append(f"| {name} | {_stages(r['config'])} | {up(r['median_ms'], 1)} | {diff} |")
     return out + [""]
 
 
