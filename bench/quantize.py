@@ -41,7 +41,9 @@ VARIANTS = {
     "int8-u8s8-all": ("QUInt8", "all"),
     "int8-u8s8-aggregation": ("QUInt8", "after-cost-volume"),
 }
-BUDGET = {"epe_px": 0.1, "bad2_points": 1.0}
+# "Faster" means at least 5 % faster than the float model in the interleaved rounds: smaller
+# gains are inside this 2-core machine's run-to-run noise and would not survive a rerun.
+BUDGET = {"epe_px": 0.1, "bad2_points": 1.0, "min_speedup": 1.05}
 
 
 def generator_pairs(split: str, n: int, h: int, w: int, offset: int = 0):
@@ -195,7 +197,7 @@ def main() -> None:
             row[dname] = q[name] | {"epe_drift": round(q[name]["epe"] - q["fp32"]["epe"], 3),
                                     "bad2_drift": round(q[name]["bad2"] - q["fp32"]["bad2"], 3)}
         if name != "fp32":
-            row["within_budget"] = row["speedup"] > 1.0 and all(
+            row["within_budget"] = row["speedup"] >= BUDGET["min_speedup"] and all(
                 row[d]["epe_drift"] <= BUDGET["epe_px"] and row[d]["bad2_drift"] <= BUDGET["bad2_points"] for d in quality)
         variants[name] = row
     shipped = [k for k, v in variants.items() if v.get("within_budget")]

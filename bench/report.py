@@ -99,6 +99,11 @@ def _stages(cfg: dict) -> str:
     return f"{cfg.get('full_res_matching') or 'zncc'} | {prop} | {cfg['search_radius']}"
 
 
+def _faster(budget: dict) -> str:
+    speedup = budget.get("min_speedup")
+    return f"at least {speedup:.2f}x the float model's speed" if speedup else "faster"
+
+
 def latency_section() -> list[str]:
     d = _result("latency")
     if d is None:
@@ -159,8 +164,9 @@ def quantization_section() -> list[str]:
     data = [k for k, v in first.items() if isinstance(v, dict)]  # the scored data sets
     out = [f"Reduced precision, `{d['command']}` ({d['model']}, 640x480, {d['threads']} threads, latency rounds "
            f"interleaved with the float model; int8 calibrated on {d['calibration']}). Drift = the variant's "
-           "metric minus the float model's on the same pairs; the budget to ship one is faster and at most "
-           f"+{d['budget']['epe_px']} px EPE and +{d['budget']['bad2_points']} points bad-2 on every set:", "",
+           "metric minus the float model's on the same pairs; the budget to ship one is "
+           f"{_faster(d['budget'])} and at most +{d['budget']['epe_px']} px EPE and "
+           f"+{d['budget']['bad2_points']} points bad-2 on every set:", "",
            "| variant | ms per pair | x float speed | " + " | ".join(f"{k} EPE / bad-2 drift" for k in data)
            + " | within budget |", "| --- " * (4 + len(data)) + "|"]
     for name, v in d["variants"].items():
