@@ -116,13 +116,19 @@ VARIANTS: dict[str, VariantConfig] = {
 VARIANTS["tiny-lite0"] = replace(VARIANTS["tiny"], name="tiny-lite0", backbone="lite0", freeze_backbone_bn=True,
                                  search_radius=3, propagation_steps=(4, 8))
 
+# S on the same pretrained Lite0 trunk (to 1/16, 0.72M parameters of its own) with a wider
+# aggregation at 1/16 (224 channels instead of 152), so that it stays within 10 % of the paper's
+# 2.57M parameters (2.57M): the paper's S recipe with tiny-lite0's real-scene changes.
+VARIANTS["s-lite0"] = replace(VARIANTS["s"], name="s-lite0", backbone="lite0", freeze_backbone_bn=True,
+                              agg_channels=(64, 128, 224), search_radius=3, propagation_steps=(4, 8))
+
 # The full-resolution stage settings ``dbstereo export --matching guided`` (and choose_graph)
 # apply to a checkpoint: chosen on the synthetic val split and the real validation pair together.
 GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (4, 8, 16, 32, 64), "propagation_rounds": 2,
                    "search_radius": 3}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
-PAPER_PARAMS = {"s": 2.57e6, "m": 30.2e6, "l": 68.49e6}
+PAPER_PARAMS = {"s": 2.57e6, "s-lite0": 2.57e6, "m": 30.2e6, "l": 68.49e6}
 
 
 def get_variant(name: str, **overrides) -> VariantConfig:
