@@ -134,13 +134,15 @@ def start_nginx(prefix: Path, log_path: Path) -> subprocess.Popen:
 
 class Load:
     """N client threads posting the sample pair through nginx until stopped; each answer is counted
-    under the phase that was current when its request was sent."""
+    under the phase that was current when its request was sent (``settle`` waits until a phase's
+    requests have all been answered)."""
 
     def __init__(self, clients: int, pair: tuple[bytes, bytes]) -> None:
         self.phase = "warm"
         self.counts: dict[str, Counter] = {}
         self.errors: dict[str, Counter] = {}
-        self._lock = threading.Lock()
+        self._in_flight: Counter = Counter()
+        self._lock = threading.Condition()
         self._stop = threading.Event()
         self._pair = pair
         self._threads = [threading.Thread(target=self._run, daemon=True) for _ in range(clients)]
@@ -151,12 +153,23 @@ class Load:
             self.counts[phase]["sent"] += 1
             if error:
                 self.errors.setdefault(phase, Counter())[error] += 1
+            self._in_flight[phase] -= 1
+            self._lock.notify_all()
+
+    def settle(self, phase: str, timeout: float = 60.0) -> None:
+        """Wait until every request sent during ``phase`` has its answer: with inference at
+        seconds per request, a request sent near a phase's end may still be queued when the next
+        phase starts, and a hard kill then must not be charged to the phase before it."""
+        with self._lock:
+            self._lock.wait_for(lambda: self._in_flight[phase] == 0, timeout=timeout)
 
     def _run(self) -> None:
         left, right = self._pair
         with httpx.Client(timeout=40) as client:
             while not self._stop.is_set():
-                phase = self.phase
+                with self._lock:
+                    phase = self.phase
+                    self._in_flight[phase] += 1
                 try:
                     r = client.post(LB + "/v1/disparity", files={"left": ("l.png", left, "image/png"),
                                                                  "right": ("r.png", right, "image/png")},
@@ -232,6 +245,7 @@ def main(argv: list[str] | None = None) -> int:
                                  "ready_s": round(wait_ready(port), 1)})
                 time.sleep(LB_READMIT_S)
             load.phase = "hard-kill"
+            load.settle("rolling-restart")
             cid = container("replica-1")
             sh("docker", "kill", cid)
             time.sleep(args.after_kill_s)

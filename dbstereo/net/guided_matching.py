@@ -45,8 +45,8 @@ def gradient_x(x: torch.Tensor) -> torch.Tensor:
 
 
 class GuidedFilter(nn.Module):
-    """Guided filter of many planes with one gray guide: the guide's statistics once, then
-    four box filters per plane."""
+    """Guided filter of many planes with one gray guide: per call, two box filters for the
+    guide's statistics (one channel), then four per plane."""
 
     def __init__(self, radius: int = 4, eps: float = 1e-4) -> None:
         super().__init__()

@@ -51,8 +51,7 @@ class DBStereo(nn.Module):
         self.search = self.propagation = self.matching = None
         if c.full_res_matching == "guided":
             if c.search_radius:
-                self.matching = GuidedMatching(c.propagation_steps, c.propagation_rounds if c.propagation_steps else 0,
-                                               c.search_radius)
+                self.matching = GuidedMatching(c.propagation_steps, c.propagation_rounds, c.search_radius)
         elif c.full_res_matching == "zncc":
             self.search = LocalSearch(c.search_radius, window=7, min_texture=0.02, margin=0.05) if c.search_radius else None
             self.propagation = Propagation(c.propagation_steps, window=7, margin=0.05, min_texture=0.04,
@@ -67,7 +66,8 @@ class DBStereo(nn.Module):
 
         Returns disparities in full-resolution pixels (B, H, W): ``disp_init`` (bilinear),
         ``disp_up`` (context upsampling) and ``disp_final`` (refined, then, in eval mode, the
-        full-resolution propagation and local search where the variant has them), ``logits``
+        full-resolution stages where the config has them: ZNCC propagation and
+        local search, or guided matching), ``logits``
         (B, D, H/4, W/4) for the distribution loss, and in eval mode with a regression window
         ``confidence`` (B, H, W) in [0, 1]: the window's probability mass, upsampled by the
         context weights.
