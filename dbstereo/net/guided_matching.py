@@ -28,15 +28,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .local_search import box_mean, subpixel_step
+from .local_search import box_mean, subpixel_step, window_variance
 from .propagation import Propagation
 
 
 def contrast_normalize(gray: torch.Tensor, window: int, eps: float) -> torch.Tensor:
     """(x - local mean) / (local std + eps) over a window x window box."""
     mean = box_mean(gray, window)
-    std = (box_mean(gray * gray, window) - mean * mean).clamp(min=0).sqrt()
-    return (gray - mean) / (std + eps)
+    return (gray - mean) / (window_variance(gray, window, mean).sqrt() + eps)
 
 
 def gradient_x(x: torch.Tensor) -> torch.Tensor:
@@ -106,5 +105,5 @@ class GuidedMatching(nn.Module):
             # Plane 0 is the pixel's own disparity: ArgMin keeps it on ties.
             disp = torch.gather(hyp, 1, cost.argmin(dim=1, keepdim=True))
         cost = self.cost(disp + self.offsets, *views)
-        texture = (box_mean(gl * gl, 7) - box_mean(gl, 7) ** 2).clamp(min=0).add(1e-12).sqrt()
+        texture = (window_variance(gl, 7) + 1e-12).sqrt()
         return subpixel_step(disp, cost, self.radius, texture > self.min_texture, margin=0.0)

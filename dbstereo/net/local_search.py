@@ -30,13 +30,19 @@ def box_mean(x: torch.Tensor, window: int) -> torch.Tensor:
     return F.avg_pool2d(x, (n, 1), stride=1, padding=(p, 0), count_include_pad=False)
 
 
+def window_variance(x: torch.Tensor, window: int, mean: torch.Tensor | None = None) -> torch.Tensor:
+    """Variance of x over each window x window box (``mean``: its box mean, when already known)."""
+    mean = box_mean(x, window) if mean is None else mean
+    return (box_mean(x * x, window) - mean * mean).clamp(min=0)
+
+
 def zncc_cost(gray_left: torch.Tensor, warped_right: torch.Tensor, window: int) -> tuple[torch.Tensor, torch.Tensor]:
     """1 - zero-mean normalised cross-correlation of (B, 1, H, W) left gray windows with each of
     the (B, K, H, W) warped right planes (blind to the gain and offset differences between real
     cameras), and the left window's standard deviation (B, 1, H, W)."""
     box = lambda x: box_mean(x, window)  # noqa: E731
     ml = box(gray_left)
-    var_l = (box(gray_left * gray_left) - ml * ml).clamp(min=0)
+    var_l = window_variance(gray_left, window, ml)
     mr = box(warped_right)
     cov = box(gray_left * warped_right) - ml * mr
     var_r = (box(warped_right * warped_right) - mr * mr).clamp(min=0)
