@@ -53,6 +53,9 @@ class VariantConfig:
     # search, all on an edge-aware (guided-filter) aggregated cost (guided_matching.py).
     full_res_matching: str = "zncc"
     propagation_rounds: int = 1
+    # Inference only ("guided"): the guided filter fits its coefficients on s x s pooled images
+    # (He and Sun's fast guided filter; 1 = at full resolution).
+    guided_filter_subsample: int = 1
     extra: dict = field(default_factory=dict)
 
     @property
@@ -125,7 +128,7 @@ VARIANTS["s-lite0"] = replace(VARIANTS["s"], name="s-lite0", backbone="lite0", f
 # The full-resolution stage settings ``dbstereo export --matching guided`` (and choose_graph)
 # apply to a checkpoint: chosen on the synthetic val split and the real validation pair together.
 GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (4, 8, 16, 32, 64), "propagation_rounds": 2,
-                   "search_radius": 3}
+                   "search_radius": 3, "guided_filter_subsample": 2}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "s-lite0": 2.57e6, "m": 30.2e6, "l": 68.49e6}

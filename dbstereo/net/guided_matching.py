@@ -39,26 +39,50 @@ def contrast_normalize(gray: torch.Tensor, window: int, eps: float) -> torch.Ten
 
 
 def gradient_x(x: torch.Tensor) -> torch.Tensor:
-    """Forward difference along x, zero in the last column."""
-    return F.pad(x[..., 1:] - x[..., :-1], (0, 1))
+    """Forward difference along x, zero in the last column (the replicated column minus
+    itself): one Pad, one Slice and one Sub, not two Slices, a Sub and a Pad."""
+    return F.pad(x, (0, 1, 0, 0), mode="replicate")[..., 1:] - x
 
 
 class GuidedFilter(nn.Module):
-    """Guided filter of many planes with one gray guide: per call, two box filters for the
-    guide's statistics (one channel), then four per plane."""
+    """Guided filter of many planes with one gray guide: four box filters per plane.
 
-    def __init__(self, radius: int = 4, eps: float = 1e-4) -> None:
+    ``subsample`` s > 1 is He and Sun's fast guided filter: the linear coefficients are fitted
+    on s x s mean-pooled guide and planes (window 2 * radius / s + 1), and only their bilinear
+    upsampling and ``a * guide + b`` run at full resolution, so the boxes cost 1/s^2."""
+
+    def __init__(self, radius: int = 4, eps: float = 1e-4, subsample: int = 1) -> None:
         super().__init__()
-        self.window, self.eps = 2 * radius + 1, eps
+        if subsample < 1 or radius % subsample:
+            raise ValueError("subsample >= 1 and a radius it divides")
+        self.window, self.eps, self.subsample = 2 * (radius // subsample) + 1, eps, subsample
 
-    def forward(self, guide: torch.Tensor, planes: torch.Tensor) -> torch.Tensor:
+    def guide_stats(self, guide: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The guide at the fitting resolution, its box mean and 1 / (box variance + eps): once
+        per image, shared by every call."""
+        small = self._down(guide)
+        mean_i = box_mean(small, self.window)
+        var_i = box_mean(small * small, self.window) - mean_i * mean_i
+        return small, mean_i, 1.0 / (var_i + self.eps)
+
+    def forward(self, guide: torch.Tensor, stats: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+                planes: torch.Tensor) -> torch.Tensor:
+        small, mean_i, inv_var = stats
         box = lambda x: box_mean(x, self.window)  # noqa: E731
-        mean_i = box(guide)
-        var_i = box(guide * guide) - mean_i * mean_i
-        mean_p = box(planes)
-        a = (box(guide * planes) - mean_i * mean_p) / (var_i + self.eps)
+        p = self._down(planes)
+        mean_p = box(p)
+        a = (box(small * p) - mean_i * mean_p) * inv_var
         b = mean_p - a * mean_i
-        return box(a) * guide + box(b)
+        mean_a, mean_b = box(a), box(b)
+        if self.subsample > 1:
+            size = guide.shape[-2:]
+            mean_a = F.interpolate(mean_a, size=size, mode="bilinear", align_corners=False)
+            mean_b = F.interpolate(mean_b, size=size, mode="bilinear", align_corners=False)
+        return mean_a * guide + mean_b
+
+    def _down(self, x: torch.Tensor) -> torch.Tensor:
+        s = self.subsample
+        return x if s == 1 else F.avg_pool2d(x, s, stride=s, ceil_mode=True, count_include_pad=False)
 
 
 class GuidedMatching(nn.Module):
@@ -66,13 +90,13 @@ class GuidedMatching(nn.Module):
                  filter_radius: int = 4, filter_eps: float = 1e-4, gradient_weight: float = 0.9,
                  max_intensity: float = 1.0, max_gradient: float = 0.3, normalize_window: int = 15,
                  normalize_eps: float = 0.02, prior_weight: float = 0.002, prior_cap: float = 8.0,
-                 min_texture: float = 0.02) -> None:
+                 min_texture: float = 0.02, filter_subsample: int = 1) -> None:
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
         self.neighbours = Propagation(steps) if steps and rounds else None
         self.rounds, self.radius = (rounds if self.neighbours is not None else 0), radius
-        self.aggregate = GuidedFilter(filter_radius, filter_eps)
+        self.aggregate = GuidedFilter(filter_radius, filter_eps, filter_subsample)
         self.gradient_weight = gradient_weight
         self.max_intensity, self.max_gradient = max_intensity, max_gradient
         self.normalize_window, self.normalize_eps = normalize_window, normalize_eps
@@ -81,21 +105,21 @@ class GuidedMatching(nn.Module):
         self.register_buffer("offsets", torch.arange(-radius, radius + 1, dtype=torch.float32).view(1, -1, 1, 1),
                              persistent=False)
 
-    def cost(self, hyp: torch.Tensor, gray_left: torch.Tensor, norm_left: torch.Tensor,
+    def cost(self, hyp: torch.Tensor, gray_left: torch.Tensor, guide_stats: tuple, norm_left: torch.Tensor,
              grad_left: torch.Tensor, norm_right: torch.Tensor) -> torch.Tensor:
         """(B, K, H, W) aggregated cost of the K disparity hypotheses per pixel."""
         warped = Propagation.warp(norm_right, hyp)
         w = self.gradient_weight
         pixel = (1.0 - w) * (norm_left - warped).abs().clamp(max=self.max_intensity) + \
             w * (grad_left - gradient_x(warped)).abs().clamp(max=self.max_gradient)
-        return self.aggregate(gray_left, pixel)
+        return self.aggregate(gray_left, guide_stats, pixel)
 
     def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """disp (B, 1, H, W) in pixels -> refined disparity (B, 1, H, W). Images RGB in [0, 1]."""
         gl, gr = left.mean(dim=1, keepdim=True), right.mean(dim=1, keepdim=True)
         nl = contrast_normalize(gl, self.normalize_window, self.normalize_eps)
         nr = contrast_normalize(gr, self.normalize_window, self.normalize_eps)
-        views = (gl, nl, gradient_x(nl), nr)
+        views = (gl, self.aggregate.guide_stats(gl), nl, gradient_x(nl), nr)
         prior = disp
         for _ in range(self.rounds):
             hyp = self.neighbours.candidates(disp)

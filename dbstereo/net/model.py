@@ -51,7 +51,8 @@ class DBStereo(nn.Module):
         self.search = self.propagation = self.matching = None
         if c.full_res_matching == "guided":
             if c.search_radius:
-                self.matching = GuidedMatching(c.propagation_steps, c.propagation_rounds, c.search_radius)
+                self.matching = GuidedMatching(c.propagation_steps, c.propagation_rounds, c.search_radius,
+                                               filter_subsample=c.guided_filter_subsample)
         elif c.full_res_matching == "zncc":
             self.search = LocalSearch(c.search_radius, window=7, min_texture=0.02, margin=0.05) if c.search_radius else None
             self.propagation = Propagation(c.propagation_steps, window=7, margin=0.05, min_texture=0.04,
