@@ -1,9 +1,10 @@
 """Choose what to ship from a checkpoint, on validation data only: the synthetic val split (40
 pairs) and the real validation pair, with the refinement in or out of the graph and the
-full-resolution stages none / ZNCC search / ZNCC propagation + search / guided (STAGES), evaluated in PyTorch
+full-resolution stages none / ZNCC search / ZNCC propagation + search / guided with its filter at full or
+2x2-pooled resolution (STAGES; --stages picks some), evaluated in PyTorch
 exactly as ``dbstereo evaluate`` does.
 
-    python -m bench.choose_graph CHECKPOINT [--threads 2]        (writes CHECKPOINT.choose.json)
+    python -m bench.choose_graph CHECKPOINT [--threads 2] [--stages NAME ...]   (adds to CHECKPOINT.choose.json)
     python -m bench.choose_graph --average A.pt B.pt [C.pt ...] --output SOUP.pt   (uniform weight average)
 """
 
@@ -42,19 +43,21 @@ STAGES = {
     "zncc search": {"full_res_matching": "zncc", "search_radius": 3, "propagation_steps": ()},
     "zncc propagation+search": {"full_res_matching": "zncc", "search_radius": 3, "propagation_steps": (4, 8),
                                 "propagation_rounds": 1},
+    "guided (full-resolution filter)": GUIDED_MATCHING | {"guided_filter_subsample": 1},
     "guided": GUIDED_MATCHING,
 }
 
 
-def choose(checkpoint: Path, threads: int, refinement_options: tuple[bool, ...] = (True, False)) -> dict:
+def choose(checkpoint: Path, threads: int, refinement_options: tuple[bool, ...] = (True, False),
+           stages: tuple[str, ...] = tuple(STAGES)) -> dict:
     torch.set_num_threads(threads)
     loaded = load_model_from_checkpoint(checkpoint).eval()
     sets = {"val40": parse_spec("synthetic", split="val", count=40, height=384, width=768, max_disparity=192),
             "aloe": parse_spec(REALVAL, split="val", max_disparity=192)}
     out: dict = {}
     for ref in refinement_options:
-        for stage, settings in STAGES.items():
-            base = with_stage_settings(loaded, **settings)
+        for stage in stages:
+            base = with_stage_settings(loaded, **STAGES[stage])
             if not ref:
                 base = without_refinement(base)
             key = f"ref={int(ref)} stages={stage}"
@@ -79,14 +82,20 @@ def main() -> None:
     ap.add_argument("checkpoint", nargs="?", type=Path)
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--without-refinement", action="store_true", help="only the graphs without the refinement")
+    ap.add_argument("--stages", nargs="+", choices=tuple(STAGES), default=tuple(STAGES),
+                    help="compare only these full-resolution stage settings")
     ap.add_argument("--average", nargs="+", type=Path, metavar="CHECKPOINT")
     ap.add_argument("--output", type=Path)
     args = ap.parse_args()
     if args.average:
         average(args.average, args.output)
         return
-    result = choose(args.checkpoint, args.threads, (False,) if args.without_refinement else (True, False))
-    Path(str(args.checkpoint) + ".choose.json").write_text(json.dumps(result, indent=1) + "\n")
+    result = choose(args.checkpoint, args.threads, (False,) if args.without_refinement else (True, False),
+                    tuple(args.stages))
+    # Merged into what earlier runs on this checkpoint wrote, so a run over a few stages adds to it.
+    out = Path(str(args.checkpoint) + ".choose.json")
+    earlier = json.loads(out.read_text()) if out.exists() else {}
+    out.write_text(json.dumps(earlier | result, indent=1) + "\n")
 
 
 if __name__ == "__main__":

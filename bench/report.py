@@ -10,6 +10,7 @@ import math
 from collections.abc import Callable
 from pathlib import Path
 
+from dbstereo.data.datasets import GENERATED
 from dbstereo.manifest import Manifest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -32,7 +33,7 @@ def _fmt(m: dict, rnd: Callable[[float, int], str] = up) -> str:
 
 def _is_real(key: str) -> bool:
     """Metrics keys of real scenes (Middlebury, KITTI, ETH3D files), as opposed to our generator."""
-    return not key.startswith(("synthetic", "photos", "photo-scenes"))
+    return not key.startswith(GENERATED)
 
 
 def _accuracy_block(man: Manifest, key: str, res: dict) -> list[str]:

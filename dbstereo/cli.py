@@ -85,6 +85,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from .data.datasets import is_generated
     from .evaluate import evaluate, format_table, record_in_card, write_json
 
     result = evaluate(args.model, args.data, args.baseline, args.count, args.height, args.width,
@@ -93,8 +94,10 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.json:
         write_json(result, args.json)
     if args.card:
-        command = (f"dbstereo evaluate --model {args.model} --data {args.data} --split {args.split} --count {args.count} "
-                   f"--height {args.height} --width {args.width} --max-disparity {args.max_disparity}"
+        # Split, count and size only shape generated data: a card's command for real files leaves them out.
+        shape = (f" --split {args.split} --count {args.count} --height {args.height} --width {args.width}"
+                 if is_generated(args.data) else "")
+        command = (f"dbstereo evaluate --model {args.model} --data {args.data}{shape} --max-disparity {args.max_disparity}"
                    + (f" --baseline {args.baseline}" if args.baseline else "") + f" --threads {args.threads} --card")
         record_in_card(args.model, result["summary"], command)
     return 0

@@ -125,12 +125,15 @@ def record_in_card(model_dir: str, summary: dict, command: str) -> None:
     untouched, so its sha256 stays valid."""
     import platform
 
+    from .data.datasets import is_generated
     from .manifest import Manifest
 
     path = Path(model_dir)
     path = path.parent if path.suffix == ".onnx" else path
     manifest = Manifest.read(path / "model.json")
-    key = f"{summary['data']}-{summary['split']}-{summary['size'][0]}x{summary['size'][1]}"
+    # Real files are evaluated whole at their own size, whatever --split and the size say.
+    key = (f"{summary['data']}-{summary['split']}-{summary['size'][0]}x{summary['size'][1]}"
+           if is_generated(summary["data"]) else summary["data"])
     manifest.metrics[key] = {
         "command": command, "pairs": summary["pairs"], "machine": f"{platform.machine()}, {os_cpus()} CPUs",
         **{k: summary[k] for k in ("model", "sgbm_holes", "sgbm_filled", "sgbm_density_percent") if k in summary},

@@ -301,3 +301,33 @@ def test_floor_backgrounds_are_training_only_and_steep():
         assert rows[-1] - rows[0] >= 0.3 * rows[-1]
         err = np.abs(warp_right_to_left(p["right"], d) - p["left"]).mean(-1)[p["nonocc"]]
         assert np.median(err) < 3.0
+
+
+def test_card_of_real_files_names_the_command_that_measured_it(tmp_path, model_store):
+    """Real files are evaluated whole at their own size: the card's key and command carry no
+    generator settings (split, count, size), so the recorded command is what reproduces it."""
+    import shlex
+    import shutil
+
+    from dbstereo.cli import main
+    from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
+    from dbstereo.formats import write_pfm
+    from dbstereo.manifest import Manifest
+
+    sample = generate_pair(pair_rng("test", 7), SceneSpec(96, 160, 64))
+    scene = tmp_path / "mb" / "scene"
+    scene.mkdir(parents=True)
+    cv2.imwrite(str(scene / "im0.png"), cv2.cvtColor(sample["left"], cv2.COLOR_RGB2BGR))
+    cv2.imwrite(str(scene / "im1.png"), cv2.cvtColor(sample["right"], cv2.COLOR_RGB2BGR))
+    write_pfm(scene / "disp0.pfm", sample["disparity"].astype(np.float32))
+    model = tmp_path / "model"
+    shutil.copytree(model_store / "dbstereo-tiny", model)
+    data = f"middlebury:{tmp_path / 'mb'}"
+    assert main(["evaluate", "--model", str(model), "--data", data, "--threads", "2", "--card"]) == 0
+    first = Manifest.read(model / "model.json").metrics[data]
+    assert first["pairs"] == 1 and "--count" not in first["command"] and "--height" not in first["command"]
+    argv = shlex.split(first["command"])
+    assert argv[:2] == ["dbstereo", "evaluate"]
+    assert main(argv[1:]) == 0
+    again = Manifest.read(model / "model.json").metrics[data]
+    assert {k: again["model"][k] for k in ("epe", "bad1", "bad2")} == {k: first["model"][k] for k in ("epe", "bad1", "bad2")}

@@ -128,6 +128,14 @@ class SyntheticSplit:
 _LOADERS = {"sceneflow": sceneflow, "kitti": kitti, "middlebury": middlebury, "eth3d": eth3d}
 
 
+GENERATED = ("synthetic", "photos", "photo-scenes")
+
+
+def is_generated(spec: str) -> bool:
+    """Whether a data spec has a generated source (whose pairs --split, --count and the size shape)."""
+    return any(p.strip().partition(":")[0] in GENERATED for p in spec.split(","))
+
+
 def parse_spec(spec: str, split: str = "train", count: int = 200, height: int = 384, width: int = 768,
                max_disparity: int = 192) -> list:
     """``synthetic[:N]``, ``photos[:N]`` (layered scenes textured only with photographs),
@@ -136,7 +144,7 @@ def parse_spec(spec: str, split: str = "train", count: int = 200, height: int = 
     sources: list[SyntheticSplit | PairList] = []
     for part in filter(None, (p.strip() for p in spec.split(","))):
         kind, _, arg = part.partition(":")
-        if kind in ("synthetic", "photos", "photo-scenes"):
+        if kind in GENERATED:
             n = int(arg) if arg else count
             textures = "mixed" if kind == "synthetic" else kind
             sources.append(SyntheticSplit(split, n, height, width, max_disparity, textures=textures))
