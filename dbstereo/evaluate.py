@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .data.datasets import parse_spec
+from .data.datasets import is_generated, parse_spec
 from .metrics import METRIC_NAMES, gt_valid, mean_metrics, mean_sparsification, sparsification, stereo_metrics
 from .onnx_runner import OnnxStereo, prepare_views
 from .sgbm import fill_holes, sgbm_disparity
@@ -111,8 +111,9 @@ def format_table(summary: dict) -> str:
         lines.append("bad-2 of the most confident pixels: " + ", ".join(
             f"{k:g} %: {b:.2f} (oracle {o:.2f})" for k, b, o in zip(sp["kept_percent"], sp["bad"], sp["oracle"],
                                                                     strict=True)))
-    lines.append(f"pairs: {summary['pairs']}  data: {summary['data']} ({summary['split']})  "
-                 f"size: {summary['size'][0]}x{summary['size'][1]}  EPE in px, others in %")
+    shape = (f" ({summary['split']})  size: {summary['size'][0]}x{summary['size'][1]}" if is_generated(summary["data"])
+             else " (whole files, each at its own size)")
+    lines.append(f"pairs: {summary['pairs']}  data: {summary['data']}{shape}  EPE in px, others in %")
     return "\n".join(lines)
 
 
@@ -125,7 +126,6 @@ def record_in_card(model_dir: str, summary: dict, command: str) -> None:
     untouched, so its sha256 stays valid."""
     import platform
 
-    from .data.datasets import is_generated
     from .manifest import Manifest
 
     path = Path(model_dir)
