@@ -54,17 +54,17 @@ def test_softmax_rewrite_keeps_the_disparity(tmp_path, pair):
     np.testing.assert_allclose(run(model), run(before), atol=1e-6)
 
 
-def test_shipped_s_is_the_rewrite_of_its_predecessor_when_present(tmp_path, pair):
-    """dbstereo-s 1.1.0 records its rewrites in the card; rewriting it again changes nothing."""
-    man = Manifest.read(STORE / "dbstereo-s" / "model.json")
-    if "graph_rewrites" not in man.training:
-        pytest.skip("the shipped dbstereo-s was exported without rewrites")
+@pytest.mark.parametrize("name", sorted(p.name for p in STORE.iterdir() if (p / "model.json").exists()))
+def test_shipped_models_need_no_rewrite(tmp_path, pair, name):
+    """Every shipped graph already has exp/sum softmaxes and its confidence output: rewriting it
+    changes nothing it computes."""
+    man = Manifest.read(STORE / name / "model.json")
     assert man.confidence_output is not None
-    shutil.copytree(STORE / "dbstereo-s", tmp_path / "s")
-    done = rewrite(tmp_path / "s", tmp_path / "again")
+    shutil.copytree(STORE / name, tmp_path / "m")
+    done = rewrite(tmp_path / "m", tmp_path / "again")
     assert done == {"softmax_as_exp": 0}
     left, right = pair
-    d0, c0 = OnnxStereo(STORE / "dbstereo-s").predict_all(left, right)
+    d0, c0 = OnnxStereo(STORE / name).predict_all(left, right)
     d1, c1 = OnnxStereo(tmp_path / "again").predict_all(left, right)
     np.testing.assert_array_equal(d0, d1)
     np.testing.assert_array_equal(c0, c1)
