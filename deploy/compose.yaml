@@ -23,7 +23,7 @@ x-replica: &replica
   # > DBSTEREO_DRAIN_DELAY_S (2) + DBSTEREO_GRACEFUL_TIMEOUT_S (30): SIGKILL only if draining hangs.
   stop_grace_period: 40s
   cpus: 2                            # the service sizes its threads from this quota
-  mem_limit: 2g
+  mem_limit: 4g                      # python -m bench.memory: peak 3365 MiB, a 1280x960 pair in each model at once
 
 services:
   replica-1:

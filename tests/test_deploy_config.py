@@ -98,6 +98,28 @@ def test_cpu_deployment_requests_equal_limits_and_match_the_thread_sizing():
     assert "CUDAExecutionProvider" in _env(g)["DBSTEREO_PROVIDERS"]
 
 
+def _mib(quantity: str) -> float:
+    number, unit = re.fullmatch(r"(\d+(?:\.\d+)?)\s*([A-Za-z]*)", str(quantity)).groups()
+    return float(number) * {"Gi": 1024, "g": 1024, "Mi": 1, "m": 1, "": 1 / 2**20}[unit]
+
+
+def test_memory_limits_hold_the_measured_peak():
+    """bench/results/memory.json (python -m bench.memory --record): the service's peak resident set
+    with a largest-size pair in every shipped model at once; the CPU pod and each compose replica
+    must allow it with 10 % to spare, or the kernel kills the worker mid-request."""
+    import json
+
+    peak = json.loads((ROOT / "bench/results/memory.json").read_text())["peak_rss_mib"]
+    (dep,) = _docs("deployment.yaml")
+    (c,) = dep["spec"]["template"]["spec"]["containers"]
+    compose = yaml.safe_load((DEPLOY / "compose.yaml").read_text())
+    limits = [_mib(c["resources"]["limits"]["memory"])]
+    limits += [_mib(svc["mem_limit"]) for svc in compose["services"].values() if "mem_limit" in svc]
+    assert len(limits) >= 2
+    for limit in limits:
+        assert limit >= 1.1 * peak, (limit, peak)
+
+
 def test_service_pdb_and_hpa_select_the_deployment():
     (dep,) = _docs("deployment.yaml")
     labels = dep["spec"]["template"]["metadata"]["labels"]

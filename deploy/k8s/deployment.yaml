@@ -44,9 +44,11 @@ spec:
             - {name: DBSTEREO_REQUEST_TIMEOUT_MS, value: "30000"}
             # Above the ingress/LB idle timeout to the pods (60 s in deploy/nginx.conf).
             - {name: DBSTEREO_KEEP_ALIVE_S, value: "75"}
+          # python -m bench.memory: peak RSS 3365 MiB with one 1280x960 pair (the largest inference
+          # size, max_work_pixels) in each shipped model at once; 465 MiB once the arenas shrink.
           resources:
-            requests: {cpu: "2", memory: 1Gi}
-            limits: {cpu: "2", memory: 2Gi}
+            requests: {cpu: "2", memory: 2Gi}
+            limits: {cpu: "2", memory: 4Gi}
           securityContext:
             allowPrivilegeEscalation: false
             readOnlyRootFilesystem: true
