@@ -2,8 +2,15 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import platform
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -36,6 +43,35 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+@contextlib.contextmanager
+def served(env: dict[str, str] | None = None, timeout_s: float = 180.0) -> Iterator[tuple[subprocess.Popen, int]]:
+    """The real service (``dbstereo serve``) on a free loopback port, ready: (its process, port).
+    ``env`` adds DBSTEREO_* settings; the service is stopped with SIGTERM on the way out."""
+    import httpx
+
+    port = free_port()
+    full = {**os.environ, **(env or {}), "DBSTEREO_PORT": str(port), "DBSTEREO_HOST": "127.0.0.1"}
+    server = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], env=full, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        t_end = time.monotonic() + timeout_s
+        while True:
+            if server.poll() is not None:
+                raise SystemExit(f"the service exited with {server.returncode} before it was ready")
+            try:
+                if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            if time.monotonic() > t_end:
+                raise SystemExit(f"the service did not become ready in {timeout_s:g} s")
+            time.sleep(0.3)
+        yield server, port
+    finally:
+        server.send_signal(signal.SIGTERM)
+        server.wait(timeout=60)
 
 
 def png(img: np.ndarray) -> bytes:

@@ -14,16 +14,13 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import json
-import os
-import subprocess
-import sys
 import time
 from pathlib import Path
 
 import cv2
 import httpx
 
-from bench.common import textured_pair
+from bench.common import served, textured_pair
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -41,39 +38,22 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--width", type=int, default=1280)
     ap.add_argument("--height", type=int, default=960)
-    ap.add_argument("--port", type=int, default=8765)
     ap.add_argument("--record", action="store_true", help="write bench/results/memory.json")
     args = ap.parse_args()
     left, right = textured_pair(args.height, args.width)
     lb, rb = (cv2.imencode(".png", x)[1].tobytes() for x in (left, right))
     models = sorted(p.name for p in (ROOT / "model_store").iterdir() if (p / "model.json").exists())
-    url = f"http://127.0.0.1:{args.port}"
-    proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--host", "127.0.0.1", "--port", str(args.port)],
-                            cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=dict(os.environ))
-    try:
-        deadline = time.monotonic() + 180
-        while time.monotonic() < deadline:
-            try:
-                if httpx.get(f"{url}/readyz", timeout=2).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.5)
-        else:
-            raise SystemExit("the service did not get ready in 180 s")
+    with served() as (proc, port):
         ready = _status(proc.pid)
 
         def post(model: str) -> int:
-            return httpx.post(f"{url}/v1/disparity", data={"model": model}, files={"left": lb, "right": rb},
-                              timeout=300).status_code
+            return httpx.post(f"http://127.0.0.1:{port}/v1/disparity", data={"model": model},
+                              files={"left": lb, "right": rb}, timeout=300).status_code
 
         with cf.ThreadPoolExecutor(len(models)) as pool:
             codes = dict(zip(models, pool.map(post, models), strict=True))
         time.sleep(1)
         after = _status(proc.pid)
-    finally:
-        proc.terminate()
-        proc.wait(timeout=60)
     result = {"size": [args.height, args.width], "models": models, "status": codes,
               "ready_rss_mib": ready["VmRSS"], "peak_rss_mib": after["VmHWM"], "rss_after_mib": after["VmRSS"]}
     print(json.dumps(result, indent=1))

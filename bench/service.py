@@ -6,10 +6,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -20,7 +16,7 @@ from dbstereo.onnx_runner import open_verified, prepare_views
 from service.codecs import decode_image, encode_disparity_png
 from service.cpu import available_cpus
 
-from .common import add_record_flag, free_port, machine, percentiles, png, textured_pair, write
+from .common import add_record_flag, machine, percentiles, png, served, textured_pair, write
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -85,27 +81,10 @@ def main() -> None:
     threads = available_cpus()
     left, right = textured_pair()
     raw = raw_baseline(Path(args.store) / args.model, left, right, threads, args.raw_repeats)
-    port = free_port()
-    env = {**os.environ, "DBSTEREO_PORT": str(port), "DBSTEREO_HOST": "127.0.0.1", "DBSTEREO_MODEL_STORE": args.store,
-           "DBSTEREO_DEFAULT_MODEL": args.model}
-    server = subprocess.Popen([sys.executable, "-m", "service.cli", "serve"], env=env, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
-    try:
-        t_end = time.monotonic() + 120
-        while time.monotonic() < t_end:
-            try:
-                if httpx.get(f"http://127.0.0.1:{port}/readyz", timeout=1).status_code == 200:
-                    break
-            except httpx.TransportError:
-                time.sleep(0.3)
-        else:
-            raise SystemExit("service did not become ready")
+    with served({"DBSTEREO_MODEL_STORE": args.store, "DBSTEREO_DEFAULT_MODEL": args.model}, timeout_s=120) as (_, port):
         files = {"left": ("l.png", png(left), "image/png"), "right": ("r.png", png(right), "image/png")}
         asyncio.run(load(port, files, 1, 3))  # warm connections and caches
         levels = [asyncio.run(load(port, files, c, max(args.requests, 2 * c))) for c in (1, 4, 16)]
-    finally:
-        server.send_signal(signal.SIGTERM)
-        server.wait(timeout=60)
 
     raw_ms = raw["infer"]["p50_ms"]
     codec_ms = raw["codec"]["p50_ms"]
