@@ -1,7 +1,8 @@
 """Choose what to ship from a checkpoint, on validation data only: the synthetic val split (40
 pairs) and the real validation pair, with the refinement in or out of the graph and the
 full-resolution stages none / ZNCC search / ZNCC propagation + search / guided with its filter at full or
-2x2-pooled resolution (STAGES; --stages picks some), evaluated in PyTorch
+2x2-pooled resolution, upsampling its coefficients or its output, its prior penalty capped
+at 8 px or not (STAGES; --stages picks some), evaluated in PyTorch
 exactly as ``dbstereo evaluate`` does.
 
     python -m bench.choose_graph CHECKPOINT [--threads 2] [--stages NAME ...]   (adds to CHECKPOINT.choose.json)
@@ -44,6 +45,9 @@ STAGES = {
     "zncc propagation+search": {"full_res_matching": "zncc", "search_radius": 3, "propagation_steps": (4, 8),
                                 "propagation_rounds": 1},
     "guided (full-resolution filter)": GUIDED_MATCHING | {"guided_filter_subsample": 1},
+    "guided (prior capped at 8 px)": GUIDED_MATCHING | {"guided_prior_weight": 0.002, "guided_prior_cap": 8.0,
+                                                        "guided_filter_upsample": "coefficients"},
+    "guided (coefficients upsampled)": GUIDED_MATCHING | {"guided_filter_upsample": "coefficients"},
     "guided": GUIDED_MATCHING,
 }
 

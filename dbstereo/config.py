@@ -56,6 +56,13 @@ class VariantConfig:
     # Inference only ("guided"): the guided filter fits its coefficients on s x s pooled images
     # (He and Sun's fast guided filter; 1 = at full resolution).
     guided_filter_subsample: int = 1
+    # ... and brings back to full resolution its "coefficients" (He and Sun) or its "output".
+    guided_filter_upsample: str = "coefficients"
+    # Inference only ("guided"): each propagation hypothesis pays weight * |its distance from the
+    # network's disparity|, capped at ``guided_prior_cap`` px (None: no cap), so the network's
+    # answer stays where the images cannot tell hypotheses apart (occlusions, no texture).
+    guided_prior_weight: float = 0.002
+    guided_prior_cap: float | None = 8.0
     extra: dict = field(default_factory=dict)
 
     @property
@@ -128,7 +135,8 @@ VARIANTS["s-lite0"] = replace(VARIANTS["s"], name="s-lite0", backbone="lite0", f
 # The full-resolution stage settings ``dbstereo export --matching guided`` (and choose_graph)
 # apply to a checkpoint: chosen on the synthetic val split and the real validation pair together.
 GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (4, 8, 16, 32, 64), "propagation_rounds": 2,
-                   "search_radius": 3, "guided_filter_subsample": 2}
+                   "search_radius": 3, "guided_filter_subsample": 2,
+                   "guided_filter_upsample": "output", "guided_prior_weight": 0.001, "guided_prior_cap": None}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "s-lite0": 2.57e6, "m": 30.2e6, "l": 68.49e6}

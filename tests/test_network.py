@@ -349,13 +349,14 @@ def _edge_pair(h: int = 64, w: int = 128, near: float = 12.0, far: float = 4.0, 
     return left.contiguous(), right.contiguous(), gt
 
 
-@pytest.mark.parametrize("subsample", [1, 2])
-def test_guided_matching_sharpens_a_smeared_depth_edge_and_keeps_right_pixels(subsample):
+@pytest.mark.parametrize(("subsample", "upsample"), [(1, "coefficients"), (2, "coefficients"), (2, "output")])
+def test_guided_matching_sharpens_a_smeared_depth_edge_and_keeps_right_pixels(subsample, upsample):
     from dbstereo.net.guided_matching import GuidedMatching
 
     left, right, gt = _edge_pair()
     prior = torch.nn.functional.avg_pool2d(gt, (1, 13), stride=1, padding=(0, 6), count_include_pad=False)
-    stage = GuidedMatching(steps=(2, 4, 8), rounds=3, radius=3, prior_weight=0.002, filter_subsample=subsample)
+    stage = GuidedMatching(steps=(2, 4, 8), rounds=3, radius=3, prior_weight=0.002, filter_subsample=subsample,
+                           filter_upsample=upsample)
     out = stage(prior, left, right)
     # Away from the image borders and from columns 40..47, the background the strip hides in
     # the right view (no right pixel matches them).
@@ -398,7 +399,9 @@ def test_stage_settings_swap_the_full_resolution_stages_and_keep_the_weights():
     assert zncc.propagation is not None and zncc.search is not None and zncc.matching is None
     assert guided.propagation is None and guided.search is None and guided.matching is not None
     assert guided.matching.rounds == 2 and guided.matching.neighbours.steps == (4, 8, 16, 32, 64)
-    assert guided.matching.aggregate.subsample == 2
+    assert (guided.matching.aggregate.subsample, guided.matching.aggregate.upsample) == (2, "output")
+    assert (guided.matching.prior_weight, guided.matching.prior_cap) == (0.001, None)
+    assert (zncc.cfg.guided_prior_weight, zncc.cfg.guided_prior_cap) == (0.002, 8.0), "checkpoints keep theirs"
     for k, v in zncc.state_dict().items():
         assert torch.equal(v, guided.state_dict()[k]), k
     bare = with_stage_settings(guided, search_radius=0, propagation_steps=())
@@ -418,25 +421,33 @@ def test_fast_guided_filter_keeps_edges_like_the_full_resolution_one():
     guide = torch.full((1, 1, 61, 83), 0.2)
     guide[..., 40:] = 0.8  # a vertical edge between columns 39 and 40
     planes = guide * 3.0 + torch.rand(1, 4, 61, 83) * 0.05
-    exact, fast = GuidedFilter(4, 1e-4), GuidedFilter(4, 1e-4, subsample=2)
-    a, b = exact(guide, exact.guide_stats(guide), planes), fast(guide, fast.guide_stats(guide), planes)
-    assert b.shape == planes.shape
-    # Both follow the guide's step instead of blurring it: each side keeps its own level.
-    for out in (a, b):
+    exact = GuidedFilter(4, 1e-4)
+    fast, pooled = GuidedFilter(4, 1e-4, subsample=2), GuidedFilter(4, 1e-4, subsample=2, upsample="output")
+    a = exact(guide, exact.guide_stats(guide), planes)
+    b, c = fast(guide, fast.guide_stats(guide), planes), pooled(guide, pooled.guide_stats(guide), planes)
+    assert b.shape == c.shape == planes.shape
+    # All follow the guide's step instead of blurring it: each side keeps its own level (the
+    # pooled output blends only the two columns next to the step).
+    for out in (a, b, c):
         assert (out[..., :38] - 0.625).abs().max() < 0.1 and (out[..., 42:] - 2.425).abs().max() < 0.1
-    assert (a - b).abs().mean() < 0.02
+    assert (a - b).abs().mean() < 0.02 and (a - c).abs().mean() < 0.05
+    assert not torch.equal(b, c)
     with pytest.raises(ValueError, match="subsample"):
         GuidedFilter(4, 1e-4, subsample=3)
+    with pytest.raises(ValueError, match="upsample"):
+        GuidedFilter(4, 1e-4, subsample=2, upsample="nearest")
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("subsample", [1, 2])
-def test_guided_matching_exports_to_plain_onnx_ops_with_parity(tmp_path, subsample):
+@pytest.mark.parametrize(("subsample", "upsample", "prior_weight", "prior_cap"),
+                         [(1, "coefficients", 0.002, 8.0), (2, "output", 0.001, None)])
+def test_guided_matching_exports_to_plain_onnx_ops_with_parity(tmp_path, subsample, upsample, prior_weight, prior_cap):
     from dbstereo.net.guided_matching import GuidedMatching
 
     left, right, gt = _edge_pair()
     prior = torch.nn.functional.avg_pool2d(gt, (1, 13), stride=1, padding=(0, 6), count_include_pad=False)
-    stage = GuidedMatching(steps=(2, 4, 8), rounds=2, radius=3, prior_weight=0.002, filter_subsample=subsample).eval()
+    stage = GuidedMatching(steps=(2, 4, 8), rounds=2, radius=3, prior_weight=prior_weight, prior_cap=prior_cap,
+                           filter_subsample=subsample, filter_upsample=upsample).eval()
     path = tmp_path / "guided.onnx"
     torch.onnx.export(stage, (prior, left, right), str(path), dynamo=True, opset_version=18,
                       external_data=False, verbose=False)

@@ -13,7 +13,10 @@ The per-pixel cost is truncated absolute difference of intensity and of horizont
 on images first normalised by their local mean and standard deviation (local contrast
 normalisation), which makes it blind to gain and offset differences between the cameras,
 as ZNCC is. A small penalty on the distance from the network's own disparity keeps the
-network's answer where the images cannot tell hypotheses apart (occlusions, no texture).
+network's answer where the images cannot tell hypotheses apart (occlusions, no texture). Left
+uncapped (``prior_cap=None``), it grows with the jump, so a hypothesis tens of pixels away must
+win by more than a near one: capped at 8 px, far jumps into occluded background cost no more
+than near ones, and were what raised the synthetic EPE (bench/choose_graph.py measures both).
 
 Each round gives every pixel the best of its own disparity and those found ``s`` pixels to its
 left, right, above and below for every step s; after the rounds, an integer search of +-radius
@@ -47,15 +50,22 @@ def gradient_x(x: torch.Tensor) -> torch.Tensor:
 class GuidedFilter(nn.Module):
     """Guided filter of many planes with one gray guide: four box filters per plane.
 
-    ``subsample`` s > 1 is He and Sun's fast guided filter: the linear coefficients are fitted
-    on s x s mean-pooled guide and planes (window 2 * radius / s + 1), and only their bilinear
-    upsampling and ``a * guide + b`` run at full resolution, so the boxes cost 1/s^2."""
+    ``subsample`` s > 1 fits the linear coefficients on s x s mean-pooled guide and planes
+    (window 2 * radius / s + 1), so the boxes cost 1/s^2. ``upsample`` says what is brought
+    back to full resolution: "coefficients" is He and Sun's fast guided filter (their bilinear
+    upsampling, then ``a * guide + b`` at full resolution: two Resizes, a Mul and an Add per
+    plane); "output" forms ``a * guide + b`` on the pooled grid and upsamples that, one Resize
+    per plane. As a matching cost "output" measured better on both validation sets
+    (bench/choose_graph.py), and cheaper."""
 
-    def __init__(self, radius: int = 4, eps: float = 1e-4, subsample: int = 1) -> None:
+    def __init__(self, radius: int = 4, eps: float = 1e-4, subsample: int = 1,
+                 upsample: str = "coefficients") -> None:
         super().__init__()
         if subsample < 1 or radius % subsample:
             raise ValueError("subsample >= 1 and a radius it divides")
-        self.window, self.eps, self.subsample = 2 * (radius // subsample) + 1, eps, subsample
+        if upsample not in ("coefficients", "output"):
+            raise ValueError(f"upsample is 'coefficients' or 'output', not {upsample!r}")
+        self.window, self.eps, self.subsample, self.upsample = 2 * (radius // subsample) + 1, eps, subsample, upsample
 
     def guide_stats(self, guide: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """The guide at the fitting resolution, its box mean and 1 / (box variance + eps): once
@@ -74,11 +84,12 @@ class GuidedFilter(nn.Module):
         a = (box(small * p) - mean_i * mean_p) * inv_var
         b = mean_p - a * mean_i
         mean_a, mean_b = box(a), box(b)
-        if self.subsample > 1:
-            size = guide.shape[-2:]
-            mean_a = F.interpolate(mean_a, size=size, mode="bilinear", align_corners=False)
-            mean_b = F.interpolate(mean_b, size=size, mode="bilinear", align_corners=False)
-        return mean_a * guide + mean_b
+        if self.subsample == 1:
+            return mean_a * guide + mean_b
+        up = lambda x: F.interpolate(x, size=guide.shape[-2:], mode="bilinear", align_corners=False)  # noqa: E731
+        if self.upsample == "output":
+            return up(mean_a * small + mean_b)
+        return up(mean_a) * guide + up(mean_b)
 
     def _down(self, x: torch.Tensor) -> torch.Tensor:
         s = self.subsample
@@ -89,14 +100,14 @@ class GuidedMatching(nn.Module):
     def __init__(self, steps: tuple[int, ...] = (4, 8, 16, 32, 64), rounds: int = 2, radius: int = 3,
                  filter_radius: int = 4, filter_eps: float = 1e-4, gradient_weight: float = 0.9,
                  max_intensity: float = 1.0, max_gradient: float = 0.3, normalize_window: int = 15,
-                 normalize_eps: float = 0.02, prior_weight: float = 0.002, prior_cap: float = 8.0,
-                 min_texture: float = 0.02, filter_subsample: int = 1) -> None:
+                 normalize_eps: float = 0.02, prior_weight: float = 0.002, prior_cap: float | None = 8.0,
+                 min_texture: float = 0.02, filter_subsample: int = 1, filter_upsample: str = "coefficients") -> None:
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
         self.neighbours = Propagation(steps) if steps and rounds else None
         self.rounds, self.radius = (rounds if self.neighbours is not None else 0), radius
-        self.aggregate = GuidedFilter(filter_radius, filter_eps, filter_subsample)
+        self.aggregate = GuidedFilter(filter_radius, filter_eps, filter_subsample, filter_upsample)
         self.gradient_weight = gradient_weight
         self.max_intensity, self.max_gradient = max_intensity, max_gradient
         self.normalize_window, self.normalize_eps = normalize_window, normalize_eps
@@ -125,7 +136,8 @@ class GuidedMatching(nn.Module):
             hyp = self.neighbours.candidates(disp)
             cost = self.cost(hyp, *views)
             if self.prior_weight > 0:
-                cost = cost + self.prior_weight * (hyp - prior).abs().clamp(max=self.prior_cap)
+                jump = (hyp - prior).abs()
+                cost = cost + self.prior_weight * (jump if self.prior_cap is None else jump.clamp(max=self.prior_cap))
             # Plane 0 is the pixel's own disparity: ArgMin keeps it on ties.
             disp = torch.gather(hyp, 1, cost.argmin(dim=1, keepdim=True))
         cost = self.cost(disp + self.offsets, *views)
