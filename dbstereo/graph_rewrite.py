@@ -1,7 +1,8 @@
-"""Rewrites of an exported ONNX graph that change nothing it computes, for models whose training
-checkpoint is gone (dbstereo-s 1.0.0): channel softmaxes as exp/sum (onnxruntime's Softmax over a
-non-last axis of NCHW is several times slower), and the confidence output that later exports make
-in PyTorch (net/regression.py ``windowed_regression`` carried by net/upsampling.py).
+"""Rewrites of an exported ONNX graph that change nothing it computes: for models whose training
+checkpoint is gone (dbstereo-s 1.0.0), channel softmaxes as exp/sum (onnxruntime's Softmax over a
+non-last axis of NCHW is several times slower) and the confidence output that later exports make
+in PyTorch (net/regression.py ``windowed_regression`` carried by net/upsampling.py); for every
+export (net/export.py), gather indices as int32 where PyTorch insists on int64.
 
 Torch-free; needs the ``onnx`` package. ``dbstereo rewrite-onnx --model DIR --output DIR``.
 The confidence is found by the graph's own structure: the regression's ArgMax -> |c - mode| <= r
@@ -57,6 +58,32 @@ def softmax_as_exp(model) -> int:
         _const(g, axes, [1])
     del g.node[:]
     g.node.extend(new_nodes)
+    return count
+
+
+def gather_indices_int32(model) -> int:
+    """Casts to int64 whose only consumers take them as GatherElements indices now cast to int32
+    (PyTorch's gather only takes int64; onnxruntime and TensorRT take both, and the
+    full-resolution stages' index planes are as large as the image times the hypotheses: half
+    the bytes written and read). In place; returns how many Casts changed."""
+    from onnx import TensorProto
+
+    g = model.graph
+    _, consumers = _index(g)
+    count = 0
+    for n in g.node:
+        if n.op_type != "Cast":
+            continue
+        to = next((a for a in n.attribute if a.name == "to"), None)
+        users = consumers.get(n.output[0], [])
+        if (to is None or to.i != TensorProto.INT64 or not users or n.output[0] in {o.name for o in g.output}
+                or not all(u.op_type == "GatherElements" and list(u.input).index(n.output[0]) == 1 for u in users)):
+            continue
+        to.i = TensorProto.INT32
+        count += 1
+        for vi in g.value_info:
+            if vi.name == n.output[0]:
+                vi.type.tensor_type.elem_type = TensorProto.INT32
     return count
 
 

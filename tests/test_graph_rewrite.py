@@ -9,7 +9,7 @@ import onnx
 import pytest
 from conftest import ROOT, stereo_pair, strip_confidence
 
-from dbstereo.graph_rewrite import rewrite, softmax_as_exp
+from dbstereo.graph_rewrite import gather_indices_int32, rewrite, softmax_as_exp
 from dbstereo.manifest import Manifest
 from dbstereo.onnx_runner import OnnxStereo
 
@@ -68,3 +68,35 @@ def test_shipped_models_need_no_rewrite(tmp_path, pair, name):
     d1, c1 = OnnxStereo(tmp_path / "again").predict_all(left, right)
     np.testing.assert_array_equal(d0, d1)
     np.testing.assert_array_equal(c0, c1)
+
+
+def test_gather_indices_become_int32_only_where_every_consumer_is_a_gather_index():
+    """A Cast to int64 that only feeds GatherElements indices becomes int32, same output; one that
+    also feeds another op stays int64."""
+    import onnxruntime as ort
+    from onnx import TensorProto, helper
+
+    data = helper.make_tensor_value_info("data", TensorProto.FLOAT, [2, 7])
+    pos = helper.make_tensor_value_info("pos", TensorProto.FLOAT, [2, 5])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [2, 5])
+    z = helper.make_tensor_value_info("z", TensorProto.INT64, [2, 5])
+    nodes = [helper.make_node("Cast", ["pos"], ["i"], to=TensorProto.INT64),
+             helper.make_node("GatherElements", ["data", "i"], ["g1"], axis=1),
+             helper.make_node("GatherElements", ["data", "i"], ["g2"], axis=1),
+             helper.make_node("Add", ["g1", "g2"], ["y"]),
+             helper.make_node("Cast", ["pos"], ["j"], to=TensorProto.INT64),
+             helper.make_node("GatherElements", ["data", "j"], ["g3"], axis=1),
+             helper.make_node("Neg", ["j"], ["z"])]
+    model = helper.make_model(helper.make_graph(nodes, "g", [data, pos], [y, z]),
+                              opset_imports=[helper.make_opsetid("", 18)])
+    before = onnx.ModelProto()
+    before.CopyFrom(model)
+    assert gather_indices_int32(model) == 1
+    to = {n.output[0]: n.attribute[0].i for n in model.graph.node if n.op_type == "Cast"}
+    assert to == {"i": TensorProto.INT32, "j": TensorProto.INT64}
+    onnx.checker.check_model(model, full_check=True)
+    rng = np.random.default_rng(0)
+    feed = {"data": rng.random((2, 7), dtype=np.float32), "pos": rng.uniform(0, 6.9, (2, 5)).astype(np.float32)}
+    run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, feed)  # noqa: E731
+    for got, want in zip(run(model), run(before), strict=True):
+        np.testing.assert_array_equal(got, want)

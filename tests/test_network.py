@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from dbstereo.config import PAPER_PARAMS, VARIANTS, get_variant
+from dbstereo.graph_rewrite import gather_indices_int32
 from dbstereo.net.cost_volume import channel2disp, groupwise_correlation
 from dbstereo.net.model import DBStereo, count_parameters
 from dbstereo.net.refinement import warp_right_to_left
@@ -304,6 +305,36 @@ def _textured_shift_pair(h: int = 64, w: int = 96, shift: float = 5.0, seed: int
     return left.contiguous(), right.contiguous()
 
 
+def _reference_warp(img: np.ndarray, hyp: np.ndarray) -> np.ndarray:
+    """img (H, W) sampled at x - hyp[k] (K, H, W), linearly along x, zero outside the image."""
+    h, w = img.shape
+    padded = np.concatenate([np.zeros((h, 1)), img, np.zeros((h, 1))], axis=1)
+    pos = np.arange(w)[None, None] - hyp.astype(np.float64)
+    x0 = np.floor(pos)
+    frac = pos - x0
+    rows = np.arange(h)[None, :, None]
+    take = lambda x: padded[rows, np.clip(x + 1, 0, w + 1).astype(int)] * ((x >= -1) & (x <= w))  # noqa: E731
+    return take(x0) * (1 - frac) + take(x0 + 1) * frac
+
+
+def test_both_warps_sample_the_right_view_linearly_with_zeros_outside():
+    """Propagation.warp (any hypotheses) and warp_at_offsets (d + whole offsets, one gather) give
+    what a per-pixel linear sampling with a zero border gives, hypotheses beyond either edge
+    included."""
+    from dbstereo.net.local_search import warp_at_offsets
+    from dbstereo.net.propagation import Propagation
+
+    g = torch.Generator().manual_seed(3)
+    img = torch.rand(1, 1, 5, 23, generator=g)
+    hyp = torch.rand(1, 6, 5, 23, generator=g) * 34 - 6  # x - hyp runs from beyond the right edge to beyond the left
+    want = _reference_warp(img[0, 0].numpy(), hyp[0].numpy())
+    np.testing.assert_allclose(Propagation.warp(img, hyp)[0].numpy(), want, atol=1e-5)
+    disp = hyp[:, :1]
+    offsets = torch.arange(-3, 4, dtype=torch.float32).view(1, 7, 1, 1)
+    np.testing.assert_allclose(warp_at_offsets(img, disp, 3)[0].numpy(),
+                               _reference_warp(img[0, 0].numpy(), (disp + offsets)[0].numpy()), atol=1e-5)
+
+
 def test_local_search_recovers_the_disparity_near_a_wrong_prior_and_keeps_it_in_flat_areas():
     from dbstereo.net.local_search import LocalSearch
 
@@ -451,7 +482,11 @@ def test_guided_matching_exports_to_plain_onnx_ops_with_parity(tmp_path, subsamp
     path = tmp_path / "guided.onnx"
     torch.onnx.export(stage, (prior, left, right), str(path), dynamo=True, opset_version=18,
                       external_data=False, verbose=False)
-    ops = {n.op_type for n in onnx.load(str(path)).graph.node}
+    graph = onnx.load(str(path))
+    # what export_onnx does to every export: the warps' index planes as int32
+    assert gather_indices_int32(graph) == 2 + 1  # one index per round (values and steps share it), one for the search
+    onnx.save(graph, str(path))
+    ops = {n.op_type for n in graph.graph.node}
     assert not ops & {"ScatterND", "NonZero", "Loop", "TopK", "GridSample"}, ops
     got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(
         None, {"disp": prior.numpy(), "left": left.numpy(), "right": right.numpy()})[0]

@@ -62,6 +62,14 @@ def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 
             external_data=False,
             verbose=False,
         )
+    import onnx
+
+    from ..graph_rewrite import gather_indices_int32
+
+    graph = onnx.load(str(path))
+    if gather_indices_int32(graph):
+        onnx.checker.check_model(graph)
+        onnx.save(graph, str(path))
     return time.perf_counter() - t0
 
 

@@ -31,7 +31,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .local_search import box_mean, subpixel_step, window_variance
+from .local_search import box_mean, subpixel_step, warp_at_offsets, window_variance
 from .propagation import Propagation
 
 
@@ -113,13 +113,11 @@ class GuidedMatching(nn.Module):
         self.normalize_window, self.normalize_eps = normalize_window, normalize_eps
         self.prior_weight, self.prior_cap = prior_weight, prior_cap
         self.min_texture = min_texture
-        self.register_buffer("offsets", torch.arange(-radius, radius + 1, dtype=torch.float32).view(1, -1, 1, 1),
-                             persistent=False)
 
-    def cost(self, hyp: torch.Tensor, gray_left: torch.Tensor, guide_stats: tuple, norm_left: torch.Tensor,
-             grad_left: torch.Tensor, norm_right: torch.Tensor) -> torch.Tensor:
-        """(B, K, H, W) aggregated cost of the K disparity hypotheses per pixel."""
-        warped = Propagation.warp(norm_right, hyp)
+    def cost(self, warped: torch.Tensor, gray_left: torch.Tensor, guide_stats: tuple, norm_left: torch.Tensor,
+             grad_left: torch.Tensor) -> torch.Tensor:
+        """(B, K, H, W) aggregated cost of the K planes of the (contrast-normalised) right view
+        warped by each pixel's K disparity hypotheses."""
         w = self.gradient_weight
         pixel = (1.0 - w) * (norm_left - warped).abs().clamp(max=self.max_intensity) + \
             w * (grad_left - gradient_x(warped)).abs().clamp(max=self.max_gradient)
@@ -130,16 +128,17 @@ class GuidedMatching(nn.Module):
         gl, gr = left.mean(dim=1, keepdim=True), right.mean(dim=1, keepdim=True)
         nl = contrast_normalize(gl, self.normalize_window, self.normalize_eps)
         nr = contrast_normalize(gr, self.normalize_window, self.normalize_eps)
-        views = (gl, self.aggregate.guide_stats(gl), nl, gradient_x(nl), nr)
+        views = (gl, self.aggregate.guide_stats(gl), nl, gradient_x(nl))
         prior = disp
         for _ in range(self.rounds):
             hyp = self.neighbours.candidates(disp)
-            cost = self.cost(hyp, *views)
+            cost = self.cost(Propagation.warp(nr, hyp), *views)
             if self.prior_weight > 0:
                 jump = (hyp - prior).abs()
                 cost = cost + self.prior_weight * (jump if self.prior_cap is None else jump.clamp(max=self.prior_cap))
             # Plane 0 is the pixel's own disparity: ArgMin keeps it on ties.
             disp = torch.gather(hyp, 1, cost.argmin(dim=1, keepdim=True))
-        cost = self.cost(disp + self.offsets, *views)
+        # The search's hypotheses are d + whole offsets: one shared fractional weight, one gather.
+        cost = self.cost(warp_at_offsets(nr, disp, self.radius), *views)
         texture = (window_variance(gl, 7) + 1e-12).sqrt()
         return subpixel_step(disp, cost, self.radius, texture > self.min_texture, margin=0.0)

@@ -50,6 +50,33 @@ def zncc_cost(gray_left: torch.Tensor, warped_right: torch.Tensor, window: int) 
     return 1.0 - zncc, torch.sqrt(var_l + 1e-12)
 
 
+def warp_at_offsets(gray_right: torch.Tensor, disp: torch.Tensor, radius: int) -> torch.Tensor:
+    """(B, 2R + 1, H, W): the right gray image sampled at x - (d + o) for every whole offset o
+    in -R..R, linearly along x, zero outside the image (what GridSample with zero padding
+    gives, row by row).
+
+    The offsets are whole pixels, so every offset shares the fractional weight of x - d and
+    needs only the neighbours floor(x - d) - o and that + 1: one GatherElements over 2R + 2
+    index planes and 2R + 1 lerps, instead of a 2D GridSample per offset (GridSample took a
+    fifth of the whole model's time in onnxruntime) or two gathers per offset."""
+    b, _, h, w = disp.shape
+    k = 2 * radius + 1
+    pos = torch.arange(w, dtype=disp.dtype, device=disp.device).view(1, 1, 1, w) - disp
+    base = torch.floor(pos)
+    frac = pos - base
+    # Neighbour columns for offsets -R..R: base - o and base - o + 1, i.e. base + j for
+    # j = R + 1 down to -R (K + 1 planes, in that order): offset -R + i reads plane i + 1
+    # (j = R - i, weight 1 - frac) and plane i (j = R + 1 - i, weight frac).
+    steps = torch.arange(radius + 1, -radius - 1, -1, dtype=disp.dtype, device=disp.device).view(1, k + 1, 1, 1)
+    # Zero columns on both sides stand for "outside the image": an index clamped into the
+    # padded row lands on one of them, so no mask (and no Where) is needed.
+    pad = radius + 2
+    padded = F.pad(gray_right, (pad, pad))
+    index = (base + steps + pad).clamp(0, w + 2 * pad - 1).to(torch.int64)
+    taps = torch.gather(padded.expand(b, k + 1, h, w + 2 * pad), 3, index)
+    return taps[:, 1:] * (1.0 - frac) + taps[:, :-1] * frac
+
+
 class LocalSearch(nn.Module):
     def __init__(self, radius: int = 3, window: int = 7, min_texture: float = 0.02, margin: float = 0.0) -> None:
         super().__init__()
@@ -57,41 +84,12 @@ class LocalSearch(nn.Module):
             raise ValueError("radius >= 1 and an odd window")
         self.radius, self.window = radius, window
         self.min_texture, self.margin = min_texture, margin
-        self.register_buffer("offsets", torch.arange(-radius, radius + 1, dtype=torch.float32), persistent=False)
 
     def cost(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """(B, K, H, W) matching cost at d + offsets[k] (``zncc_cost`` of gray windows) and the
         left window's standard deviation (B, 1, H, W). Images RGB in [0, 1]."""
         gl, gr = left.mean(dim=1, keepdim=True), right.mean(dim=1, keepdim=True)
-        return zncc_cost(gl, self._warp_at_offsets(gr, disp), self.window)
-
-    def _warp_at_offsets(self, gray_right: torch.Tensor, disp: torch.Tensor) -> torch.Tensor:
-        """(B, K, H, W): the right gray image sampled at x - (d + o) for every offset o, linearly
-        along x, zero outside the image (what GridSample with zero padding gives, row by row).
-
-        The offsets are whole pixels, so every offset shares the fractional weight of x - d and
-        needs only the neighbours floor(x - d) - o and that + 1: one GatherElements over K + 1
-        index planes and K lerps, instead of a 2D GridSample per offset (GridSample took a fifth
-        of the whole model's time in onnxruntime)."""
-        b, _, h, w = disp.shape
-        k = self.offsets.numel()
-        pos = torch.arange(w, dtype=disp.dtype, device=disp.device).view(1, 1, 1, w) - disp
-        base = torch.floor(pos)
-        frac = pos - base
-        # Neighbour columns for offsets -R..R: base - o and base - o + 1, i.e. base + j for
-        # j = -R .. R + 1 (K + 1 planes); plane j feeds offset o = -j (left) and o = 1 - j (right).
-        steps = torch.arange(-self.radius, self.radius + 2, dtype=disp.dtype, device=disp.device).view(1, k + 1, 1, 1)
-        # Zero columns on both sides stand for "outside the image": an index clamped into the
-        # padded row lands on one of them, so no mask (and no Where) is needed.
-        pad = self.radius + 2
-        padded = F.pad(gray_right, (pad, pad))
-        index = (base + steps + pad).clamp(0, w + 2 * pad - 1).to(torch.int64)
-        taps = torch.gather(padded.expand(b, k + 1, h, w + 2 * pad), 3, index)
-        # offset o = offsets[i] uses planes j = -o (weight 1 - frac) and j = -o + 1 (weight frac);
-        # offsets run -R..R, so plane index j + R runs R - i ... : reverse the plane order first.
-        rev = taps.flip(1)  # rev[:, m] = plane j = R + 1 - m
-        lo, hi = rev[:, 1:], rev[:, :-1]  # for offsets[i]: j = R - i (m = i + 1) and j + 1 (m = i)
-        return lo * (1.0 - frac) + hi * frac
+        return zncc_cost(gl, warp_at_offsets(gr, disp, self.radius), self.window)
 
     def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """disp (B, 1, H, W) in pixels -> corrected disparity (B, 1, H, W)."""

@@ -48,19 +48,22 @@ class Propagation(nn.Module):
     @staticmethod
     def warp(gray_right: torch.Tensor, hyp: torch.Tensor) -> torch.Tensor:
         """(B, K, H, W): the right gray image sampled at x - hyp[k], linearly along x, zero
-        outside the image: two GatherElements into a zero-bordered row, no GridSample."""
+        outside the image: two GatherElements into a zero-bordered row, no GridSample.
+
+        The row is gathered twice at one index: its values and its forward differences (both
+        built once per image), so the lerp is one Mul and one Add per plane, not four ops, and
+        the index is one Cast per plane (export makes it int32: ``graph_rewrite``)."""
         b, k, h, w = hyp.shape
         pos = torch.arange(w, dtype=hyp.dtype, device=hyp.device).view(1, 1, 1, w) - hyp
         base = torch.floor(pos)
         frac = pos - base
-        # Column c of the image is column c + 2 of the padded row, and both taps of an index
-        # clamped to either end land on zero columns. One index serves both taps: the right-hand
-        # tap reads the same index in the row shifted left by one (one Cast per plane, not two).
+        # Column c of the image is column c + 2 of the padded row, and an index clamped to
+        # either end lands on a zero column whose difference to the next one is zero too.
         padded = F.pad(gray_right, (2, 2))
+        value, step = padded[..., :-1], padded[..., 1:] - padded[..., :-1]
         index = (base + 2).clamp(0, w + 2).to(torch.int64)
-        left_tap = torch.gather(padded[..., : w + 3].expand(b, k, h, w + 3), 3, index)
-        right_tap = torch.gather(padded[..., 1:].expand(b, k, h, w + 3), 3, index)
-        return left_tap * (1.0 - frac) + right_tap * frac
+        shape = (b, k, h, w + 3)
+        return torch.gather(value.expand(shape), 3, index) + frac * torch.gather(step.expand(shape), 3, index)
 
     def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """disp (B, 1, H, W) -> per pixel, the best-scoring of its own and its neighbours'
