@@ -22,7 +22,7 @@ Each round gives every pixel the best of its own disparity and those found ``s``
 left, right, above and below for every step s; after the rounds, an integer search of +-radius
 px with a parabola fit refines to sub-pixel (local_search.subpixel_step). Not learned, not
 trained: inference only, inside the exported graph as plain tensor ops (Pad, Slice,
-GatherElements, AveragePool, ArgMin): TensorRT-friendly.
+GatherElements, AveragePool, a fixed depthwise Conv, ArgMin): TensorRT-friendly.
 """
 
 from __future__ import annotations
@@ -41,10 +41,14 @@ def contrast_normalize(gray: torch.Tensor, window: int, eps: float) -> torch.Ten
     return (gray - mean) / (window_variance(gray, window, mean).sqrt() + eps)
 
 
-def gradient_x(x: torch.Tensor) -> torch.Tensor:
-    """Forward difference along x, zero in the last column (the replicated column minus
-    itself): one Pad, one Slice and one Sub, not two Slices, a Sub and a Pad."""
-    return F.pad(x, (0, 1, 0, 0), mode="replicate")[..., 1:] - x
+def gradient_x(planes: torch.Tensor) -> torch.Tensor:
+    """Forward difference along x of each of K planes, ``x[c + 1] - x[c]``, and ``-x[W - 1]`` in
+    the last column (the zero column beyond it minus itself): one depthwise 1x2 Conv with its
+    right pad folded in. onnxruntime runs it in about a third of the time of a replicate Pad, a
+    Slice and a Sub over the same planes (the Pad and the Slice each copy them)."""
+    k = planes.shape[1]
+    kernel = torch.tensor([-1.0, 1.0], dtype=planes.dtype, device=planes.device).view(1, 1, 1, 2).repeat(k, 1, 1, 1)
+    return F.conv2d(F.pad(planes, (0, 1)), kernel, groups=k)
 
 
 class GuidedFilter(nn.Module):
@@ -72,8 +76,7 @@ class GuidedFilter(nn.Module):
         per image, shared by every call."""
         small = self._down(guide)
         mean_i = box_mean(small, self.window)
-        var_i = box_mean(small * small, self.window) - mean_i * mean_i
-        return small, mean_i, 1.0 / (var_i + self.eps)
+        return small, mean_i, 1.0 / (window_variance(small, self.window, mean_i) + self.eps)
 
     def forward(self, guide: torch.Tensor, stats: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
                 planes: torch.Tensor) -> torch.Tensor:
@@ -105,6 +108,8 @@ class GuidedMatching(nn.Module):
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
+        if not 0.0 <= gradient_weight < 1.0:
+            raise ValueError("the gradient weight is in [0, 1)")
         self.neighbours = Propagation(steps) if steps and rounds else None
         self.rounds, self.radius = (rounds if self.neighbours is not None else 0), radius
         self.aggregate = GuidedFilter(filter_radius, filter_eps, filter_subsample, filter_upsample)
@@ -114,21 +119,35 @@ class GuidedMatching(nn.Module):
         self.prior_weight, self.prior_cap = prior_weight, prior_cap
         self.min_texture = min_texture
 
-    def cost(self, warped: torch.Tensor, gray_left: torch.Tensor, guide_stats: tuple, norm_left: torch.Tensor,
-             grad_left: torch.Tensor) -> torch.Tensor:
-        """(B, K, H, W) aggregated cost of the K planes of the (contrast-normalised) right view
-        warped by each pixel's K disparity hypotheses."""
-        w = self.gradient_weight
-        pixel = (1.0 - w) * (norm_left - warped).abs().clamp(max=self.max_intensity) + \
-            w * (grad_left - gradient_x(warped)).abs().clamp(max=self.max_gradient)
+    def cost(self, warped: torch.Tensor, gray_left: torch.Tensor, guide_stats: tuple,
+             norm_left: torch.Tensor) -> torch.Tensor:
+        """(B, K, H, W) aggregated cost of the K planes of the right view warped by each pixel's K
+        disparity hypotheses. Both views come contrast-normalised and scaled by 1 - w (``views``),
+        so the intensity term needs no Mul per plane.
+
+        The gradient term compares the two views' forward differences along x; their difference
+        is the forward difference of the intensity residual, so one residual serves both terms.
+        The last column has no forward difference (0 in both views): its gradient weight is 0."""
+        w, width = self.gradient_weight, warped.shape[-1]
+        residual = norm_left - warped  # (1 - w) * (left - right)
+        gradient_weight = torch.full((1, 1, 1, width), w / (1.0 - w), dtype=warped.dtype, device=warped.device)
+        gradient_weight[..., -1] = 0.0
+        pixel = residual.abs().clamp(max=(1.0 - w) * self.max_intensity) + \
+            gradient_x(residual).abs().clamp(max=(1.0 - w) * self.max_gradient) * gradient_weight
         return self.aggregate(gray_left, guide_stats, pixel)
+
+    def views(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple]:
+        """Once per pair: the left gray guide with its filter statistics, and both views
+        contrast-normalised and scaled by 1 - w (the intensity term's weight)."""
+        gl, gr = left.mean(dim=1, keepdim=True), right.mean(dim=1, keepdim=True)
+        scale = 1.0 - self.gradient_weight
+        nl = scale * contrast_normalize(gl, self.normalize_window, self.normalize_eps)
+        nr = scale * contrast_normalize(gr, self.normalize_window, self.normalize_eps)
+        return nr, gl, (gl, self.aggregate.guide_stats(gl), nl)
 
     def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """disp (B, 1, H, W) in pixels -> refined disparity (B, 1, H, W). Images RGB in [0, 1]."""
-        gl, gr = left.mean(dim=1, keepdim=True), right.mean(dim=1, keepdim=True)
-        nl = contrast_normalize(gl, self.normalize_window, self.normalize_eps)
-        nr = contrast_normalize(gr, self.normalize_window, self.normalize_eps)
-        views = (gl, self.aggregate.guide_stats(gl), nl, gradient_x(nl))
+        nr, gl, views = self.views(left, right)
         prior = disp
         for _ in range(self.rounds):
             hyp = self.neighbours.candidates(disp)

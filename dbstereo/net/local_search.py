@@ -73,7 +73,7 @@ def warp_at_offsets(gray_right: torch.Tensor, disp: torch.Tensor, radius: int) -
     pad = radius + 2
     padded = F.pad(gray_right, (pad, pad))
     index = (base + steps + pad).clamp(0, w + 2 * pad - 1).to(torch.int64)
-    taps = torch.gather(padded.expand(b, k + 1, h, w + 2 * pad), 3, index)
+    taps = torch.gather(torch.cat([padded] * (k + 1), dim=1), 3, index)  # no broadcast data (propagation.warp)
     return taps[:, 1:] * (1.0 - frac) + taps[:, :-1] * frac
 
 

@@ -54,16 +54,18 @@ class Propagation(nn.Module):
         built once per image), so the lerp is one Mul and one Add per plane, not four ops, and
         the index is one Cast per plane (export makes it int32: ``graph_rewrite``)."""
         b, k, h, w = hyp.shape
-        pos = torch.arange(w, dtype=hyp.dtype, device=hyp.device).view(1, 1, 1, w) - hyp
+        # Positions in the padded row: column c of the image is its column c + 2, and an index
+        # clamped to either end lands on a zero column whose difference to the next one is zero.
+        pos = (torch.arange(w, dtype=hyp.dtype, device=hyp.device) + 2.0).view(1, 1, 1, w) - hyp
         base = torch.floor(pos)
         frac = pos - base
-        # Column c of the image is column c + 2 of the padded row, and an index clamped to
-        # either end lands on a zero column whose difference to the next one is zero too.
         padded = F.pad(gray_right, (2, 2))
         value, step = padded[..., :-1], padded[..., 1:] - padded[..., :-1]
-        index = (base + 2).clamp(0, w + 2).to(torch.int64)
-        shape = (b, k, h, w + 3)
-        return torch.gather(value.expand(shape), 3, index) + frac * torch.gather(step.expand(shape), 3, index)
+        index = base.clamp(0, w + 2).to(torch.int64)
+        # GatherElements takes no broadcast data: K copies, which onnxruntime's Concat writes
+        # faster than its Expand (bench: 26 against 29 ms for 21 planes at 640x480).
+        value, step = (torch.cat([x] * k, dim=1) if k > 1 else x for x in (value, step))
+        return torch.gather(value, 3, index) + frac * torch.gather(step, 3, index)
 
     def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """disp (B, 1, H, W) -> per pixel, the best-scoring of its own and its neighbours'
