@@ -3,7 +3,10 @@ the runtime contract) and through the service (the real app in-process: PNG uplo
 queue, inference, 16-bit PNG encode; Server-Timing's ``infer`` beside it), next to OpenCV SGBM
 3-way with 192 disparities on the same pair, in the same run. ``python -m bench.latency
 [--stages DIR ...]``: with --stages, also the default model's weights exported with a
-full-resolution stage left out, so each stage's cost is a difference within one run."""
+full-resolution stage left out, so each stage's cost is a difference within one run; with
+--compare, other graphs of a shipped model (an earlier release's, say) timed beside it. All raw
+timings run interleaved, in turns of a few runs each, so the load on this shared machine hits
+all of them alike."""
 
 from __future__ import annotations
 
@@ -21,13 +24,20 @@ from .common import add_record_flag, machine, png, textured_pair, write
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def time_it(fn, repeats: int) -> list[float]:
-    fn()  # warm-up
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
+def interleaved(fns: list, repeats: int, block: int = 3, settle_s: float = 0.25) -> list[list[float]]:
+    """Each function timed ``repeats`` times, in turns of ``block`` runs (after one warm-up
+    each). Before each turn the machine idles ``settle_s``: onnxruntime's pool threads spin for a
+    while after a run, and would slow whatever runs next (SGBM included)."""
+    for fn in fns:
         fn()
-        out.append(time.perf_counter() - t0)
+    out: list[list[float]] = [[] for _ in fns]
+    while len(out[0]) < repeats:
+        for fn, times in zip(fns, out, strict=True):
+            time.sleep(settle_s)
+            for _ in range(min(block, repeats - len(times))):
+                t0 = time.perf_counter()
+                fn()
+                times.append(time.perf_counter() - t0)
     return out
 
 
@@ -82,25 +92,43 @@ def main() -> None:
     ap.add_argument("--stages", nargs="*", default=[], metavar="MODEL_DIR",
                     help="model folders of the default model's weights with a stage left out "
                          "(dbstereo export --without-propagation / --without-search), timed raw beside it")
+    ap.add_argument("--compare", nargs="*", default=[], metavar="MODEL_DIR",
+                    help="other graphs of a shipped model (its manifest name), timed raw beside the shipped one, "
+                         "e.g. an earlier release's model.onnx + model.json taken out of git")
     args = ap.parse_args()
     left, right = textured_pair(args.height, args.width)
-    rows = {}
-    sgbm = time_it(lambda: sgbm_disparity(left, right, 192), args.repeats)
-    rows["opencv-sgbm-3way"] = {"median_ms": float(np.median(sgbm) * 1000)}
-    for model_dir in sorted(p for p in Path(args.store).iterdir() if (p / "model.json").exists()):
-        runner = OnnxStereo(model_dir, intra_threads=args.threads)
-        t = time_it(lambda r=runner: r.predict(left, right), args.repeats)
-        rows[model_dir.name] = {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000)}
-        del runner
-        rows[model_dir.name]["service"] = through_service(Path(args.store), model_dir.name, left, right, args.threads,
-                                                          args.repeats)
-    stages = {}
-    for model_dir in map(Path, args.stages):
-        runner = OnnxStereo(model_dir, intra_threads=args.threads)
-        t = time_it(lambda r=runner: r.predict(left, right), args.repeats)
-        stages[model_dir.name] = {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000),
-                                  "config": {k: runner.manifest.config.get(k) for k in STAGE_KEYS}}
-        del runner
+    # Every raw timing in one interleaved loop (SGBM, the shipped models, the stage ablations and
+    # the compared graphs, in turns of a few runs each): this shared machine's speed drifts by
+    # tens of percent within minutes, and timing one after the other would put that drift into
+    # the ratios.
+    store = Path(args.store)
+    shipped = {p.name: OnnxStereo(p, intra_threads=args.threads)
+               for p in sorted(p for p in store.iterdir() if (p / "model.json").exists())}
+    staged = {Path(d).name: OnnxStereo(d, intra_threads=args.threads) for d in args.stages}
+    others = [(Path(d), OnnxStereo(d, intra_threads=args.threads)) for d in args.compare]
+    for _, other in others:
+        if other.manifest.name not in shipped:
+            raise SystemExit(f"--compare: no shipped model named {other.manifest.name!r} in {store}")
+    predict = lambda r: (lambda: r.predict(left, right))  # noqa: E731
+    fns = [lambda: sgbm_disparity(left, right, 192)] + [predict(r) for r in shipped.values()] + \
+        [predict(r) for r in staged.values()] + [predict(r) for _, r in others]
+    times = iter(interleaved(fns, args.repeats))
+    stat = lambda t: {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000)}  # noqa: E731
+    rows = {"opencv-sgbm-3way": {"median_ms": float(np.median(next(times)) * 1000)}}
+    rows.update({name: stat(next(times)) for name in shipped})
+    stages = {name: {**stat(next(times)), "config": {k: r.manifest.config.get(k) for k in STAGE_KEYS}}
+              for name, r in staged.items()}
+    compare = {}
+    for model_dir, other in others:
+        mine = rows[other.manifest.name]["median_ms"]
+        theirs = float(np.median(next(times)) * 1000)
+        compare[f"{other.manifest.name} {other.manifest.version}"] = {
+            "dir": str(model_dir), "shipped_version": shipped[other.manifest.name].manifest.version,
+            "median_ms": theirs, "shipped_median_ms": mine, "shipped_over_other": mine / theirs}
+    del shipped, staged, others
+    for name in rows:
+        if name != "opencv-sgbm-3way":
+            rows[name]["service"] = through_service(store, name, left, right, args.threads, args.repeats)
     base = rows["opencv-sgbm-3way"]["median_ms"]
     print(f"{args.width}x{args.height}, onnxruntime CPU, {args.threads} threads, median of {args.repeats}")
     print(f"{'method':<22}{'raw ms':>9}{'x SGBM':>9}{'service ms':>12}{'infer ms':>10}{'decode':>8}{'encode':>8}")
@@ -112,9 +140,12 @@ def main() -> None:
         print(f"{name:<22}{r['median_ms']:>9.1f}{r['ratio_to_sgbm']:>9.2f}{extra}")
     for name, r in stages.items():
         print(f"{name:<22}{r['median_ms']:>9.1f}{r['median_ms'] / base:>9.2f}  (stage ablation {r['config']})")
+    for name, r in compare.items():
+        print(f"{name}: {r['median_ms']:.1f} ms against the shipped {r['shipped_version']}'s "
+              f"{r['shipped_median_ms']:.1f} (ratio {r['shipped_over_other']:.3f})")
     path = write("latency", {"size": [args.height, args.width], "threads": args.threads, "repeats": args.repeats,
                              "sgbm_num_disparities": 192, "machine": machine(), "results": rows,
-                             "stages": stages}, args.record)
+                             "stages": stages, "compare": compare}, args.record)
     print(f"wrote {path}")
 
 

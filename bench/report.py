@@ -111,7 +111,8 @@ def latency_section() -> list[str]:
         return []
     out = [f"Latency, `python -m bench.latency` ({d['size'][1]}x{d['size'][0]}, onnxruntime CPU, {d['threads']} threads, "
            f"median of {d['repeats']}, one run; {d['machine']['cores_usable']} usable cores). Raw: `session.run` "
-           "on the prepared pair. Service: the whole request through the real app (PNG upload and decode, queue, "
+           "on the prepared pair, every raw timing of the run interleaved with the others in turns of 3 runs. "
+           "Service: the whole request through the real app (PNG upload and decode, queue, "
            "inference, 16-bit PNG encode), with Server-Timing's `infer` (the session's own time) beside it:", "",
            "| method | raw ms per pair | x SGBM 3-way | service ms per request | service `infer` ms |",
            "| --- | --- | --- | --- | --- |"]
@@ -134,6 +135,14 @@ def latency_section() -> list[str]:
         for name, r in stages.items():
             diff = f"{up(full - r['median_ms'], 1)} ms less" if full is not None else "-"
             out.append(f"| {name} | {_stages(r['config'])} | {up(r['median_ms'], 1)} | {diff} |")
+    compare = d.get("compare") or {}
+    if compare:
+        out += ["", "Against other graphs of the same model, in the same run (`--compare`, raw `session.run`):", "",
+                "| other graph | its ms per pair | shipped | shipped ms per pair | shipped / other |",
+                "| --- | --- | --- | --- | --- |"]
+        for name, r in compare.items():
+            out.append(f"| {name} | {down(r['median_ms'], 1)} | {r['shipped_version']} | {up(r['shipped_median_ms'], 1)} "
+                       f"| {up(r['shipped_over_other'], 3)} |")
     return out + [""]
 
 
