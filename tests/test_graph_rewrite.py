@@ -100,3 +100,17 @@ def test_gather_indices_become_int32_only_where_every_consumer_is_a_gather_index
     run = lambda m: ort.InferenceSession(m.SerializeToString(), providers=["CPUExecutionProvider"]).run(None, feed)  # noqa: E731
     for got, want in zip(run(model), run(before), strict=True):
         np.testing.assert_array_equal(got, want)
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in STORE.iterdir() if (p / "model.json").exists()))
+def test_shipped_models_gather_with_int32_indices(name):
+    """The full-resolution warps' GatherElements take int32 indices in every shipped graph (the
+    others take an ArgMin's int64 as it comes), and nothing is left for the export's rewrite."""
+    model = onnx.load(str(STORE / name / "model.onnx"))
+    producer = {o: n for n in model.graph.node for o in n.output}
+    index_ops = [producer[n.input[1]] for n in model.graph.node if n.op_type == "GatherElements"]
+    casts = [c for c in index_ops if c.op_type == "Cast"]
+    assert len(casts) == 5  # (values, steps) x two propagation rounds, and the search's taps
+    assert all(c.attribute[0].i == onnx.TensorProto.INT32 for c in casts)
+    assert {c.op_type for c in index_ops} == {"Cast", "ArgMin"}
+    assert gather_indices_int32(model) == 0
