@@ -46,3 +46,15 @@ def test_report_rounds_against_us():
     assert up(0.6646, 2) == "0.67" and down(0.7799, 2) == "0.77"
     assert up(3.39, 2) == "3.39" and down(8.0, 2) == "8.00"  # exact values stay as they are
     assert up(484.1, 0) == "485"
+
+
+def test_latency_timings_take_turns():
+    """bench.latency times everything in one interleaved loop: each function gets one warm-up
+    and exactly ``repeats`` timed runs, in turns of ``block``, so drift hits all alike."""
+    from bench.latency import interleaved
+
+    calls: list[str] = []
+    fns = [lambda name=name: calls.append(name) for name in "abc"]
+    times = interleaved(fns, repeats=5, block=2, settle_s=0.0)
+    assert [len(t) for t in times] == [5, 5, 5] and all(x >= 0 for t in times for x in t)
+    assert calls == list("abc") + list("aabbcc") * 2 + list("abc")
