@@ -1,11 +1,13 @@
 """Choose what to ship from a checkpoint, on validation data only: the synthetic val split (40
-pairs) and the real validation pair, with the refinement in or out of the graph and the
+pairs) and the real validation pair (``--sets`` adds the generated photos and photo-scenes val
+splits, 20 pairs each), with the refinement in or out of the graph and the
 full-resolution stages none / ZNCC search / ZNCC propagation + search / guided with its filter at full or
 2x2-pooled resolution, upsampling its coefficients or its output, its prior penalty capped
 at 8 px or not (STAGES; --stages picks some), evaluated in PyTorch
 exactly as ``dbstereo evaluate`` does.
 
-    python -m bench.choose_graph CHECKPOINT [--threads 2] [--stages NAME ...]   (adds to CHECKPOINT.choose.json)
+    python -m bench.choose_graph CHECKPOINT [--threads 2] [--stages NAME ...] [--sets NAME ...]
+        (adds to CHECKPOINT.choose.json)
     python -m bench.choose_graph --average A.pt B.pt [C.pt ...] --output SOUP.pt   (uniform weight average)
 """
 
@@ -52,12 +54,22 @@ STAGES = {
 }
 
 
+# Validation sets (never trained on): the synthetic val split and the real pair choose; the
+# generated kinds' val splits say which of them shows what a stage does on the real pair.
+SETS = {
+    "val40": lambda: parse_spec("synthetic", split="val", count=40, height=384, width=768, max_disparity=192),
+    "aloe": lambda: parse_spec(REALVAL, split="val", max_disparity=192),
+    "photos-val20": lambda: parse_spec("photos", split="val", count=20, height=384, width=768, max_disparity=192),
+    "photo-scenes-val20": lambda: parse_spec("photo-scenes", split="val", count=20, height=384, width=768,
+                                             max_disparity=192),
+}
+
+
 def choose(checkpoint: Path, threads: int, refinement_options: tuple[bool, ...] = (True, False),
-           stages: tuple[str, ...] = tuple(STAGES)) -> dict:
+           stages: tuple[str, ...] = tuple(STAGES), set_names: tuple[str, ...] = ("val40", "aloe")) -> dict:
     torch.set_num_threads(threads)
     loaded = load_model_from_checkpoint(checkpoint).eval()
-    sets = {"val40": parse_spec("synthetic", split="val", count=40, height=384, width=768, max_disparity=192),
-            "aloe": parse_spec(REALVAL, split="val", max_disparity=192)}
+    sets = {name: SETS[name]() for name in set_names}
     out: dict = {}
     for ref in refinement_options:
         for stage in stages:
@@ -88,6 +100,8 @@ def main() -> None:
     ap.add_argument("--without-refinement", action="store_true", help="only the graphs without the refinement")
     ap.add_argument("--stages", nargs="+", choices=tuple(STAGES), default=tuple(STAGES),
                     help="compare only these full-resolution stage settings")
+    ap.add_argument("--sets", nargs="+", choices=tuple(SETS), default=("val40", "aloe"),
+                    help="validation sets to score on")
     ap.add_argument("--average", nargs="+", type=Path, metavar="CHECKPOINT")
     ap.add_argument("--output", type=Path)
     args = ap.parse_args()
@@ -95,11 +109,13 @@ def main() -> None:
         average(args.average, args.output)
         return
     result = choose(args.checkpoint, args.threads, (False,) if args.without_refinement else (True, False),
-                    tuple(args.stages))
-    # Merged into what earlier runs on this checkpoint wrote, so a run over a few stages adds to it.
+                    tuple(args.stages), tuple(args.sets))
+    # Merged into what earlier runs on this checkpoint wrote, so a run over a few stages or sets adds to it.
     out = Path(str(args.checkpoint) + ".choose.json")
-    earlier = json.loads(out.read_text()) if out.exists() else {}
-    out.write_text(json.dumps(earlier | result, indent=1) + "\n")
+    merged = json.loads(out.read_text()) if out.exists() else {}
+    for key, scores in result.items():
+        merged[key] = merged.get(key, {}) | scores
+    out.write_text(json.dumps(merged, indent=1) + "\n")
 
 
 if __name__ == "__main__":
