@@ -70,13 +70,14 @@ def gather_indices_int32(model) -> int:
 
     g = model.graph
     _, consumers = _index(g)
+    outputs = {o.name for o in g.output}
     count = 0
     for n in g.node:
         if n.op_type != "Cast":
             continue
         to = next((a for a in n.attribute if a.name == "to"), None)
         users = consumers.get(n.output[0], [])
-        if (to is None or to.i != TensorProto.INT64 or not users or n.output[0] in {o.name for o in g.output}
+        if (to is None or to.i != TensorProto.INT64 or not users or n.output[0] in outputs
                 or not all(u.op_type == "GatherElements" and list(u.input).index(n.output[0]) == 1 for u in users)):
             continue
         to.i = TensorProto.INT32

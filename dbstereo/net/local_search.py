@@ -59,7 +59,7 @@ def warp_at_offsets(gray_right: torch.Tensor, disp: torch.Tensor, radius: int) -
     needs only the neighbours floor(x - d) - o and that + 1: one GatherElements over 2R + 2
     index planes and 2R + 1 lerps, instead of a 2D GridSample per offset (GridSample took a
     fifth of the whole model's time in onnxruntime) or two gathers per offset."""
-    b, _, h, w = disp.shape
+    w = disp.shape[-1]
     k = 2 * radius + 1
     pos = torch.arange(w, dtype=disp.dtype, device=disp.device).view(1, 1, 1, w) - disp
     base = torch.floor(pos)

@@ -53,7 +53,7 @@ class Propagation(nn.Module):
         The row is gathered twice at one index: its values and its forward differences (both
         built once per image), so the lerp is one Mul and one Add per plane, not four ops, and
         the index is one Cast per plane (export makes it int32: ``graph_rewrite``)."""
-        b, k, h, w = hyp.shape
+        k, w = hyp.shape[1], hyp.shape[-1]
         # Positions in the padded row: column c of the image is its column c + 2, and an index
         # clamped to either end lands on a zero column whose difference to the next one is zero.
         pos = (torch.arange(w, dtype=hyp.dtype, device=hyp.device) + 2.0).view(1, 1, 1, w) - hyp
