@@ -84,6 +84,32 @@ def open_verified(model_dir: str | Path, providers: list | None = None, intra_th
     return manifest, session
 
 
+def batch_splits(providers_active: list[str]) -> bool:
+    """Whether a batch runs one pair per ``session.run``: on the CPU provider, always.
+
+    onnxruntime's CPU kernels block their loops by the whole tensor's shape, so a pair batched with
+    others is computed with other float rounding (about 1e-7 px) than alone, and the full-resolution
+    stage's discrete choices (argmin over hypotheses, its margins) turn that into whole-pixel jumps
+    at near-tie pixels: 0.4-1.4 % of pixels off by over 1e-3 px on an AVX2 machine. One pair per
+    run makes a pair's answer bit-identical whatever shares its batch, and costs nothing on CPU,
+    where a batch of B takes B times one pair (DESIGN §7). GPU providers run the batch whole."""
+    return not providers_active or providers_active[0] == "CPUExecutionProvider"
+
+
+def run_batch(session, manifest: Manifest, left: np.ndarray, right: np.ndarray, run_options=None,
+              split: bool = True) -> list[np.ndarray]:
+    """(B, 3, H, W) float32 pairs -> the manifest's outputs, each (B, H, W) float32.
+
+    ``split``: one pair per ``session.run`` (see ``batch_splits``). ``run_options`` is shared by
+    every run, so setting its ``terminate`` from another thread stops the rest of the batch too."""
+    names, outputs = manifest.input_names, manifest.output_names
+    if not split or left.shape[0] == 1:
+        return session.run(outputs, {names[0]: left, names[1]: right}, run_options)
+    per_pair = [session.run(outputs, {names[0]: left[i : i + 1], names[1]: right[i : i + 1]}, run_options)
+                for i in range(left.shape[0])]
+    return [np.concatenate([p[k] for p in per_pair]) for k in range(len(outputs))]
+
+
 def make_session(path: str | Path, providers: list | None = None, intra_threads: int = 0):
     import onnxruntime as ort
 

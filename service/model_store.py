@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from dbstereo.manifest import Manifest
-from dbstereo.onnx_runner import open_verified
+from dbstereo.onnx_runner import batch_splits, open_verified, run_batch
 
 log = logging.getLogger("dbstereo.service")
 
@@ -42,15 +42,16 @@ class LoadedModel:
 
         ``control`` (an onnxruntime RunOptions from ``new_run_options``) lets another thread stop
         the run. A batch bigger than anything seen in warm-up shrinks the memory arena afterwards,
-        so one large request does not leave the process gigabytes bigger for good."""
+        so one large request does not leave the process gigabytes bigger for good. On the CPU
+        provider each pair runs alone (``onnx_runner.batch_splits``): its answer is the same
+        whatever shares its batch."""
         import onnxruntime as ort
 
-        names = self.manifest.input_names
         opts = control if isinstance(control, ort.RunOptions) else None
         if left.shape[0] * left.shape[2] * left.shape[3] > self.warm_pixels:
             opts = opts or ort.RunOptions()
             opts.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
-        outs = self.session.run(self.manifest.output_names, {names[0]: left, names[1]: right}, opts)
+        outs = run_batch(self.session, self.manifest, left, right, opts, split=batch_splits(self.providers_active))
         return np.stack(outs, axis=1)
 
     @staticmethod

@@ -50,11 +50,33 @@ async def test_concurrent_mixed_shapes_each_get_their_own_answer(settings_factor
     results, batches = await _with_app(settings_factory(max_batch=4, max_batch_pixels=4 * 96 * 128), run)
     for i, disp in results:
         assert disp.shape == shapes[i]
-        # Batched and single runs differ by float noise (~1e-6 px), which the full-resolution
-        # stages' discrete choices (argmin, margins) can turn into a whole-pixel jump at a rare
-        # near-tie pixel; someone else's answer differs almost everywhere.
-        assert (np.abs(disp - expected[i]) > 1e-3).mean() < 0.005, f"request {i} got someone else's answer"
+        # The issue's bound (at most 0.1 % of pixels off by over 0.01 px); on the CPU provider each
+        # pair of a batch runs alone, so the answer is bit-identical to a single run.
+        off = (np.abs(disp - expected[i]) > 0.01).mean()
+        assert off <= 0.001, f"request {i}: {off:.2%} of pixels differ from its single run"
     assert batches < len(pairs), "concurrent same-shape requests should have shared batches"
+
+
+def test_answer_does_not_depend_on_batch_mates_or_thread_count(model_store):
+    """Straight through the runtime contract: a pair batched with three others, and alone on 1, 2
+    and 3 intra-op threads, gets the same disparity (issue bound: <= 0.1 % of pixels > 0.01 px)."""
+    from dbstereo.onnx_runner import batch_splits, prepare_views, run_batch
+
+    pairs = [stereo_pair(96, 128, shift=2 + i, seed=i) for i in range(4)]
+    views = [prepare_views(left, right, 32) for left, right in pairs]
+    left, right = np.stack([v[0] for v in views]), np.stack([v[1] for v in views])
+    runners = {t: OnnxStereo(model_store / "dbstereo-tiny", intra_threads=t) for t in (1, 2, 3)}
+    base = runners[2]
+    assert batch_splits(base.session.get_providers())
+    batched = run_batch(base.session, base.manifest, left, right)[0]
+    for i in range(4):
+        for t, runner in runners.items():
+            alone = run_batch(runner.session, runner.manifest, left[i : i + 1], right[i : i + 1])[0][0]
+            assert (np.abs(batched[i] - alone) > 0.01).mean() <= 0.001, (i, t)
+    # Without the split, a batch is computed with other rounding (this is what the split is for):
+    # still the same pair's answer, a stage's near-tie pixel aside.
+    whole = run_batch(base.session, base.manifest, left, right, split=False)[0]
+    assert np.median(np.abs(whole - batched)) < 1e-4
 
 
 @pytest.mark.anyio
