@@ -33,8 +33,10 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from .net.model import DBStereo
     from .training.checkpoints import load_model_from_checkpoint, training_phases
 
+    if args.from_store:
+        return _export_from_store(args)
     if bool(args.checkpoint) == bool(args.random_init):
-        print("error: give exactly one of --checkpoint FILE or --random-init", file=sys.stderr)
+        print("error: give exactly one of --checkpoint FILE, --from-store DIR or --random-init", file=sys.stderr)
         return 2
     if args.checkpoint:
         model = load_model_from_checkpoint(args.checkpoint)
@@ -70,6 +72,54 @@ def _cmd_export(args: argparse.Namespace) -> int:
     manifest.write(out / "model.json")
     print(json.dumps({"onnx": str(onnx_path), "bytes": onnx_path.stat().st_size, "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256, "parameters": manifest.parameters}))
+    return 0
+
+
+def _export_from_store(args: argparse.Namespace) -> int:
+    """The shipped graph again, from the folder's weights.pt and its manifest's stage settings,
+    name, version, training and metrics: the same model under a new sha256."""
+    from .manifest import Manifest
+    from .net.export import build_manifest, export_onnx
+    from .training.store_weights import load_store_weights
+
+    src = Path(args.from_store)
+    shipped = Manifest.read(src / "model.json")
+    model = load_store_weights(src)
+    out = Path(args.output)
+    onnx_path = out / "model.onnx"
+    seconds = export_onnx(model, onnx_path)
+    manifest = build_manifest(model, onnx_path, args.name or shipped.name, shipped.version,
+                              training=shipped.training, metrics=shipped.metrics)
+    manifest.write(out / "model.json")
+    print(json.dumps({"onnx": str(onnx_path), "from": str(src), "export_seconds": round(seconds, 1),
+                      "sha256": manifest.sha256}))
+    return 0
+
+
+def _cmd_recover_weights(args: argparse.Namespace) -> int:
+    """weights.pt for a shipped folder whose original checkpoint is gone, from its graph."""
+    import torch
+
+    from .data.datasets import SyntheticSplit
+    from .training.store_weights import recalibrate_batchnorm, save_store_weights, weights_from_onnx
+
+    torch.manual_seed(0)
+    model = weights_from_onnx(args.model)
+    stream = SyntheticSplit("train", args.pairs, 256, 512)
+
+    def views(i: int) -> torch.Tensor:
+        s = stream[i]
+        return (torch.from_numpy(s["left"]).permute(2, 0, 1).float() / 255,
+                torch.from_numpy(s["right"]).permute(2, 0, 1).float() / 255)
+
+    batches = []
+    for i in range(0, args.pairs, 2):
+        pairs = [views(j) for j in range(i, min(i + 2, args.pairs))]
+        batches.append((torch.stack([p[0] for p in pairs]), torch.stack([p[1] for p in pairs])))
+    n = recalibrate_batchnorm(model, batches)
+    path = save_store_weights(model, args.model, f"recovered from {Path(args.model).name}'s model.onnx (BatchNorm "
+                              f"folded; {n} trainable BatchNorms recalibrated on {args.pairs} synthetic train pairs)")
+    print(json.dumps({"weights": str(path), "bytes": path.stat().st_size, "batchnorms_recalibrated": n}))
     return 0
 
 
@@ -127,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--variant", choices=sorted(VARIANTS))
     q.add_argument("--checkpoint")
     q.add_argument("--random-init", action="store_true", help="export untrained weights (tests only)")
-    q.add_argument("--output", required=True)
+    q.add_argument("--output", "--out", dest="output", required=True)
     q.add_argument("--name")
     q.add_argument("--version", default="0.1.0")
     q.add_argument("--card", help="JSON with 'training' and 'metrics' for the model card")
@@ -138,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="leave the full-resolution stages (propagation and search) out of the graph")
     q.add_argument("--without-propagation", action="store_true",
                    help="leave the full-resolution propagation out of the graph")
+    q.add_argument("--from-store", dest="from_store",
+                   help="rebuild a shipped model folder's graph from its weights.pt and manifest")
     q.add_argument("--matching", choices=("checkpoint", "guided"), default="checkpoint",
                    help="full-resolution stages: as the checkpoint's config has them, or config.GUIDED_MATCHING "
                         "(guided_matching.py: edge-aware aggregation)")
@@ -162,6 +214,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="real-rig corruptions in training: vertical misalignment, rotation, JPEG, eraser")
     q.add_argument("--floors", type=float, default=d.floors,
                    help="chance that a generated scene's background is a steep ground plane (training only)")
+    q.add_argument("--hard", type=float, default=d.hard,
+                   help="chance of a hard generated scene: near repetitive target, weakly textured wall")
     q.add_argument("--weight-decay", dest="weight_decay", type=float, default=d.weight_decay)
     q.add_argument("--distribution-weight", dest="distribution_weight", type=float, default=d.distribution_weight)
     q.add_argument("--max-disparity", dest="max_disparity", type=int, default=d.max_disparity)
@@ -196,6 +250,12 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--output", required=True)
             q.add_argument("--pairs", type=int, default=3)
         q.set_defaults(func=func)
+
+    q = sub.add_parser("recover-weights", help="weights.pt for a shipped model folder, from its graph (BatchNorm "
+                                               "unfolded and recalibrated), when the checkpoint is gone")
+    q.add_argument("--model", required=True, help="model folder (model.onnx + model.json)")
+    q.add_argument("--pairs", type=int, default=8, help="synthetic train pairs for the BatchNorm statistics")
+    q.set_defaults(func=_cmd_recover_weights)
 
     q = sub.add_parser("rewrite-onnx", help="exp/sum softmaxes and a confidence output for an exported model "
                                             "(same results, no checkpoint needed)")

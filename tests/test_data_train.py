@@ -331,3 +331,39 @@ def test_card_of_real_files_names_the_command_that_measured_it(tmp_path, model_s
     assert main(argv[1:]) == 0
     again = Manifest.read(model / "model.json").metrics[data]
     assert {k: again["model"][k] for k in ("epe", "bad1", "bad2")} == {k: first["model"][k] for k in ("epe", "bad1", "bad2")}
+
+
+def test_hard_scenes_are_training_only_near_and_repetitive():
+    from dbstereo.data.synthetic import SceneSpec as Spec
+
+    plain = generate_pair(pair_rng("test", 5), SPEC)
+    again = generate_pair(pair_rng("test", 5), Spec(96, 192, max_disparity=64, augment=False, hard=0.0))
+    np.testing.assert_array_equal(plain["disparity"], again["disparity"])  # the default draws nothing extra
+    spec = Spec(256, 512, max_disparity=192, augment=False, hard=1.0)
+    near = []
+    for i in range(6):
+        p = generate_pair(pair_rng("train", i), spec)
+        d = p["disparity"]
+        assert d.max() < 192 and d.min() > 0
+        near.append(d.max())
+        err = np.abs(warp_right_to_left(p["right"], d) - p["left"]).mean(-1)[p["nonocc"]]
+        assert np.median(err) < 6.0, "the right view is the left warped by the ground truth"
+    assert np.median(near) >= 54, "a hard scene holds a near target (0.6 * at least 90 px)"
+
+
+def test_init_from_a_model_folder_records_its_history(tmp_path, model_store):
+    """``--init model_store/NAME`` starts from the folder's weights.pt; the shipped phases come first."""
+    from dbstereo.manifest import Manifest
+    from dbstereo.training.checkpoints import training_phases
+
+    folder = model_store / "dbstereo-tiny"
+    if not (folder / "weights.pt").exists():
+        pytest.fail("model_store/dbstereo-tiny ships no weights.pt")
+    cfg = TrainConfig(variant="tiny-lite0", data="synthetic", steps=1, batch=1, crop="64x128", max_disparity=192,
+                      workers=0, threads=2, log_every=1, ckpt_every=1, out=str(tmp_path / "ft"), amp=False,
+                      init=str(folder), hard=0.5)
+    train(cfg, progress=False)
+    phases = training_phases(tmp_path / "ft/checkpoint.pt")
+    shipped = Manifest.read(folder / "model.json").training["phases"]
+    assert len(phases) == len(shipped) + 1 and phases[-1]["steps"] == 1
+    assert phases[-1]["recipe"]["hard"] == 0.5

@@ -35,6 +35,9 @@ class SceneSpec:
     # the bottom rows, as the ground in front of a robot. Training streams only: at 0 (the
     # default) no extra random draw is made, so the fixed val/test splits stay the same pairs.
     floors: float = 0.0
+    # Chance of a hard scene (hard_scenes.py: a near repetitive board before a weakly textured
+    # wall). Training streams only, like ``floors``: at 0 no extra random draw is made.
+    hard: float = 0.0
 
 
 @dataclass
@@ -234,6 +237,10 @@ def _specular(rng: np.random.Generator, left: np.ndarray, right: np.ndarray) -> 
 def generate_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec()) -> dict[str, np.ndarray]:
     """One stereo pair: ``left``/``right`` (H, W, 3) uint8 RGB, ``disparity`` (H, W) float32 on
     the left view (dense, every pixel valid), ``nonocc`` (H, W) bool."""
+    if spec.hard > 0 and rng.random() < spec.hard:
+        from .hard_scenes import generate_hard_pair
+
+        return generate_hard_pair(rng, spec)
     h, w = spec.height, spec.width
     # Scene depth range: log-uniform, so most scenes have moderate disparities (as real rigs
     # and FlyingThings do) and a tail reaches the maximum.

@@ -35,6 +35,11 @@ def training_phases(checkpoint: Path) -> list[dict]:
     path: Path | None = checkpoint
     while path is not None and path.exists() and path.resolve() not in seen:
         seen.add(path.resolve())
+        if path.is_dir():  # --init model_store/NAME: the shipped model's recorded history
+            from ..manifest import Manifest
+
+            phases[:0] = Manifest.read(path / "model.json").training.get("phases", [])
+            break
         ckpt = torch.load(path, map_location="cpu", weights_only=False)
         recipe = ckpt.get("train_config", {})
         phases.insert(0, {"steps": int(ckpt.get("step", 0)), "wall_time_s": round(float(ckpt.get("elapsed_s", 0.0))),

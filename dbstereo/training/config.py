@@ -26,6 +26,9 @@ class TrainConfig:
     realistic_augment: bool = False
     # Chance that a generated training scene's background is a steep ground plane (SceneSpec.floors).
     floors: float = 0.0
+    # Chance that a generated training scene is a hard one (data/hard_scenes.py): a near
+    # repetitive target (board, tiles, text) at 60-190 px before a weakly textured wall.
+    hard: float = 0.0
     weight_decay: float = 1e-5
     pct_start: float = 0.05
     clip: float = 1.0

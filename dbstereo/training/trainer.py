@@ -33,9 +33,9 @@ class TrainStream(Dataset):
     """Global index -> training sample (tensors), reproducible from (seed, index)."""
 
     def __init__(self, spec: str, schedule, global_batch: int, max_disparity: int, seed: int,
-                 realistic: bool = False, floors: float = 0.0) -> None:
+                 realistic: bool = False, floors: float = 0.0, hard: float = 0.0) -> None:
         self.sources = parse_spec(spec, split="train", max_disparity=max_disparity)
-        self.realistic, self.floors = realistic, floors
+        self.realistic, self.floors, self.hard = realistic, floors, hard
         self.schedule, self.global_batch = schedule, global_batch
         self.max_disparity, self.seed = max_disparity, seed
 
@@ -48,7 +48,7 @@ class TrainStream(Dataset):
         src = self.sources[int(rng.integers(len(self.sources)))]
         if isinstance(src, SyntheticSplit):
             s = src.sample(index, SceneSpec(h, w, self.max_disparity, textures=src.spec.textures,
-                                             floors=self.floors))
+                                             floors=self.floors, hard=self.hard))
         else:
             s = random_crop(src[int(rng.integers(len(src)))], rng, h, w)
         if self.realistic:
@@ -119,6 +119,26 @@ def load_init_weights(model: DBStereo, state: dict) -> list[str]:
     return list(result.missing_keys)
 
 
+def init_state(init: str) -> dict:
+    """The state dict ``--init`` names: a checkpoint file, or a model folder's shipped weights
+    (``model_store/NAME``, store_weights.WEIGHTS_FILE)."""
+    from .store_weights import WEIGHTS_FILE
+
+    path = Path(init)
+    if path.is_dir():
+        path = path / WEIGHTS_FILE
+    return torch.load(path, map_location="cpu", weights_only=False)["model"]
+
+
+def cpu_has_bf16() -> bool:
+    """Whether bf16 autocast is native on this CPU; elsewhere (AVX2-only) it is emulated and slower."""
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return " avx512_bf16" in flags or " amx_bf16" in flags
+
+
 def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at: int = 0) -> dict:
     """Run (or resume) ``cfg``; ``stop_at`` ends this process early at that step, with a
     checkpoint, so a time-boxed session can continue later with ``resume``."""
@@ -144,15 +164,14 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         saved = state["train_config"]
         for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale", "backbone_lr_scale",
-                    "realistic_augment", "floors"):
+                    "realistic_augment", "floors", "hard"):
             was = saved.get(key, getattr(TrainConfig, key))
             if was != getattr(cfg, key):
                 raise ValueError(f"--resume with a different {key}: checkpoint has {was!r}")
     schedule = parse_crop_schedule(cfg.crop)
     model = DBStereo(get_variant(cfg.variant, max_disparity=cfg.max_disparity))
     if state is None and cfg.init:
-        init = torch.load(cfg.init, map_location="cpu", weights_only=False)
-        load_init_weights(model, init["model"])
+        load_init_weights(model, init_state(cfg.init))
     if state is None and not cfg.init and (cfg.imagenet or model.cfg.backbone == "lite0"):
         # lite0 always starts from ImageNet (the PyPI wheel's file unless --imagenet names one).
         loaded = model.features.backbone.load_imagenet(cfg.imagenet or None)
@@ -170,7 +189,9 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
     )
     # bf16 autocast on CUDA and on CPU (AMX-BF16/AVX-512 here: ~30 % faster steps); bf16 needs
     # no loss scaling, so the scaler only ever runs for CUDA.
-    amp = cfg.amp
+    amp = cfg.amp and (use_cuda or cpu_has_bf16())
+    if cfg.amp and not amp:
+        print("amp: this CPU has no bf16 instructions (AVX512-BF16/AMX), training in fp32", flush=True)
     scaler = torch.amp.GradScaler("cuda", enabled=amp and use_cuda)
     start = 0
     if state is not None:
@@ -181,7 +202,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         start = state["step"]
 
     stream = TrainStream(cfg.data, schedule, cfg.batch * world, cfg.max_disparity, cfg.seed, cfg.realistic_augment,
-                         cfg.floors)
+                         cfg.floors, cfg.hard)
     loader = DataLoader(
         stream, batch_size=cfg.batch, sampler=StepSampler(start, cfg.steps, cfg.batch, rank, world),
         num_workers=cfg.workers, pin_memory=use_cuda, persistent_workers=False,

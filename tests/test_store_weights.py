@@ -1,0 +1,80 @@
+"""The shipped models' PyTorch weights (model_store/NAME/weights.pt): they compute the shipped
+graph, and ``dbstereo export --from-store`` rebuilds it (issue: training that accumulates)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+
+from dbstereo.data.datasets import SyntheticSplit
+from dbstereo.onnx_runner import OnnxStereo
+from dbstereo.training.store_weights import load_store_weights, weights_from_onnx
+
+SHIPPED = sorted(p for p in (ROOT / "model_store").iterdir() if (p / "model.json").exists())
+
+
+def _pair(i: int = 0, h: int = 128, w: int = 256):
+    s = SyntheticSplit("test", i + 1, h, w)[i]
+    return s["left"], s["right"]
+
+
+def _torch_predict(model, left, right):
+    to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1).float()[None] / 255  # noqa: E731
+    with torch.no_grad():
+        out = model(to_t(left), to_t(right))
+    return out["disp_final"][0].numpy(), out["confidence"][0].numpy()
+
+
+def _same_function(disp, conf, want, want_conf) -> None:
+    """PyTorch and onnxruntime round differently (~1e-5 px); the full-resolution stage's argmin
+    turns that into jumps at a few near-tie pixels, which its propagation spreads a little.
+    Other weights would differ almost everywhere."""
+    diff = np.abs(disp - want)
+    assert np.median(diff) < 1e-4
+    assert (diff > 0.01).mean() <= 0.02
+    assert np.abs(conf - want_conf).max() < 1e-3
+
+
+@pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_every_shipped_model_carries_weights_that_compute_its_graph(folder):
+    assert (folder / "weights.pt").exists(), f"{folder.name} ships no weights.pt"
+    torch.set_num_threads(2)
+    model = load_store_weights(folder)
+    left, right = _pair()
+    disp, conf = _torch_predict(model, left, right)
+    want, want_conf = OnnxStereo(folder, intra_threads=2).predict_all(left, right)
+    _same_function(disp, conf, want, want_conf)
+
+
+def test_weights_recovered_from_a_graph_compute_that_graph():
+    folder = ROOT / "model_store" / "dbstereo-tiny"
+    torch.set_num_threads(2)
+    model = weights_from_onnx(folder)
+    left, right = _pair(1)
+    disp, conf = _torch_predict(model, left, right)
+    want, want_conf = OnnxStereo(folder, intra_threads=2).predict_all(left, right)
+    _same_function(disp, conf, want, want_conf)
+
+
+@pytest.mark.slow
+def test_export_from_store_rebuilds_the_shipped_graph(tmp_path):
+    folder = ROOT / "model_store" / "dbstereo-tiny"
+    out = tmp_path / "rebuilt"
+    r = subprocess.run([sys.executable, "-m", "dbstereo.cli", "export", "--from-store", str(folder), "--out", str(out)],
+                       capture_output=True, text=True, timeout=600, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    shipped, rebuilt = json.loads((folder / "model.json").read_text()), json.loads((out / "model.json").read_text())
+    for key in ("name", "version", "config", "parameters", "inputs", "training"):
+        assert rebuilt[key] == shipped[key], key
+    a, b = OnnxStereo(folder, intra_threads=2), OnnxStereo(out, intra_threads=2)
+    for i in range(2):
+        left, right = _pair(i, 192, 384)
+        (da, ca), (db, cb) = a.predict_all(left, right), b.predict_all(left, right)
+        assert (np.abs(da - db) > 0.01).mean() <= 0.001
+        assert np.abs(ca - cb).max() < 1e-4
