@@ -14,6 +14,9 @@ from .metrics import METRIC_NAMES, gt_valid, mean_metrics, mean_sparsification, 
 from .onnx_runner import OnnxStereo, prepare_views
 from .sgbm import fill_holes, sgbm_disparity
 
+# ``--data rig-corners:DIR``: disparity at a real rig's chessboard corners (rig_corners.py).
+RIG_CORNERS = "rig-corners:"
+
 # (left, right) -> (disparity, confidence or None)
 Predictor = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None]]
 
@@ -55,6 +58,14 @@ def evaluate(
     threads: int = 0,
     split: str = "test",
 ) -> dict:
+    if data.startswith(RIG_CORNERS):
+        from .rig_corners import evaluate_rig_corners
+
+        predict, label = load_predictor(model, threads) if model else (None, None)
+        result = evaluate_rig_corners(predict, data.removeprefix(RIG_CORNERS), baseline)
+        if label:
+            result["summary"]["model_corners"]["name"] = label
+        return result
     sources = parse_spec(data, split=split, count=count, height=height, width=width, max_disparity=max_disparity)
     predict, label = load_predictor(model, threads) if model else (None, None)
     rows: list[dict] = []
@@ -98,6 +109,10 @@ def evaluate(
 
 
 def format_table(summary: dict) -> str:
+    if "calibration" in summary:
+        from .rig_corners import format_corner_table
+
+        return format_corner_table(summary, summary.get("model_corners", {}).get("name", "model"))
     head = f"{'method':<34}" + "".join(f"{k:>9}" for k in METRIC_NAMES)
     lines = [head, "-" * len(head)]
     for key, title in (("model", None), ("sgbm_holes", "SGBM 3-way (holes = errors)"),
@@ -136,7 +151,8 @@ def record_in_card(model_dir: str, summary: dict, command: str) -> None:
            if is_generated(summary["data"]) else summary["data"])
     manifest.metrics[key] = {
         "command": command, "pairs": summary["pairs"], "machine": f"{platform.machine()}, {os_cpus()} CPUs",
-        **{k: summary[k] for k in ("model", "sgbm_holes", "sgbm_filled", "sgbm_density_percent") if k in summary},
+        **{k: summary[k] for k in ("model", "sgbm_holes", "sgbm_filled", "sgbm_density_percent", "model_corners",
+                                   "sgbm_corners", "calibration", "focal_px", "baseline") if k in summary},
     }
     manifest.write(path / "model.json")
 

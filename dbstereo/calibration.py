@@ -1,0 +1,163 @@
+"""A stereo rig's calibration (OpenCV ``stereoCalibrate``'s outputs) and its rectification.
+
+Convention: x_right = R x_left + T (OpenCV's), distortion in OpenCV's order (k1, k2, p1, p2, k3,
+...). Read from the project's JSON, from OpenCV FileStorage YAML/XML (M1, D1, M2, D2, R, T, as
+OpenCV's stereo calibration sample writes them), or calibrated here from chessboard pairs.
+Torch-free: the service and ``dbstereo evaluate`` share it."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class StereoCalibration:
+    image_size: tuple[int, int]  # (width, height)
+    k_left: np.ndarray  # 3x3
+    d_left: np.ndarray  # (n,)
+    k_right: np.ndarray
+    d_right: np.ndarray
+    rotation: np.ndarray  # 3x3, x_right = R x_left + T
+    translation: np.ndarray  # (3,)
+    units: str = "m"
+
+    def to_json(self) -> dict:
+        return {"image_size": list(self.image_size),
+                "left": {"K": self.k_left.tolist(), "D": self.d_left.tolist()},
+                "right": {"K": self.k_right.tolist(), "D": self.d_right.tolist()},
+                "R": self.rotation.tolist(), "T": self.translation.tolist(), "units": self.units}
+
+    @property
+    def digest(self) -> str:
+        """Content hash: the key of cached rectification maps."""
+        text = json.dumps(self.to_json(), sort_keys=True, separators=(",", ":"))
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    @classmethod
+    def from_json(cls, data: dict) -> StereoCalibration:
+        def mat(value, shape: tuple[int, ...], what: str) -> np.ndarray:
+            a = np.asarray(value, np.float64)
+            if a.shape != shape or not np.isfinite(a).all():
+                raise ValueError(f"calibration {what}: expected finite {shape}, got {a.shape}")
+            return a
+
+        w, h = (int(v) for v in data["image_size"])
+        if w <= 0 or h <= 0:
+            raise ValueError("calibration image_size must be positive")
+        dist = {}
+        for side in ("left", "right"):
+            d = np.asarray(data[side]["D"], np.float64).ravel()
+            if d.size not in (4, 5, 8, 12, 14) or not np.isfinite(d).all():
+                raise ValueError(f"calibration {side}.D: 4, 5, 8, 12 or 14 finite coefficients, got {d.size}")
+            dist[side] = d
+        t = mat(np.asarray(data["T"]).ravel(), (3,), "T")
+        return cls((w, h), mat(data["left"]["K"], (3, 3), "left.K"), dist["left"],
+                   mat(data["right"]["K"], (3, 3), "right.K"), dist["right"], mat(data["R"], (3, 3), "R"), t,
+                   str(data.get("units", "m")))
+
+
+def read_calibration(path: str | Path, image_size: tuple[int, int] | None = None) -> StereoCalibration:
+    """JSON (the project's format) or OpenCV FileStorage YAML/XML (M1, D1, M2, D2, R, T; its
+    image size from ``image_size``/``imageSize`` or the argument)."""
+    path = Path(path)
+    if path.suffix.lower() == ".json":
+        return StereoCalibration.from_json(json.loads(path.read_text()))
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    try:
+        nodes = {k: fs.getNode(k) for k in ("M1", "D1", "M2", "D2", "R", "T")}
+        if any(n.empty() for n in nodes.values()):
+            raise ValueError(f"{path.name}: needs M1, D1, M2, D2, R and T")
+        size = image_size
+        for key in ("image_size", "imageSize"):
+            node = fs.getNode(key)
+            if not node.empty():
+                m = node.mat()
+                size = tuple(int(v) for v in (m.ravel() if m is not None else [node.at(0).real(), node.at(1).real()]))
+        if size is None:
+            raise ValueError(f"{path.name}: no image_size in the file; pass the frames' size")
+        data = {"image_size": list(size), "left": {"K": nodes["M1"].mat(), "D": nodes["D1"].mat().ravel()},
+                "right": {"K": nodes["M2"].mat(), "D": nodes["D2"].mat().ravel()},
+                "R": nodes["R"].mat(), "T": nodes["T"].mat().ravel()}
+        return StereoCalibration.from_json(data)
+    finally:
+        fs.release()
+
+
+@dataclass(frozen=True)
+class Rectification:
+    """``stereoRectify``'s rectified cameras and the remap tables of both views."""
+
+    p_left: np.ndarray  # 3x4
+    p_right: np.ndarray
+    q: np.ndarray  # 4x4 disparity-to-depth
+    r_left: np.ndarray
+    r_right: np.ndarray
+    maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # left x/y, right x/y (fixed point)
+    size: tuple[int, int]
+
+    @property
+    def focal_px(self) -> float:
+        return float(self.p_left[0, 0])
+
+    @property
+    def baseline(self) -> float:
+        """In the calibration's units (positive)."""
+        return float(abs(self.p_right[0, 3] / self.p_right[0, 0]))
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(m.nbytes for m in self.maps))
+
+    def rectify(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        lx, ly, rx, ry = self.maps
+        return (cv2.remap(left, lx, ly, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT),
+                cv2.remap(right, rx, ry, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
+
+
+def rectification(cal: StereoCalibration, alpha: float = 0.0) -> Rectification:
+    """OpenCV ``stereoRectify`` (zero disparity at infinity: principal points aligned) and
+    ``initUndistortRectifyMap`` for both views, at the calibration's image size."""
+    r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(cal.k_left, cal.d_left, cal.k_right, cal.d_right, cal.image_size,
+                                                cal.rotation, cal.translation, flags=cv2.CALIB_ZERO_DISPARITY,
+                                                alpha=alpha)
+    lx, ly = cv2.initUndistortRectifyMap(cal.k_left, cal.d_left, r1, p1, cal.image_size, cv2.CV_16SC2)
+    rx, ry = cv2.initUndistortRectifyMap(cal.k_right, cal.d_right, r2, p2, cal.image_size, cv2.CV_16SC2)
+    return Rectification(p1, p2, q, r1, r2, (lx, ly, rx, ry), cal.image_size)
+
+
+def find_corners(gray: np.ndarray, pattern: tuple[int, int]) -> np.ndarray | None:
+    """(N, 2) sub-pixel chessboard corners, or None where the board is not found."""
+    ok, corners = cv2.findChessboardCorners(gray, pattern, flags=cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE)
+    if not ok:
+        return None
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 30, 0.01)
+    return cv2.cornerSubPix(gray, corners, (11, 11), (-1, -1), criteria).reshape(-1, 2)
+
+
+def calibrate_chessboard_pairs(pairs: list[tuple[np.ndarray, np.ndarray]], pattern: tuple[int, int],
+                               square: float) -> tuple[StereoCalibration, float]:
+    """(calibration, stereo RMS px) from gray chessboard pairs: ``calibrateCamera`` for each camera,
+    then ``stereoCalibrate`` with those intrinsics fixed."""
+    board = np.zeros((pattern[0] * pattern[1], 3), np.float32)
+    board[:, :2] = np.mgrid[0 : pattern[0], 0 : pattern[1]].T.reshape(-1, 2) * square
+    obj, pts_l, pts_r = [], [], []
+    for left, right in pairs:
+        cl, cr = find_corners(left, pattern), find_corners(right, pattern)
+        if cl is not None and cr is not None:
+            obj.append(board)
+            pts_l.append(cl.reshape(-1, 1, 2))
+            pts_r.append(cr.reshape(-1, 1, 2))
+    if len(obj) < 3:
+        raise ValueError(f"the board was found in {len(obj)} pairs; calibration needs at least 3")
+    h, w = pairs[0][0].shape[:2]
+    _, k1, d1, _, _ = cv2.calibrateCamera(obj, pts_l, (w, h), None, None)
+    _, k2, d2, _, _ = cv2.calibrateCamera(obj, pts_r, (w, h), None, None)
+    rms, k1, d1, k2, d2, r, t, _, _ = cv2.stereoCalibrate(obj, pts_l, pts_r, k1, d1, k2, d2, (w, h),
+                                                          flags=cv2.CALIB_FIX_INTRINSIC)
+    return StereoCalibration((w, h), k1, d1.ravel(), k2, d2.ravel(), r, t.ravel()), float(rms)
