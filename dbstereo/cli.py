@@ -107,7 +107,7 @@ def _cmd_recover_weights(args: argparse.Namespace) -> int:
     model = weights_from_onnx(args.model)
     stream = SyntheticSplit("train", args.pairs, 256, 512)
 
-    def views(i: int) -> torch.Tensor:
+    def views(i: int) -> tuple[torch.Tensor, torch.Tensor]:
         s = stream[i]
         return (torch.from_numpy(s["left"]).permute(2, 0, 1).float() / 255,
                 torch.from_numpy(s["right"]).permute(2, 0, 1).float() / 255)

@@ -89,7 +89,7 @@ def repetitive_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         tex = textures.stripes(rng, big, big)
     angle = float(rng.uniform(-30, 30)) if rng.random() < 0.7 else 0.0
     m = cv2.getRotationMatrix2D((big / 2, big / 2), angle, 1.0)
-    m[:, 2] -= [(big - w) / 2, (big - h) / 2]
+    m[:, 2] = m[:, 2] - np.array([(big - w) / 2, (big - h) / 2])
     return cv2.warpAffine(tex, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
 
 
