@@ -94,7 +94,7 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: missing-field / invalid-parameter / shape-mismatch / confidence-unavailable
+          description: missing-field / invalid-parameter / unknown-field / shape-mismatch / confidence-unavailable
         '503':
           content:
             application/problem+json:
@@ -196,7 +196,7 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: missing-field / invalid-parameter / shape-mismatch / confidence-unavailable
+          description: missing-field / invalid-parameter / unknown-field / shape-mismatch / confidence-unavailable
         '503':
           content:
             application/problem+json:
@@ -292,7 +292,7 @@ paths:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
-          description: missing-field / invalid-parameter / shape-mismatch / confidence-unavailable
+          description: missing-field / invalid-parameter / unknown-field / shape-mismatch / confidence-unavailable
         '503':
           content:
             application/problem+json:
@@ -1014,6 +1014,7 @@ components:
           - /problems/unsupported-media-type
           - /problems/missing-field
           - /problems/invalid-parameter
+          - /problems/unknown-field
           - /problems/shape-mismatch
           - /problems/confidence-unavailable
           - /problems/internal-error

@@ -1,6 +1,7 @@
 """ASGI middleware in front of everything: request IDs, request and rejection metrics, and the
-upload limits (body cap, body timeout, global upload budget), enforced while the body streams
-in, before any multipart parsing."""
+upload limits (body cap, body timeout, global upload budget) of every request that may carry a
+body (``BODY_METHODS``, any path), enforced from Content-Length before reading and while a
+chunked body streams in, before any multipart or JSON parsing."""
 
 from __future__ import annotations
 
@@ -15,7 +16,19 @@ from .metrics import Metrics
 from .problems import problem_response
 
 _RID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
-UPLOAD_PATHS = ("/v1/disparity", "/v1/depth")
+# Every request that may carry a body goes through the limits, whatever its path: a route added
+# later is guarded without a list to update, and an unknown path cannot be used to stream gigabytes.
+BODY_METHODS = ("POST", "PUT", "PATCH")
+UPLOAD_PATHS = ("/v1/disparity", "/v1/depth", "/v1/pointcloud")
+
+
+def takes_body(method: str) -> bool:
+    return method in BODY_METHODS
+
+
+def needs_multipart(path: str) -> bool:
+    """The /v1 routes take multipart forms; the Open Inference Protocol takes JSON or binary."""
+    return path.startswith("/v1/")
 
 
 _FIXED_ROUTES = {*UPLOAD_PATHS, "/v1/models", "/healthz", "/readyz", "/metrics", "/v2/health/live", "/v2/health/ready",
@@ -27,7 +40,10 @@ def route_label(path: str) -> str:
     if path in _FIXED_ROUTES:
         return path
     if path.startswith("/v2/models/"):
-        return "/v2/models/{name}/ready" if path.endswith("/ready") else "/v2/models/{name}"
+        for tail in ("/ready", "/infer"):
+            if path.endswith(tail):
+                return "/v2/models/{name}" + tail
+        return "/v2/models/{name}"
     if path.startswith("/problems/"):
         return "/problems/{type}"
     if path.startswith("/docs/assets/"):
@@ -98,14 +114,16 @@ class RequestGuard:
             await send(message)
 
         try:
-            if scope["method"] == "POST" and path in UPLOAD_PATHS:
+            if takes_body(scope["method"]):
                 try:
-                    self._precheck(headers)
+                    self._precheck(headers, path)
                     receive = await self._buffer(receive, held)
                 except _Refused as e:
+                    # The rest of the body is never read, so the connection cannot carry another
+                    # request: say so rather than leave the client to find out.
                     state["problem"] = e.slug
-                    await problem_response(e.slug, e.detail, instance=path, headers=e.headers)(scope, receive,
-                                                                                                send_wrapped)
+                    await problem_response(e.slug, e.detail, instance=path, headers={**e.headers, "Connection": "close"})(
+                        scope, receive, send_wrapped)
                     return
             await self.app(scope, receive, send_wrapped)
         except asyncio.CancelledError:
@@ -121,13 +139,13 @@ class RequestGuard:
             if state.get("problem"):
                 self.metrics.rejections.labels(state["problem"]).inc()
             self.metrics.requests.labels(route, str(status_box["status"])).inc()
-            if path in UPLOAD_PATHS:
+            if takes_body(scope["method"]):
                 self.metrics.request_seconds.labels(route, state.get("model", "")).observe(time.perf_counter() - t0)
 
-    def _precheck(self, headers: dict[str, str]) -> None:
+    def _precheck(self, headers: dict[str, str], path: str) -> None:
         """Refuse what the headers alone already rule out."""
         ctype = headers.get("content-type", "")
-        if not is_multipart(ctype):
+        if needs_multipart(path) and not is_multipart(ctype):
             raise _Refused("unsupported-media-type",
                            f"send multipart/form-data with 'left' and 'right', not {ctype or 'nothing'}")
         length = headers.get("content-length")

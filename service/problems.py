@@ -20,6 +20,7 @@ PROBLEMS: dict[str, tuple[int, str]] = {
     "unsupported-media-type": (415, "Unsupported media type"),
     "missing-field": (422, "A required field is missing"),
     "invalid-parameter": (422, "A parameter is invalid"),
+    "unknown-field": (422, "The request has a field or query parameter the route does not take"),
     "shape-mismatch": (422, "Left and right images differ in size"),
     "confidence-unavailable": (422, "The model has no confidence output"),
     "internal-error": (500, "Internal error"),

@@ -20,6 +20,7 @@ INFER_RESPONSES: dict[int | str, dict[str, Any]] = {
     **{status: {**PROBLEM, "description": title} for status, title in
        ((400, "invalid-image"), (404, "unknown-model"), (406, "not-acceptable"),
         (413, "payload-too-large / image-too-large"), (415, "unsupported-media-type"),
-        (422, "missing-field / invalid-parameter / shape-mismatch / confidence-unavailable"), (503, "not-ready / queue-full"),
+        (422, "missing-field / invalid-parameter / unknown-field / shape-mismatch / confidence-unavailable"),
+        (503, "not-ready / queue-full"),
         (504, "deadline-exceeded"))},
 }

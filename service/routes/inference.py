@@ -11,10 +11,11 @@ from dataclasses import dataclass
 from typing import Annotated, Literal, TypeVar
 
 import numpy as np
-from fastapi import APIRouter, File, Form, Header, Request, UploadFile
+from fastapi import APIRouter, Depends, File, Form, Header, Request, UploadFile
 from fastapi.responses import Response
 
 from ..codecs import depth_from_disparity, encode_depth_png, encode_disparity_png, encode_npy
+from ..contract import reject_unknown_fields
 from ..deps import EngineDep, SettingsDep
 from ..engine import Engine
 from ..inference import InferenceResult, PairRequest, infer_pair, until
@@ -24,7 +25,7 @@ from ..problems import Problem
 from ..schema import BINARY, INFER_RESPONSES
 from ..settings import Settings
 
-router = APIRouter(tags=["inference"])
+router = APIRouter(tags=["inference"], dependencies=[Depends(reject_unknown_fields)])
 
 MEDIA = {"png16": "image/png", "npy": "application/x-npy", "npz": "application/x-npz", "color": "image/png"}
 

@@ -4,6 +4,7 @@ the protocol's shape, {"error": "..."}, with the status our problem type has."""
 
 from __future__ import annotations
 
+import asyncio
 import time
 from typing import Annotated
 
@@ -66,9 +67,13 @@ async def oip_infer(name: str, request: Request, engine: EngineDep, settings: Se
                     timeout_ms: Annotated[str | None, Header(alias="X-Request-Timeout-Ms")] = None) -> Response:
     try:
         model = resolve_model(engine, settings, name, needs_confidence=False)
+        # The guard has already bounded the body (cap, budget, timeout); parsing it, and below
+        # writing the answer, are CPU work of up to the cap's size: on the codec pool, not the loop.
         body = await request.body()
-        req = parse_request(body, request.headers.get(HEADER_LENGTH), model.manifest.output_names,
-                            max_pixels=settings.max_pixels, max_side=settings.max_side_limit)
+        loop = asyncio.get_running_loop()
+        req = await loop.run_in_executor(engine.codec_pool, lambda: parse_request(
+            body, request.headers.get(HEADER_LENGTH), model.manifest.output_names,
+            max_pixels=settings.max_pixels, max_side=settings.max_side_limit))
         result = await infer_arrays(request, req.left, req.right, model, engine, settings, timeout_ms)
     except ProtocolError as e:
         request.state.problem = "invalid-parameter"
@@ -80,6 +85,7 @@ async def oip_infer(name: str, request: Request, engine: EngineDep, settings: Se
     tensors = {"disparity": result.disparity}
     if result.confidence is not None:
         tensors["confidence"] = result.confidence
-    content, headers, media = write_response(req, result.model.name, result.model.manifest.version, tensors)
+    content, headers, media = await asyncio.get_running_loop().run_in_executor(
+        engine.codec_pool, lambda: write_response(req, result.model.name, result.model.manifest.version, tensors))
     return Response(content, media_type=media,
                     headers={**headers, **response_headers(result, time.perf_counter() - t0, {})})
