@@ -47,8 +47,17 @@ def load_predictor(path: str | Path, threads: int = 0) -> tuple[Predictor, str]:
     return predict, f"{path.name} (checkpoint)"
 
 
+def _predictor(model: str | Path | Predictor | None, threads: int) -> tuple[Predictor | None, str | None]:
+    """A model path through ``load_predictor``, or a predictor as it is (the GPU session's)."""
+    if model is None or model == "":
+        return None, None
+    if callable(model):
+        return model, "model"
+    return load_predictor(model, threads)
+
+
 def evaluate(
-    model: str | None,
+    model: str | Path | Predictor | None,
     data: str,
     baseline: str | None = None,
     count: int = 200,
@@ -61,13 +70,13 @@ def evaluate(
     if data.startswith(RIG_CORNERS):
         from .rig_corners import evaluate_rig_corners
 
-        predict, label = load_predictor(model, threads) if model else (None, None)
+        predict, label = _predictor(model, threads)
         result = evaluate_rig_corners(predict, data.removeprefix(RIG_CORNERS), baseline)
         if label:
             result["summary"]["model_corners"]["name"] = label
         return result
     sources = parse_spec(data, split=split, count=count, height=height, width=width, max_disparity=max_disparity)
-    predict, label = load_predictor(model, threads) if model else (None, None)
+    predict, label = _predictor(model, threads)
     rows: list[dict] = []
     t_model = t_sgbm = 0.0
     for src in sources:

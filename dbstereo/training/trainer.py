@@ -139,9 +139,11 @@ def cpu_has_bf16() -> bool:
     return " avx512_bf16" in flags or " amx_bf16" in flags
 
 
-def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at: int = 0) -> dict:
-    """Run (or resume) ``cfg``; ``stop_at`` ends this process early at that step, with a
-    checkpoint, so a time-boxed session can continue later with ``resume``."""
+def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at: int = 0,
+          time_limit_s: float = 0.0) -> dict:
+    """Run (or resume) ``cfg``; ``stop_at`` ends this process early at that step, and
+    ``time_limit_s`` after that many seconds of this process's training, each with a checkpoint,
+    so a time-boxed session can continue later with ``resume``."""
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
@@ -267,9 +269,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
                 bar.set_postfix(loss=last["loss"], epe=last["epe"])
         if bar:
             bar.update(1)
-        if step % cfg.ckpt_every == 0 or step == cfg.steps or step == stop_at:
+        out_of_time = time_limit_s > 0 and time.perf_counter() - t_start >= time_limit_s
+        if step % cfg.ckpt_every == 0 or step == cfg.steps or step == stop_at or out_of_time:
             checkpoint(step, elapsed0 + time.perf_counter() - t_start)
-        if step == stop_at:
+        if step == stop_at or out_of_time:
             break
     if bar:
         bar.close()
