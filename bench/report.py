@@ -166,6 +166,25 @@ def service_section() -> list[str]:
     return out + [""]
 
 
+def peers_section() -> list[str]:
+    d = _result("peers")
+    if d is None:
+        return []
+    out = [f"Against a peer serving the same ONNX, `python -m bench.peers --record` ({d['peer']}, one worker, no "
+           f"batching, OpenCV decode and encode; {d['model']}, 640x480 multipart PNGs in, 16-bit PNG out, "
+           f"{d['threads']} threads each, {d['rounds']} interleaved rounds, loopback; largest difference between "
+           f"the two answers {up(d['max_abs_diff_px'], 4)} px). Throughput is the median of the rounds, p99 the "
+           "worst round's:", "",
+           "| concurrency | ours pairs/s | BentoML pairs/s | ours / BentoML | ours p99 ms | BentoML p99 ms |",
+           "| --- | --- | --- | --- | --- | --- |"]
+    for lv in d["levels"]:
+        o, b = lv["ours"], lv["bentoml"]
+        out.append(f"| {lv['concurrency']} | {down(o['throughput_rps'], 2)} | {up(b['throughput_rps'], 2)} | "
+                   f"{down(lv['throughput_ratio'], 2)} | {up(o['p99_ms'], 1)} | {down(b['p99_ms'], 1)} |")
+    out += ["", "Targets: " + ", ".join(f"{k} {'holds' if v else 'MISSED'}" for k, v in d["targets"].items()) + "."]
+    return out + [""]
+
+
 def quantization_section() -> list[str]:
     d = _result("quantize")
     if d is None or "variants" not in d:
@@ -216,7 +235,7 @@ def render() -> str:
     body = ["## Results", "", "Measured on the 2-core development machine; every number below is read from the "
             "file the quoted command wrote (`python -m bench.report` renders this section), rounded against us: "
             "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
-    body += accuracy_section() + latency_section() + quantization_section() + service_section()
+    body += accuracy_section() + latency_section() + quantization_section() + service_section() + peers_section()
     body += deploy_section()
     if (ROOT / "docs/page.png").exists():
         body += ["The page at `GET /` (headless Chromium, `tests/test_live_clients.py::test_page_in_headless_chromium`, "

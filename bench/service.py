@@ -1,5 +1,5 @@
 """Raw onnxruntime vs the whole service over HTTP (real uvicorn on loopback, async httpx
-clients) at concurrency 1, 4 and 16, for the default model at 640x480.
+clients) at concurrency 1, 4, 8 and 16, for the default model at 640x480.
 ``python -m bench.service``; prints the table and the ratios, writes bench/results/service.json."""
 
 from __future__ import annotations
@@ -43,7 +43,7 @@ def raw_baseline(model_dir: Path, left: np.ndarray, right: np.ndarray, threads: 
             "throughput_rps": 1.0 / float(np.median(infer))}
 
 
-async def load(port: int, files: dict, concurrency: int, requests: int) -> dict:
+async def load(port: int, files: dict, concurrency: int, requests: int, path: str = "/v1/disparity") -> dict:
     latencies: list[float] = []
     errors: dict[str, int] = {}
     counter = iter(range(requests))
@@ -52,7 +52,7 @@ async def load(port: int, files: dict, concurrency: int, requests: int) -> dict:
         for _ in counter:
             t0 = time.perf_counter()
             try:
-                r = await client.post("/v1/disparity", files=files)
+                r = await client.post(path, files=files)
                 key = str(r.status_code)
             except httpx.HTTPError as e:
                 key = type(e).__name__
@@ -84,7 +84,7 @@ def main() -> None:
     with served({"DBSTEREO_MODEL_STORE": args.store, "DBSTEREO_DEFAULT_MODEL": args.model}, timeout_s=120) as (_, port):
         files = {"left": ("l.png", png(left), "image/png"), "right": ("r.png", png(right), "image/png")}
         asyncio.run(load(port, files, 1, 3))  # warm connections and caches
-        levels = [asyncio.run(load(port, files, c, max(args.requests, 2 * c))) for c in (1, 4, 16)]
+        levels = [asyncio.run(load(port, files, c, max(args.requests, 2 * c))) for c in (1, 4, 8, 16)]
 
     raw_ms = raw["infer"]["p50_ms"]
     codec_ms = raw["codec"]["p50_ms"]
@@ -100,11 +100,12 @@ def main() -> None:
         print(f"{lv['concurrency']:>5}{lv['ok']:>5}{sum(lv['errors'].values()):>5}{lv['p50_ms']:>9.1f}"
               f"{lv['p95_ms']:>9.1f}{lv['p99_ms']:>9.1f}{lv['throughput_rps']:>9.2f}"
               f"{lv['p50_over_raw_plus_codec']:>17.2f}{lv['throughput_over_raw']:>9.2f}{lv['p99_over_p50']:>9.2f}")
-    c1, c4, c16 = levels
+    c1, c4, c8, c16 = levels
     targets = {
-        "c1_p50_le_1.15x_raw_plus_codec": c1["p50_over_raw_plus_codec"] <= 1.15,
+        "c1_p50_le_1.1x_raw_plus_codec": c1["p50_over_raw_plus_codec"] <= 1.1,
         "c4_throughput_ge_0.85x_raw": c4["throughput_over_raw"] >= 0.85,
-        "c16_throughput_ge_0.85x_raw": c16["throughput_over_raw"] >= 0.85,
+        "c8_throughput_ge_0.9x_raw": c8["throughput_over_raw"] >= 0.9,
+        "c16_throughput_ge_0.9x_raw": c16["throughput_over_raw"] >= 0.9,
         "no_errors_except_503": all(set(lv["errors"]) <= {"503"} for lv in levels),
         "c16_p99_le_3x_p50": c16["p99_over_p50"] <= 3.0,
     }

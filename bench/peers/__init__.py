@@ -1,0 +1,1 @@
+"""Peer servers for ``python -m bench.peers``: the same ONNX served by other frameworks."""
