@@ -185,6 +185,20 @@ def peers_section() -> list[str]:
     return out + [""]
 
 
+def soak_section() -> list[str]:
+    d = _result("soak")
+    if d is None:
+        return []
+    codes = ", ".join(f"{k}: {v}" for k, v in sorted(d["codes"].items()))
+    return [f"Soak, `python -m bench.soak --record`: {d['seconds'] / 60:g} minutes at concurrency {d['concurrency']}, "
+            f"sizes {', '.join(f'{w}x{h}' for h, w in d['sizes'])}, every format of /v1/disparity, /v1/depth and "
+            f"/v1/pointcloud in turn. Answers {codes}; p50 {up(d['latency']['p50_ms'], 0)} ms, p99 "
+            f"{up(d['latency']['p99_ms'], 0)} ms. Server RSS {up(d['rss_mb_after_warmup'], 0)} MB after warm-up, "
+            f"{up(d['rss_mb_last'], 0)} MB at the end ({up(100 * d['rss_growth'], 1)} %), at most "
+            f"{up(d['rss_mb_max'], 0)} MB. Targets: " + ", ".join(
+                f"{k} {'holds' if v else 'MISSED'}" for k, v in d["targets"].items()) + ".", ""]
+
+
 def quantization_section() -> list[str]:
     d = _result("quantize")
     if d is None or "variants" not in d:
@@ -236,6 +250,7 @@ def render() -> str:
             "file the quoted command wrote (`python -m bench.report` renders this section), rounded against us: "
             "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
     body += accuracy_section() + latency_section() + quantization_section() + service_section() + peers_section()
+    body += soak_section()
     body += deploy_section()
     if (ROOT / "docs/page.png").exists():
         body += ["The page at `GET /` (headless Chromium, `tests/test_live_clients.py::test_page_in_headless_chromium`, "
