@@ -305,6 +305,116 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: deadline-exceeded
+  /v1/rigs:
+    get:
+      tags:
+      - rigs
+      summary: The camera rigs loaded at startup (DBSTEREO_RIGS_DIR)
+      operationId: list_rigs_v1_rigs_get
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                additionalProperties: true
+                type: object
+                title: Response List Rigs V1 Rigs Get
+  /v1/rigs/{name}:
+    get:
+      tags:
+      - rigs
+      summary: A rig's calibration and its rectified cameras (P1, P2, Q, size)
+      operationId: get_rig_v1_rigs__name__get
+      parameters:
+      - name: name
+        in: path
+        required: true
+        schema:
+          type: string
+          title: Name
+      responses:
+        '200':
+          description: Successful Response
+          content:
+            application/json:
+              schema:
+                type: object
+                additionalProperties: true
+                title: Response Get Rig V1 Rigs  Name  Get
+        '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: Not Found
+        '422':
+          description: Validation Error
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/HTTPValidationError'
+  /v1/rectify:
+    post:
+      tags:
+      - rigs
+      summary: Rectify a raw pair with a rig's calibration (no model runs)
+      operationId: rectify_v1_rectify_post
+      requestBody:
+        content:
+          multipart/form-data:
+            schema:
+              $ref: '#/components/schemas/Body_rectify_v1_rectify_post'
+        required: true
+      responses:
+        '200':
+          description: 'The rectified pair: NPZ (Accept: application/x-npz; left, right uint8, Q, P1,
+            P2) or a side-by-side PNG with horizontal guide lines (for a person)'
+          content:
+            application/x-npz:
+              schema:
+                type: string
+                format: binary
+            image/png:
+              schema:
+                type: string
+                format: binary
+        '400':
+          description: Bad Request
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '404':
+          description: Not Found
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '413':
+          description: Request Entity Too Large
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '415':
+          description: Unsupported Media Type
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '422':
+          description: Unprocessable Entity
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+        '503':
+          description: Service Unavailable
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
   /v1/models:
     get:
       tags:
@@ -720,13 +830,17 @@ components:
           title: Right
           description: Right image, same size
         fx:
-          type: number
-          exclusiveMinimum: 0.0
+          anyOf:
+          - type: number
+            exclusiveMinimum: 0.0
+          - type: 'null'
           title: Fx
           description: Focal length in pixels (at the input size)
         baseline:
-          type: number
-          exclusiveMinimum: 0.0
+          anyOf:
+          - type: number
+            exclusiveMinimum: 0.0
+          - type: 'null'
           title: Baseline
           description: Baseline in metres
         doffs:
@@ -775,12 +889,24 @@ components:
           title: Min Confidence
           description: Pixels whose confidence is below this are invalid (0 in PNG, NaN in NPY/NPZ, left
             out of point clouds)
+        rig:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Rig
+          description: 'A rig loaded at startup (GET /v1/rigs): the pair is raw, rectified with its calibration;
+            answers in the rectified left frame'
+        calibration:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Calibration
+          description: 'A rig''s calibration, inline (JSON: image_size, left/right K and D, R, T, units);
+            as rig, without a name'
       type: object
       required:
       - left
       - right
-      - fx
-      - baseline
       title: Body_depth_v1_depth_post
     Body_disparity_v1_disparity_post:
       properties:
@@ -850,6 +976,20 @@ components:
           - type: 'null'
           title: Color Max
           description: 'format=color: disparity shown brightest (default the model''s range)'
+        rig:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Rig
+          description: 'A rig loaded at startup (GET /v1/rigs): the pair is raw, rectified with its calibration;
+            answers in the rectified left frame'
+        calibration:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Calibration
+          description: 'A rig''s calibration, inline (JSON: image_size, left/right K and D, R, T, units);
+            as rig, without a name'
       type: object
       required:
       - left
@@ -952,11 +1092,64 @@ components:
           title: Min Confidence
           description: Pixels whose confidence is below this are invalid (0 in PNG, NaN in NPY/NPZ, left
             out of point clouds)
+        rig:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Rig
+          description: 'A rig loaded at startup (GET /v1/rigs): the pair is raw, rectified with its calibration;
+            answers in the rectified left frame'
+        calibration:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Calibration
+          description: 'A rig''s calibration, inline (JSON: image_size, left/right K and D, R, T, units);
+            as rig, without a name'
       type: object
       required:
       - left
       - right
       title: Body_pointcloud_v1_pointcloud_post
+    Body_rectify_v1_rectify_post:
+      properties:
+        left:
+          type: string
+          format: binary
+          contentMediaType: application/octet-stream
+          title: Left
+          description: Raw left image
+        right:
+          type: string
+          format: binary
+          contentMediaType: application/octet-stream
+          title: Right
+          description: Raw right image, same size
+        rig:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Rig
+          description: 'A rig loaded at startup (GET /v1/rigs): the pair is raw, rectified with its calibration;
+            answers in the rectified left frame'
+        calibration:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Calibration
+          description: 'A rig''s calibration, inline (JSON: image_size, left/right K and D, R, T, units);
+            as rig, without a name'
+        format:
+          anyOf:
+          - type: string
+          - type: 'null'
+          title: Format
+          description: npz or png; overrides Accept
+      type: object
+      required:
+      - left
+      - right
+      title: Body_rectify_v1_rectify_post
     HTTPValidationError:
       properties:
         detail:
@@ -1006,6 +1199,7 @@ components:
           - /problems/invalid-image
           - /problems/not-found
           - /problems/unknown-model
+          - /problems/unknown-rig
           - /problems/method-not-allowed
           - /problems/not-acceptable
           - /problems/request-timeout
@@ -1016,6 +1210,8 @@ components:
           - /problems/invalid-parameter
           - /problems/unknown-field
           - /problems/shape-mismatch
+          - /problems/invalid-calibration
+          - /problems/calibration-mismatch
           - /problems/confidence-unavailable
           - /problems/internal-error
           - /problems/not-ready

@@ -15,6 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}  # metres per unit of T
+
 
 @dataclass(frozen=True)
 class StereoCalibration:
@@ -57,9 +59,75 @@ class StereoCalibration:
                 raise ValueError(f"calibration {side}.D: 4, 5, 8, 12 or 14 finite coefficients, got {d.size}")
             dist[side] = d
         t = mat(np.asarray(data["T"]).ravel(), (3,), "T")
+        if w > 16384 or h > 16384:
+            raise ValueError(f"calibration image_size {w}x{h} is larger than 16384 px a side")
+        for side in ("left", "right"):
+            k = mat(data[side]["K"], (3, 3), f"{side}.K")
+            if not (k[0, 0] > 0 and k[1, 1] > 0 and np.allclose(k[2], [0, 0, 1]) and k[1, 0] == 0):
+                raise ValueError(f"calibration {side}.K is not a camera matrix (fx, fy > 0, last row 0 0 1)")
+        rot = mat(data["R"], (3, 3), "R")
+        if not np.allclose(rot @ rot.T, np.eye(3), atol=1e-3) or np.linalg.det(rot) < 0:
+            raise ValueError("calibration R is not a rotation matrix")
+        units = str(data.get("units", "m"))
+        if units not in UNITS:
+            raise ValueError(f"calibration units {units!r}: one of {sorted(UNITS)}")
+        if not np.isfinite(t).all() or abs(t[0]) < 1e-12:
+            raise ValueError("calibration T must be finite, with a horizontal baseline (T[0] != 0)")
         return cls((w, h), mat(data["left"]["K"], (3, 3), "left.K"), dist["left"],
-                   mat(data["right"]["K"], (3, 3), "right.K"), dist["right"], mat(data["R"], (3, 3), "R"), t,
-                   str(data.get("units", "m")))
+                   mat(data["right"]["K"], (3, 3), "right.K"), dist["right"], mat(data["R"], (3, 3), "R"), t, units)
+
+
+def parse_calibration(text: str) -> StereoCalibration:
+    """The project's JSON format, as text (the ``calibration`` form field); ValueError says why not."""
+    try:
+        data = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"calibration is not JSON: {e.msg} at character {e.pos}") from None
+    if not isinstance(data, dict):
+        raise ValueError("calibration must be a JSON object")
+    missing = [k for k in ("image_size", "left", "right", "R", "T") if k not in data]
+    if missing:
+        raise ValueError(f"calibration lacks {', '.join(missing)}")
+    try:
+        return StereoCalibration.from_json(data)
+    except (KeyError, TypeError, ValueError) as e:
+        raise ValueError(f"calibration: {e}") from None
+
+
+def read_ros_pair(left_yaml: str | Path, right_yaml: str | Path) -> StereoCalibration:
+    """A ROS ``camera_info`` pair (``camera_calibration``'s left.yaml and right.yaml: K, D, R, P).
+    ROS stores each camera's rectifying rotation R and rectified projection P, not the rig's
+    extrinsics; with x_rect = R_i x_i and the right rectified camera B to the right of the left's
+    (P2[0, 3] = -f B): x_right = R2^T R1 x_left - R2^T (B, 0, 0)."""
+    import yaml
+
+    def camera(path: str | Path) -> dict:
+        doc = yaml.safe_load(Path(path).read_text())
+        if not isinstance(doc, dict):
+            raise ValueError(f"{Path(path).name}: not a camera_info YAML mapping")
+
+        def mat(key: str, shape: tuple[int, ...]) -> np.ndarray:
+            node = doc.get(key)
+            data = node.get("data") if isinstance(node, dict) else node
+            if data is None:
+                raise ValueError(f"{Path(path).name}: no {key}")
+            return np.asarray(data, np.float64).reshape(shape)
+
+        d = np.asarray((doc.get("distortion_coefficients") or {}).get("data", []), np.float64)
+        return {"size": (int(doc["image_width"]), int(doc["image_height"])), "K": mat("camera_matrix", (3, 3)),
+                "D": d if d.size else np.zeros(5), "R": mat("rectification_matrix", (3, 3)),
+                "P": mat("projection_matrix", (3, 4))}
+
+    left, right = camera(left_yaml), camera(right_yaml)
+    if left["size"] != right["size"]:
+        raise ValueError(f"left is {left['size']}, right is {right['size']}")
+    baseline = -right["P"][0, 3] / right["P"][0, 0]
+    rotation = right["R"].T @ left["R"]
+    translation = -right["R"].T @ np.array([baseline, 0.0, 0.0])
+    return StereoCalibration.from_json({"image_size": list(left["size"]),
+                                        "left": {"K": left["K"], "D": left["D"]},
+                                        "right": {"K": right["K"], "D": right["D"]},
+                                        "R": rotation, "T": translation})
 
 
 def read_calibration(path: str | Path, image_size: tuple[int, int] | None = None) -> StereoCalibration:
@@ -100,6 +168,18 @@ class Rectification:
     r_right: np.ndarray
     maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]  # left x/y, right x/y (fixed point)
     size: tuple[int, int]
+    metres_per_unit: float = 1.0  # of the calibration's T
+
+    @property
+    def baseline_m(self) -> float:
+        return self.baseline * self.metres_per_unit
+
+    @property
+    def q_metres(self) -> np.ndarray:
+        """Q whose points come out in metres: its last row carries 1 / Tx."""
+        q = self.q.copy()
+        q[3, :] /= self.metres_per_unit
+        return q
 
     @property
     def focal_px(self) -> float:
@@ -126,9 +206,11 @@ def rectification(cal: StereoCalibration, alpha: float = 0.0) -> Rectification:
     r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(cal.k_left, cal.d_left, cal.k_right, cal.d_right, cal.image_size,
                                                 cal.rotation, cal.translation, flags=cv2.CALIB_ZERO_DISPARITY,
                                                 alpha=alpha)
+    if not all(np.isfinite(m).all() for m in (r1, r2, p1, p2, q)):
+        raise ValueError("stereoRectify gave non-finite cameras for this calibration")
     lx, ly = cv2.initUndistortRectifyMap(cal.k_left, cal.d_left, r1, p1, cal.image_size, cv2.CV_16SC2)
     rx, ry = cv2.initUndistortRectifyMap(cal.k_right, cal.d_right, r2, p2, cal.image_size, cv2.CV_16SC2)
-    return Rectification(p1, p2, q, r1, r2, (lx, ly, rx, ry), cal.image_size)
+    return Rectification(p1, p2, q, r1, r2, (lx, ly, rx, ry), cal.image_size, UNITS[cal.units])
 
 
 def find_corners(gray: np.ndarray, pattern: tuple[int, int]) -> np.ndarray | None:

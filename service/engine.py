@@ -17,6 +17,7 @@ from .batcher import MicroBatcher
 from .cpu import available_cpus
 from .metrics import Metrics
 from .model_store import LoadedModel, load_store
+from .rigs import Rigs
 from .settings import Settings
 
 log = logging.getLogger("dbstereo.service")
@@ -32,6 +33,7 @@ class Engine:
         self.admission: dict[str, PixelBudget] = {}
         self._executors: dict[str, ThreadPoolExecutor] = {}
         self.codec_pool = ThreadPoolExecutor(settings.codec_threads, thread_name_prefix="codec")
+        self.rigs = Rigs(settings.rigs_dir, settings.rectify_cache_bytes)
         self.draining = False
         self.started = False
 

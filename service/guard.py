@@ -19,7 +19,7 @@ _RID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 # Every request that may carry a body goes through the limits, whatever its path: a route added
 # later is guarded without a list to update, and an unknown path cannot be used to stream gigabytes.
 BODY_METHODS = ("POST", "PUT", "PATCH")
-UPLOAD_PATHS = ("/v1/disparity", "/v1/depth", "/v1/pointcloud")
+UPLOAD_PATHS = ("/v1/disparity", "/v1/depth", "/v1/pointcloud", "/v1/rectify")
 
 
 def takes_body(method: str) -> bool:
@@ -31,8 +31,8 @@ def needs_multipart(path: str) -> bool:
     return path.startswith("/v1/")
 
 
-_FIXED_ROUTES = {*UPLOAD_PATHS, "/v1/models", "/healthz", "/readyz", "/metrics", "/v2/health/live", "/v2/health/ready",
-                 "/openapi.json", "/docs"}
+_FIXED_ROUTES = {*UPLOAD_PATHS, "/v1/models", "/v1/rigs", "/healthz", "/readyz", "/metrics", "/v2/health/live",
+                 "/v2/health/ready", "/openapi.json", "/docs"}
 
 
 def route_label(path: str) -> str:
@@ -44,6 +44,8 @@ def route_label(path: str) -> str:
             if path.endswith(tail):
                 return "/v2/models/{name}" + tail
         return "/v2/models/{name}"
+    if path.startswith("/v1/rigs/"):
+        return "/v1/rigs/{name}"
     if path.startswith("/problems/"):
         return "/problems/{type}"
     if path.startswith("/docs/assets/"):

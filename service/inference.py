@@ -13,6 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from fastapi import Request, UploadFile
 
+from dbstereo.calibration import Rectification, StereoCalibration
+
 from .batcher import DeadlineExceeded, Job, MicroBatcher, QueueFull, ShuttingDown
 from .engine import Engine
 from .model_store import LoadedModel
@@ -36,6 +38,8 @@ class PairRequest:
     # own limit on what it will build from the result (the point cloud's point count).
     check_size: Callable[[tuple[int, int]], None] | None = None
     keep_left: bool = False  # hand the decoded left view back with the result
+    # The request's rig or calibration (rigs.Rigs.resolve): the pair is rectified before inference.
+    calibration: StereoCalibration | None = None
 
 
 @dataclass
@@ -47,6 +51,7 @@ class InferenceResult:
     started: float  # perf_counter() when the route began
     deadline: float  # time.monotonic() seconds
     left_image: np.ndarray | None = None  # the decoded left view, where the request asked to keep it
+    rectification: Rectification | None = None  # the rig's rectified cameras, where the pair was rectified
 
 
 def resolve_model(engine: Engine, settings: Settings, name: str | None, needs_confidence: bool) -> LoadedModel:
@@ -77,10 +82,15 @@ async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settin
                      max_work_pixels=settings.max_work_pixels)
     if pair.check_size is not None:
         pair.check_size(plan.size)
+    cal = pair.calibration
+    if cal is not None and (plan.size[1], plan.size[0]) != cal.image_size:  # from the headers, before decoding
+        raise Problem("calibration-mismatch", f"the images are {plan.size[1]}x{plan.size[0]}; the calibration is "
+                                              f"for {cal.image_size[0]}x{cal.image_size[1]} (width x height)")
+    rectifier = (lambda: engine.rigs.cache.get(cal)) if cal is not None else None
     return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare(
         left_bytes, right_bytes, plan, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
         max_jpeg_scans=settings.max_jpeg_scans, divisor=m.divisor, value_range=m.value_range,
-        keep_left=pair.keep_left))
+        keep_left=pair.keep_left, rectifier=rectifier))
 
 
 async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, model: LoadedModel,
@@ -118,9 +128,9 @@ async def run_planned(request: Request, engine: Engine, model: LoadedModel, plan
                                  loop.run_in_executor(engine.codec_pool, restore, outputs_padded, prep))
     finally:
         reservation.release()
-    timings = {"decode": prep.decode_s, "queue": (job.started or job.enqueued) - job.enqueued,
-               "infer": job.infer_seconds}
-    return InferenceResult(model, disp, conf, timings, started, deadline, prep.left_image)
+    timings = {"decode": prep.decode_s, **({"rectify": prep.rectify_s} if prep.rectify_s is not None else {}),
+               "queue": (job.started or job.enqueued) - job.enqueued, "infer": job.infer_seconds}
+    return InferenceResult(model, disp, conf, timings, started, deadline, prep.left_image, prep.rectification)
 
 
 def budget_ms(default_ms: float, header: str | None) -> float:

@@ -19,11 +19,12 @@ def mask_low_confidence(disp: np.ndarray, confidence: np.ndarray | None, min_con
     return np.where(confidence >= np.float32(min_confidence), disp, np.float32(np.nan)).astype(np.float32)
 
 
-def encode_npz(arrays: dict[str, np.ndarray]) -> bytes:
+def encode_npz(arrays: dict[str, np.ndarray], keep_dtype: bool = False) -> bytes:
     """Uncompressed NPZ (numpy.load reads it; compression would cost more than the bytes saved on
-    float maps), float32 arrays, no pickles."""
+    float maps), float32 arrays (``keep_dtype``: as they are, the rectified images' uint8), no pickles."""
     buf = io.BytesIO()
-    np.savez(buf, **{k: np.ascontiguousarray(v, dtype=np.float32) for k, v in arrays.items()})  # type: ignore[arg-type]
+    np.savez(buf, **{k: np.ascontiguousarray(v, dtype=None if keep_dtype else np.float32)  # type: ignore[arg-type]
+                     for k, v in arrays.items()})
     return buf.getvalue()
 
 

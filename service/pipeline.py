@@ -1,16 +1,19 @@
 """Per-request work around inference: the plan from the image headers (sizes, working
-resolution, cost), then on the codec pool decode, resize, pad; then crop and rescale. Kept
+resolution, cost), then on the codec pool decode, rectify (a rig's calibration), resize, pad;
+then crop and rescale. Kept
 apart from routing so the policy is easy to find."""
 
 from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
+from dbstereo.calibration import Rectification
 from dbstereo.onnx_runner import padded_size, prepare_views
 
 from .codecs import decode_image, read_header
@@ -38,6 +41,8 @@ class Prepared:
     work: tuple[int, int]  # (h, w) the network saw, before padding
     decode_s: float
     left_image: np.ndarray | None = None  # the decoded left view at the request's size, where asked for
+    rectify_s: float | None = None  # seconds spent rectifying, where the request gave a calibration
+    rectification: Rectification | None = None
 
     @property
     def resized(self) -> bool:
@@ -79,14 +84,42 @@ def plan_size(h: int, w: int, *, divisor: int, max_side: int | None, scale: floa
     return Plan((h, w), work, padded_size(work[0], work[1], divisor))
 
 
+def decode_pair(left_bytes: bytes, right_bytes: bytes, *, max_pixels: int, max_side_limit: int,
+                max_jpeg_scans: int) -> tuple[np.ndarray, np.ndarray]:
+    return (decode_image(left_bytes, "left", max_pixels, max_side_limit, max_jpeg_scans),
+            decode_image(right_bytes, "right", max_pixels, max_side_limit, max_jpeg_scans))
+
+
+def rectify_pair(left: np.ndarray, right: np.ndarray, rectifier: Callable[[], Rectification]
+                 ) -> tuple[np.ndarray, np.ndarray, Rectification]:
+    """Both views in the rig's rectified frame (same size); the images must be the calibration's size."""
+    rect = rectifier()
+    h, w = left.shape[:2]
+    if (w, h) != rect.size:
+        raise Problem("calibration-mismatch", f"the images are {w}x{h}; the calibration is for "
+                                              f"{rect.size[0]}x{rect.size[1]} (width x height)")
+    rl, rr = rect.rectify(left, right)
+    return rl, rr, rect
+
+
 def prepare(left_bytes: bytes, right_bytes: bytes, plan: Plan, *, max_pixels: int, max_side_limit: int,
-            max_jpeg_scans: int, divisor: int, value_range: tuple[float, float], keep_left: bool = False) -> Prepared:
-    """Decode, then :func:`prepare_arrays`; ``keep_left`` keeps the decoded left view (the point
-    cloud's colours) so nothing decodes it twice."""
+            max_jpeg_scans: int, divisor: int, value_range: tuple[float, float], keep_left: bool = False,
+            rectifier: Callable[[], Rectification] | None = None) -> Prepared:
+    """Decode, rectify where the request gave a calibration, then :func:`prepare_arrays`;
+    ``keep_left`` keeps the (rectified) left view (the point cloud's colours) so nothing decodes
+    it twice."""
     t0 = time.perf_counter()
-    left = decode_image(left_bytes, "left", max_pixels, max_side_limit, max_jpeg_scans)
-    right = decode_image(right_bytes, "right", max_pixels, max_side_limit, max_jpeg_scans)
+    left, right = decode_pair(left_bytes, right_bytes, max_pixels=max_pixels, max_side_limit=max_side_limit,
+                              max_jpeg_scans=max_jpeg_scans)
+    rect, rectify_s = None, None
+    if rectifier is not None:
+        t1 = time.perf_counter()
+        left, right, rect = rectify_pair(left, right, rectifier)
+        rectify_s = time.perf_counter() - t1
     prep = prepare_arrays(left, right, plan, divisor=divisor, value_range=value_range, started=t0)
+    if rectify_s is not None:
+        prep.decode_s -= rectify_s
+        prep.rectify_s, prep.rectification = rectify_s, rect
     if keep_left:
         prep.left_image = left
     return prep

@@ -60,6 +60,11 @@ class Settings(BaseSettings):
     codec_threads: int = Field(2, ge=1, description="Threads decoding and encoding images beside inference")
     warmup_shapes: list[str] = Field(["480x640"], description="HxW shapes run once per model before ready")
 
+    rigs_dir: Path | None = Field(
+        None, description="Camera rigs loaded at startup: NAME.json, NAME.yaml/.xml (OpenCV M1, D1, M2, D2, R, T, "
+                          "image_size) or NAME/left.yaml + NAME/right.yaml (ROS camera_info)")
+    rectify_cache_bytes: int = Field(64 * 1024 * 1024, gt=0,
+                                     description="Rectification maps kept, all calibrations together (LRU)")
     min_depth_disparity: float = Field(0.5, gt=0, description="Disparity (px) under which depth is invalid")
     keep_alive_s: int = Field(75, ge=1, description="HTTP keep-alive; keep it above the load balancer's idle timeout")
     drain_delay_s: float = Field(2.0, ge=0, description="After SIGTERM: readiness 503 this long before closing")

@@ -83,8 +83,8 @@ def test_metrics_count_every_body_route(server):  # noqa: F811
 
 @pytest.mark.parametrize("path,fields", [
     ("/v1/disparity", {"fromat": "npy"}),
-    ("/v1/depth", {"fx": "500", "baseline": "0.1", "calibration": "{}"}),
-    ("/v1/pointcloud", {"fx": "100", "cx": "48", "cy": "32", "baseline": "0.1", "rig": "front"}),
+    ("/v1/depth", {"fx": "500", "baseline": "0.1", "calib": "{}"}),
+    ("/v1/pointcloud", {"fx": "100", "cx": "48", "cy": "32", "baseline": "0.1", "rig_name": "front"}),
 ])
 def test_unknown_form_fields_are_422_naming_them(client, path, fields):
     left, right = stereo_pair(64, 96)

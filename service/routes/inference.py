@@ -14,6 +14,8 @@ import numpy as np
 from fastapi import APIRouter, Depends, File, Form, Header, Request, UploadFile
 from fastapi.responses import Response
 
+from dbstereo.calibration import Rectification
+
 from ..codecs import depth_from_disparity, encode_depth_png, encode_disparity_png, encode_npy
 from ..contract import reject_unknown_fields
 from ..deps import EngineDep, SettingsDep
@@ -46,6 +48,10 @@ ColorMinField = Annotated[float | None, Form(allow_inf_nan=False, description="f
                                                                                "darkest (default 0)")]
 ColorMaxField = Annotated[float | None, Form(allow_inf_nan=False, description="format=color: disparity shown "
                                                                                "brightest (default the model's range)")]
+RigField = Annotated[str | None, Form(description="A rig loaded at startup (GET /v1/rigs): the pair is raw, "
+                                                  "rectified with its calibration; answers in the rectified left frame")]
+CalibrationField = Annotated[str | None, Form(description="A rig's calibration, inline (JSON: image_size, left/right "
+                                                          "K and D, R, T, units); as rig, without a name")]
 TimeoutHeader = Annotated[str | None, Header(alias="X-Request-Timeout-Ms",
                                              description="Shortens the request deadline (milliseconds)")]
 
@@ -133,32 +139,57 @@ async def serve_pair(request: Request, pair: PairRequest, fmt_field: str | None,
 async def disparity(request: Request, engine: EngineDep, settings: SettingsDep, left: LeftFile, right: RightFile,
                     model: ModelField = None, format: FormatField = None, max_side: MaxSideField = None,
                     scale: ScaleField = None, min_confidence: MinConfidenceField = None,
-                    color_min: ColorMinField = None, color_max: ColorMaxField = None,
-                    timeout_ms: TimeoutHeader = None) -> Response:
-    pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None)
+                    color_min: ColorMinField = None, color_max: ColorMaxField = None, rig: RigField = None,
+                    calibration: CalibrationField = None, timeout_ms: TimeoutHeader = None) -> Response:
+    cal, cal_headers = calibration_of(engine, rig, calibration)
+    pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None,
+                       calibration=cal)
     return await serve_pair(request, pair, format, disparity_table(color_min, color_max), engine, settings,
-                            min_confidence)
+                            min_confidence, extra_headers=cal_headers)
 
 
-FxField = Annotated[float, Form(gt=0, allow_inf_nan=False, description="Focal length in pixels (at the input size)")]
-BaselineField = Annotated[float, Form(gt=0, allow_inf_nan=False, description="Baseline in metres")]
+def calibration_of(engine: Engine, rig: str | None, calibration: str | None):
+    """(calibration or None, the headers that name it), refused before any work if unusable."""
+    found = engine.rigs.resolve(rig, calibration)
+    return (None, {}) if found is None else found
+
+
+async def rectification_of(engine: Engine, cal) -> Rectification:
+    """The calibration's rectification (maps cached; made on the codec pool on first use)."""
+    return await asyncio.get_running_loop().run_in_executor(engine.codec_pool, engine.rigs.cache.get, cal)
+
+
+FxField = Annotated[float | None, Form(gt=0, allow_inf_nan=False, description="Focal length in pixels (at the input size)")]
+BaselineField = Annotated[float | None, Form(gt=0, allow_inf_nan=False, description="Baseline in metres")]
 DoffsField = Annotated[float, Form(allow_inf_nan=False, description="x-difference of principal points (px)")]
 
 
 @router.post("/v1/depth", response_class=Response, responses=INFER_RESPONSES,
              summary="Metric depth of a rectified pair: Z = fx * baseline / (d + doffs)")
 async def depth(request: Request, engine: EngineDep, settings: SettingsDep, left: LeftFile, right: RightFile,
-                fx: FxField, baseline: BaselineField, doffs: DoffsField = 0.0,
+                fx: FxField = None, baseline: BaselineField = None, doffs: DoffsField = 0.0,
                 model: ModelField = None, format: DepthFormatField = None, max_side: MaxSideField = None,
-                scale: ScaleField = None, min_confidence: MinConfidenceField = None,
-                timeout_ms: TimeoutHeader = None) -> Response:
+                scale: ScaleField = None, min_confidence: MinConfidenceField = None, rig: RigField = None,
+                calibration: CalibrationField = None, timeout_ms: TimeoutHeader = None) -> Response:
+    cal, cal_headers = calibration_of(engine, rig, calibration)
+    if cal is not None:
+        if fx is not None or baseline is not None:
+            raise Problem("invalid-parameter", "with a rig or calibration, fx and baseline come from its rectified "
+                                               "camera: leave them out")
+        rect = await rectification_of(engine, cal)
+        fx, baseline, doffs = rect.focal_px, rect.baseline_m, 0.0
+    elif fx is None or baseline is None:
+        missing = [n for n, v in (("fx", fx), ("baseline", baseline)) if v is None]
+        raise Problem("missing-field", f"give fx and baseline, or a rig or calibration (missing: {', '.join(missing)})")
     if not math.isfinite(fx * baseline):
         raise Problem("invalid-parameter", f"fx * baseline = {fx!r} * {baseline!r} is not a finite number")
-    pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None)
+    pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None,
+                       calibration=cal)
     min_disp = settings.min_depth_disparity
-    table = depth_table(lambda d: depth_from_disparity(d, fx, baseline, doffs, min_disp))
+    f, b, o = fx, baseline, doffs
+    table = depth_table(lambda d: depth_from_disparity(d, f, b, o, min_disp))
     return await serve_pair(request, pair, format, table, engine, settings, min_confidence,
-                            extra_headers={"X-Min-Disparity": str(min_disp)})
+                            extra_headers={"X-Min-Disparity": str(min_disp), **cal_headers})
 
 
 def parse_q(text: str) -> np.ndarray:
@@ -196,8 +227,15 @@ async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep,
                                                                "row-major; replaces fx, fy, cx, cy, baseline")] = None,
                      stride: Annotated[int, Form(ge=1, le=64, description="Keep every stride-th row and column")] = 1,
                      model: ModelField = None, max_side: MaxSideField = None, scale: ScaleField = None,
-                     min_confidence: MinConfidenceField = None, timeout_ms: TimeoutHeader = None) -> Response:
-    if Q is not None:
+                     min_confidence: MinConfidenceField = None, rig: RigField = None,
+                     calibration: CalibrationField = None, timeout_ms: TimeoutHeader = None) -> Response:
+    cal, cal_headers = calibration_of(engine, rig, calibration)
+    if cal is not None:
+        if Q is not None or any(v is not None for v in (fx, fy, cx, cy, baseline)):
+            raise Problem("invalid-parameter", "with a rig or calibration, Q comes from its rectified cameras: "
+                                               "leave out Q, fx, fy, cx, cy and baseline")
+        q = (await rectification_of(engine, cal)).q_metres
+    elif Q is not None:
         q = parse_q(Q)
     else:
         missing = [n for n, v in (("fx", fx), ("cx", cx), ("cy", cy), ("baseline", baseline)) if v is None]
@@ -215,7 +253,7 @@ async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep,
                                                f"{limit} (DBSTEREO_MAX_WORK_PIXELS): use stride >= {need}")
 
     pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None,
-                       check_size=check_points, keep_left=True)
+                       check_size=check_points, keep_left=True, calibration=cal)
     result = await infer_pair(request, pair, engine, settings)
     left_image = result.left_image
     assert left_image is not None  # kept by keep_left=True
@@ -228,7 +266,7 @@ async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep,
         return encode_ply(pts, colors), len(pts)
 
     (body, count), encode_s = await encode_on_pool(result, engine, encode)
-    extra = {"X-Point-Count": str(count), "X-Min-Disparity": str(settings.min_depth_disparity)}
+    extra = {"X-Point-Count": str(count), "X-Min-Disparity": str(settings.min_depth_disparity), **cal_headers}
     if min_confidence is not None:
         extra["X-Min-Confidence"] = str(min_confidence)
     return Response(body, media_type="application/x-ply", headers=response_headers(result, encode_s, extra))

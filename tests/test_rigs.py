@@ -1,0 +1,148 @@
+"""Camera rigs (issue: raw frames and a calibration in): rigs loaded from DBSTEREO_RIGS_DIR in
+each format, inline calibrations, /v1/rectify, depth and points from the rig's rectified camera,
+and the refusals. Real images (a rendered chessboard rig) through the real app."""
+
+from __future__ import annotations
+
+import io
+import json
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+from fastapi.testclient import TestClient
+from test_rig_corners import BASELINE, H, K, W, make_rig
+from test_service import assert_problem
+
+from dbstereo.calibration import StereoCalibration, read_ros_pair, rectification
+from service.app import create_app
+
+ROTATED = StereoCalibration((W, H), K, np.array([0.02, -0.01, 0, 0, 0]), K, np.array([-0.01, 0.005, 0, 0, 0]),
+                            cv2.Rodrigues(np.array([0.002, -0.004, 0.001]))[0], np.array([-BASELINE, 0.001, 0.0005]))
+
+
+def write_ros_pair(folder, cal: StereoCalibration) -> None:
+    """camera_calibration's left.yaml / right.yaml for ``cal``: K, D, R, P from stereoRectify."""
+    rect = rectification(cal)
+    folder.mkdir()
+    for side, k, d, r, p in (("left", cal.k_left, cal.d_left, rect.r_left, rect.p_left),
+                             ("right", cal.k_right, cal.d_right, rect.r_right, rect.p_right)):
+        doc = {"image_width": W, "image_height": H, "camera_name": side,
+               "camera_matrix": {"rows": 3, "cols": 3, "data": k.ravel().tolist()},
+               "distortion_model": "plumb_bob", "distortion_coefficients": {"rows": 1, "cols": 5, "data": d.tolist()},
+               "rectification_matrix": {"rows": 3, "cols": 3, "data": r.ravel().tolist()},
+               "projection_matrix": {"rows": 3, "cols": 4, "data": p.ravel().tolist()}}
+        (folder / f"{side}.yaml").write_text(yaml.safe_dump(doc))
+
+
+@pytest.fixture(scope="module")
+def rig_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("rigs")
+    (root / "front.json").write_text(json.dumps(ROTATED.to_json()))
+    fs = cv2.FileStorage(str(root / "opencv.yml"), cv2.FILE_STORAGE_WRITE)
+    for key, value in (("M1", ROTATED.k_left), ("D1", ROTATED.d_left[None]), ("M2", ROTATED.k_right),
+                       ("D2", ROTATED.d_right[None]), ("R", ROTATED.rotation), ("T", ROTATED.translation[:, None]),
+                       ("image_size", np.array([[W, H]], np.float64))):
+        fs.write(key, value)
+    fs.release()
+    write_ros_pair(root / "ros", ROTATED)
+    (root / "broken.json").write_text("{not json")
+    return root
+
+
+@pytest.fixture(scope="module")
+def rig_client(settings_factory, rig_dir):
+    with TestClient(create_app(settings_factory(rigs_dir=rig_dir))) as c:
+        yield c
+
+
+@pytest.fixture(scope="module")
+def board_pair(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("board") / "rig"
+    make_rig(folder, with_calibration=False)
+    return (folder / "left00.png").read_bytes(), (folder / "right00.png").read_bytes()
+
+
+def files(pair):
+    return {"left": ("l.png", pair[0], "image/png"), "right": ("r.png", pair[1], "image/png")}
+
+
+def test_ros_camera_info_pair_gives_back_the_rig():
+    import tempfile
+    from pathlib import Path
+
+    with tempfile.TemporaryDirectory() as tmp:
+        write_ros_pair(Path(tmp) / "r", ROTATED)
+        cal = read_ros_pair(Path(tmp) / "r/left.yaml", Path(tmp) / "r/right.yaml")
+    np.testing.assert_allclose(cal.rotation, ROTATED.rotation, atol=1e-9)
+    np.testing.assert_allclose(cal.translation * (np.linalg.norm(ROTATED.translation) / np.linalg.norm(cal.translation)),
+                               ROTATED.translation, atol=1e-9)
+    assert abs(np.linalg.norm(cal.translation) - np.linalg.norm(ROTATED.translation)) < 1e-9
+
+
+def test_rigs_are_listed_in_every_format_and_a_broken_one_is_reported(rig_client):
+    body = rig_client.get("/v1/rigs").json()
+    names = {r["name"]: r for r in body["rigs"]}
+    assert set(names) == {"front", "opencv", "ros"} and "broken" in body["unavailable"]
+    assert names["front"]["digest"] == names["opencv"]["digest"]  # the same calibration, two formats
+    one = rig_client.get("/v1/rigs/front").json()
+    assert one["rectified"]["size"] == [W, H] and len(one["rectified"]["Q"]) == 4
+    assert abs(one["rectified"]["baseline"] - np.linalg.norm(ROTATED.translation)) < 1e-6
+    assert_problem(rig_client.get("/v1/rigs/nope"), 404, "unknown-rig")
+
+
+def test_rectify_returns_the_rectified_pair_as_npz_and_png(rig_client, board_pair):
+    r = rig_client.post("/v1/rectify", files=files(board_pair), data={"rig": "front"},
+                        headers={"Accept": "application/x-npz"})
+    assert r.status_code == 200, r.text
+    assert r.headers["x-rig"] == "front" and "rectify;dur=" in r.headers["server-timing"]
+    npz = np.load(io.BytesIO(r.content))
+    assert npz["left"].shape == npz["right"].shape == (H, W) and npz["left"].dtype == np.uint8
+    want = rectification(ROTATED)
+    np.testing.assert_allclose(npz["Q"], want.q)
+    np.testing.assert_allclose(npz["P2"], want.p_right)
+    expected = want.rectify(cv2.imdecode(np.frombuffer(board_pair[0], np.uint8), cv2.IMREAD_UNCHANGED),
+                            cv2.imdecode(np.frombuffer(board_pair[1], np.uint8), cv2.IMREAD_UNCHANGED))
+    np.testing.assert_array_equal(npz["left"], expected[0])
+    png = rig_client.post("/v1/rectify", files=files(board_pair), data={"calibration": json.dumps(ROTATED.to_json())})
+    assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+    img = cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == (H, 2 * W, 3)
+    assert png.headers["x-calibration"] == ROTATED.digest
+
+
+def test_depth_and_points_from_the_rigs_rectified_camera(rig_client, board_pair):
+    rect = rectification(ROTATED)
+    d = rig_client.post("/v1/disparity", files=files(board_pair), data={"rig": "ros", "format": "npy"})
+    assert d.status_code == 200, d.text
+    assert d.headers["x-rig"] == "ros" and "rectify;dur=" in d.headers["server-timing"]
+    disp = np.load(io.BytesIO(d.content))
+    z = rig_client.post("/v1/depth", files=files(board_pair), data={"rig": "ros", "format": "npy"})
+    assert z.status_code == 200, z.text
+    depth = np.load(io.BytesIO(z.content))
+    ok = np.isfinite(depth) & (depth > 0) & (disp > 1)
+    assert ok.mean() > 0.5
+    np.testing.assert_allclose(depth[ok] * disp[ok], rect.focal_px * rect.baseline_m, rtol=1e-4)
+    pc = rig_client.post("/v1/pointcloud", files=files(board_pair), data={"rig": "front", "stride": "8"})
+    assert pc.status_code == 200, pc.text
+    assert int(pc.headers["x-point-count"]) > 100
+
+
+@pytest.mark.parametrize("fields,status,slug", [
+    ({"rig": "nope"}, 404, "unknown-rig"),
+    ({"calibration": "{not json"}, 422, "invalid-calibration"),
+    ({"calibration": json.dumps({**ROTATED.to_json(), "R": np.diag([1.0, 1.0, -1.0]).tolist()})}, 422,
+     "invalid-calibration"),
+    ({"calibration": json.dumps({**ROTATED.to_json(), "image_size": [320, 240]})}, 422, "calibration-mismatch"),
+    ({"rig": "front", "calibration": json.dumps(ROTATED.to_json())}, 422, "invalid-parameter"),
+])
+def test_bad_calibrations_are_refused_before_inference(rig_client, board_pair, fields, status, slug):
+    body = assert_problem(rig_client.post("/v1/disparity", files=files(board_pair), data=fields), status, slug)
+    assert body["detail"]
+
+
+def test_depth_with_a_rig_takes_no_camera_numbers(rig_client, board_pair):
+    r = rig_client.post("/v1/depth", files=files(board_pair), data={"rig": "front", "fx": "500", "baseline": "0.1"})
+    assert_problem(r, 422, "invalid-parameter")
+    assert_problem(rig_client.post("/v1/depth", files=files(board_pair)), 422, "missing-field")
