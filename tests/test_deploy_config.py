@@ -81,8 +81,12 @@ def test_deployment_probes_grace_and_security(name):
     assert "--uid 10001" in (ROOT / "Dockerfile").read_text()
     assert c["securityContext"]["readOnlyRootFilesystem"] is True
     assert c["securityContext"]["allowPrivilegeEscalation"] is False
-    mounts = {m["mountPath"] for m in c["volumeMounts"]}
-    assert mounts == {"/tmp"}
+    writable = {m["mountPath"] for m in c["volumeMounts"] if not m.get("readOnly")}
+    assert writable == {"/tmp"}
+    if name == "deployment.yaml":  # the rigs come read-only from a ConfigMap, where the service reads them
+        rigs = next(m for m in c["volumeMounts"] if m["name"] == "rigs")
+        assert rigs["readOnly"] is True and env["DBSTEREO_RIGS_DIR"] == rigs["mountPath"]
+        assert next(v for v in pod["volumes"] if v["name"] == "rigs")["configMap"]["name"] == "dbstereo-rigs"
     assert str(Path(env.get("DBSTEREO_TENSORRT_CACHE_DIR", S.tensorrt_cache_dir))).startswith("/tmp/")
     assert int(env.get("DBSTEREO_KEEP_ALIVE_S", S.keep_alive_s)) > _seconds(_directive(_nginx(), "keepalive_timeout")[0])
 

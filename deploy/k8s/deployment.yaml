@@ -44,6 +44,9 @@ spec:
             - {name: DBSTEREO_REQUEST_TIMEOUT_MS, value: "30000"}
             # Above the ingress/LB idle timeout to the pods (60 s in deploy/nginx.conf).
             - {name: DBSTEREO_KEEP_ALIVE_S, value: "75"}
+            # Camera rigs (NAME.json / NAME.yaml) from the ConfigMap below: every replica reads
+            # the same files at startup, and requests write nothing, so replicas agree.
+            - {name: DBSTEREO_RIGS_DIR, value: /etc/dbstereo/rigs}
           # python -m bench.memory: peak RSS 3365 MiB with one 1280x960 pair (the largest inference
           # size, max_work_pixels) in each shipped model at once; 465 MiB once the arenas shrink.
           resources:
@@ -55,6 +58,7 @@ spec:
             capabilities: {drop: [ALL]}
           volumeMounts:
             - {name: tmp, mountPath: /tmp}   # the only path the service writes (TensorRT cache on GPU)
+            - {name: rigs, mountPath: /etc/dbstereo/rigs, readOnly: true}
           # Warm-up (models loaded and run once per warm-up shape) happens before the port opens;
           # give it up to 2 minutes before liveness may restart the pod.
           startupProbe:
@@ -78,3 +82,7 @@ spec:
       volumes:
         - name: tmp
           emptyDir: {sizeLimit: 1Gi}
+        # kubectl create configmap dbstereo-rigs --from-file=front.json --from-file=rear.yaml
+        # (optional: without it the service starts with no rigs).
+        - name: rigs
+          configMap: {name: dbstereo-rigs, optional: true}
