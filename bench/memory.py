@@ -34,6 +34,23 @@ def _status(pid: int) -> dict:
     return out
 
 
+RIGS = 8
+
+
+def _calibration(width: int, height: int, i: int) -> dict:
+    """The i-th of several distinct, plausible rigs at this image size."""
+    f = 0.8 * width + 10 * i
+    k = [[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]]
+    return {"image_size": [width, height], "left": {"K": k, "D": [0.01 * i, 0, 0, 0, 0]},
+            "right": {"K": k, "D": [0, 0, 0, 0, 0]}, "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]],
+            "T": [-0.1, 0, 0], "units": "m"}
+
+
+def _gauge(text: str, name: str) -> float:
+    rows = [line for line in text.splitlines() if line.startswith(name + " ")]
+    return float(rows[0].split()[1]) if rows else float("nan")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--width", type=int, default=1280)
@@ -52,10 +69,19 @@ def main() -> None:
 
         with cf.ThreadPoolExecutor(len(models)) as pool:
             codes = dict(zip(models, pool.map(post, models), strict=True))
+        # Then fill the rectification cache: distinct calibrations at this size, each one's maps
+        # cached until the LRU's byte bound (DBSTEREO_RECTIFY_CACHE_BYTES) pushes the oldest out.
+        rect_codes = [httpx.post(f"http://127.0.0.1:{port}/v1/rectify", files={"left": lb, "right": rb},
+                                 data={"calibration": json.dumps(_calibration(args.width, args.height, i))},
+                                 headers={"Accept": "application/x-npz"}, timeout=120).status_code
+                      for i in range(RIGS)]
+        cache = _gauge(httpx.get(f"http://127.0.0.1:{port}/metrics").text, "dbstereo_rectify_cache_bytes")
         time.sleep(1)
         after = _status(proc.pid)
     result = {"size": [args.height, args.width], "models": models, "status": codes,
-              "ready_rss_mib": ready["VmRSS"], "peak_rss_mib": after["VmHWM"], "rss_after_mib": after["VmRSS"]}
+              "ready_rss_mib": ready["VmRSS"], "peak_rss_mib": after["VmHWM"], "rss_after_mib": after["VmRSS"],
+              "rectify": {"calibrations": RIGS, "status": sorted(set(rect_codes)),
+                          "cache_mib": round(cache / 2**20, 1)}}
     print(json.dumps(result, indent=1))
     if any(c != 200 for c in codes.values()):
         raise SystemExit(f"a request failed: {codes}")

@@ -34,6 +34,7 @@ class Engine:
         self._executors: dict[str, ThreadPoolExecutor] = {}
         self.codec_pool = ThreadPoolExecutor(settings.codec_threads, thread_name_prefix="codec")
         self.rigs = Rigs(settings.rigs_dir, settings.rectify_cache_bytes)
+        metrics.rectify_cache_bytes.set_function(lambda: self.rigs.cache.nbytes)
         self.draining = False
         self.started = False
 

@@ -28,3 +28,5 @@ class Metrics:
                               "fallback=1 when a requested provider is not in use",
                               ["model", "provider", "fallback"], registry=r)
         self.ready = Gauge("dbstereo_ready", "1 when the service reports ready", registry=r)
+        self.rectify_cache_bytes = Gauge("dbstereo_rectify_cache_bytes",
+                                         "Bytes of rectification maps cached, all calibrations together", registry=r)
