@@ -29,7 +29,14 @@ def _cmd_export(args: argparse.Namespace) -> int:
     import torch
 
     from .config import GUIDED_MATCHING
-    from .net.export import build_manifest, export_onnx, with_stage_settings, without_refinement
+    from .net.export import (
+        build_manifest,
+        export_onnx,
+        export_stage_graph,
+        has_native_stage,
+        with_stage_settings,
+        without_refinement,
+    )
     from .net.model import DBStereo
     from .training.checkpoints import load_model_from_checkpoint, training_phases
 
@@ -69,6 +76,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     seconds = export_onnx(model, onnx_path)
     name = args.name or f"dbstereo-{model.cfg.name}"
     manifest = build_manifest(model, onnx_path, name, args.version, training=training, metrics=card.get("metrics", {}))
+    if has_native_stage(model):
+        manifest.stage_graph = export_stage_graph(model, out)
     manifest.write(out / "model.json")
     print(json.dumps({"onnx": str(onnx_path), "bytes": onnx_path.stat().st_size, "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256, "parameters": manifest.parameters}))
@@ -79,7 +88,7 @@ def _export_from_store(args: argparse.Namespace) -> int:
     """The shipped graph again, from the folder's weights.pt and its manifest's stage settings,
     name, version, training and metrics: the same model under a new sha256."""
     from .manifest import Manifest
-    from .net.export import build_manifest, export_onnx
+    from .net.export import build_manifest, export_onnx, export_stage_graph, has_native_stage
     from .training.store_weights import load_store_weights
 
     src = Path(args.from_store)
@@ -90,9 +99,29 @@ def _export_from_store(args: argparse.Namespace) -> int:
     seconds = export_onnx(model, onnx_path)
     manifest = build_manifest(model, onnx_path, args.name or shipped.name, shipped.version,
                               training=shipped.training, metrics=shipped.metrics)
+    if has_native_stage(model):
+        manifest.stage_graph = export_stage_graph(model, out)
     manifest.write(out / "model.json")
     print(json.dumps({"onnx": str(onnx_path), "from": str(src), "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256}))
+    return 0
+
+
+def _cmd_add_stage_graph(args: argparse.Namespace) -> int:
+    """A shipped folder's stage-free graph, from its weights.pt; model.onnx is untouched."""
+    from .manifest import Manifest
+    from .net.export import export_stage_graph, has_native_stage
+    from .training.store_weights import load_store_weights
+
+    folder = Path(args.model)
+    model = load_store_weights(folder)
+    if not has_native_stage(model):
+        print(f"error: {folder.name}'s stage has no native implementation", file=sys.stderr)
+        return 2
+    manifest = Manifest.read(folder / "model.json")
+    manifest.stage_graph = export_stage_graph(model, folder)
+    manifest.write(folder / "model.json")
+    print(json.dumps(manifest.stage_graph))
     return 0
 
 
@@ -256,6 +285,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--model", required=True, help="model folder (model.onnx + model.json)")
     q.add_argument("--pairs", type=int, default=8, help="synthetic train pairs for the BatchNorm statistics")
     q.set_defaults(func=_cmd_recover_weights)
+
+    q = sub.add_parser("add-stage-graph", help="write a model folder's stage-free graph (model.bare.onnx) from its "
+                                               "weights.pt, for the native CPU stage")
+    q.add_argument("--model", required=True, help="model folder (model.onnx + model.json + weights.pt)")
+    q.set_defaults(func=_cmd_add_stage_graph)
 
     q = sub.add_parser("rewrite-onnx", help="exp/sum softmaxes and a confidence output for an exported model "
                                             "(same results, no checkpoint needed)")

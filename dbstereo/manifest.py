@@ -44,6 +44,10 @@ class Manifest(BaseModel):
     metrics: dict[str, Any] = {}
     # Reduced-precision variants measured against this model (bench/quantize.py --card).
     quantization: dict[str, Any] = {}
+    # The network without its full-resolution stage, for runtimes that run the stage natively
+    # (onnx_runner.StereoRuntime on CPU): {"file", "sha256", "stage"}; the stage's settings are
+    # ``config``'s. None: only the full graph (``file``) exists.
+    stage_graph: dict[str, Any] | None = None
 
     @property
     def input_names(self) -> list[str]:

@@ -1,7 +1,8 @@
 """The runtime contract, torch-free, used by the service, evaluate and the benches alike:
 ``prepare_views`` turns images into the model's inputs (float RGB in the manifest's value
-range, replicate-padded to the divisor), ``open_verified`` is the one way to open a model
-(sha256 and graph checked against its manifest), and ``OnnxStereo`` runs one pair."""
+range, replicate-padded to the divisor), ``open_verified`` opens a graph (sha256 and graph
+checked against its manifest), ``StereoRuntime`` runs batches (the full graph, or on CPU the
+stage-free graph and the native stage: ``native_stage_for``), ``OnnxStereo`` one pair."""
 
 from __future__ import annotations
 
@@ -61,18 +62,24 @@ def prepare_views(left: np.ndarray, right: np.ndarray, divisor: int, value_range
     return pad_to(lt, ph, pw), pad_to(rt, ph, pw), (h, w)
 
 
-def open_verified(model_dir: str | Path, providers: list | None = None, intra_threads: int = 0):
+def open_verified(model_dir: str | Path, providers: list | None = None, intra_threads: int = 0,
+                  bare: bool = False):
     """(manifest, onnxruntime session) of a model folder, after checking that the file is the one
-    the manifest describes (sha256) and that the graph has the manifest's inputs and output."""
+    the manifest describes (sha256) and that the graph has the manifest's inputs and output.
+    ``bare``: the network without its full-resolution stage (``manifest.stage_graph``)."""
     from .manifest import sha256_of
 
     model_dir = Path(model_dir)
     manifest = Manifest.read(model_dir / "model.json")
-    onnx_path = model_dir / manifest.file
+    if bare and manifest.stage_graph is None:
+        raise ValueError(f"{model_dir.name}: the manifest names no stage-free graph")
+    file, want = ((manifest.stage_graph["file"], manifest.stage_graph["sha256"]) if bare and manifest.stage_graph
+                  else (manifest.file, manifest.sha256))
+    onnx_path = model_dir / file
     digest = sha256_of(onnx_path)
-    if digest != manifest.sha256:
+    if digest != want:
         raise ValueError(f"{onnx_path.name}: sha256 {digest[:12]}... does not match the manifest's "
-                         f"{manifest.sha256[:12]}...")
+                         f"{want[:12]}...")
     session = make_session(onnx_path, providers, intra_threads)
     names = [i.name for i in session.get_inputs()]
     if names != manifest.input_names:
@@ -104,7 +111,7 @@ def run_batch(session, manifest: Manifest, left: np.ndarray, right: np.ndarray, 
     every run, so setting its ``terminate`` from another thread stops the rest of the batch too."""
     names, outputs = manifest.input_names, manifest.output_names
     if not split or left.shape[0] == 1:
-        return session.run(outputs, {names[0]: left, names[1]: right}, run_options)
+        return list(session.run(outputs, {names[0]: left, names[1]: right}, run_options))
     per_pair = [session.run(outputs, {names[0]: left[i : i + 1], names[1]: right[i : i + 1]}, run_options)
                 for i in range(left.shape[0])]
     return [np.concatenate([p[k] for p in per_pair]) for k in range(len(outputs))]
@@ -121,14 +128,63 @@ def make_session(path: str | Path, providers: list | None = None, intra_threads:
     return ort.InferenceSession(str(path), sess_options=opts, providers=providers or ["CPUExecutionProvider"])
 
 
-class OnnxStereo:
-    """A model directory (model.onnx + model.json) ready to predict one pair at a time."""
+def native_stage_for(manifest: Manifest, providers: list | None):
+    """The native full-resolution stage this model runs after its stage-free graph, or None (the
+    full graph then runs, stage inside): native on the CPU provider, where the graph's stage is
+    bound by memory traffic; GPU providers (CUDA, TensorRT) run the full graph, on which the
+    stage's elementwise ops are cheap. None too where the folder has no stage-free graph, the
+    stage's settings are not implemented natively, or numba is not installed."""
+    first = providers[0] if providers else "CPUExecutionProvider"
+    first = first[0] if isinstance(first, tuple) else first
+    if manifest.stage_graph is None or first != "CPUExecutionProvider":
+        return None
+    from .runtime.guided_stage import GuidedStage, StageSettings, supports
 
-    def __init__(self, model_dir: str | Path, providers: list[str] | None = None, intra_threads: int = 0) -> None:
+    if manifest.stage_graph.get("stage") != "guided" or not supports(manifest.config):
+        return None
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return None
+    return GuidedStage(StageSettings.from_config(manifest.config))
+
+
+class StereoRuntime:
+    """One model folder ready to run batches: the graph onnxruntime runs and, on the CPU
+    provider, the native full-resolution stage after it (``native_stage_for``). The one way the
+    service, ``dbstereo evaluate`` and the benches run a model."""
+
+    def __init__(self, model_dir: str | Path, providers: list | None = None, intra_threads: int = 0,
+                 native: bool | None = None) -> None:
         model_dir = Path(model_dir)
         if model_dir.suffix == ".onnx":
             model_dir = model_dir.parent
-        self.manifest, self.session = open_verified(model_dir, providers, intra_threads)
+        manifest = Manifest.read(model_dir / "model.json")
+        self.stage = native_stage_for(manifest, providers) if native is not False else None
+        if native and self.stage is None:
+            raise ValueError(f"{model_dir.name}: no native stage for these providers and this model")
+        self.manifest, self.session = open_verified(model_dir, providers, intra_threads, bare=self.stage is not None)
+        if self.stage is not None:
+            from .runtime.guided_stage import set_threads
+
+            set_threads(intra_threads)
+
+    @property
+    def implementation(self) -> str:
+        """Where the full-resolution stage runs: "native" (numba, after the stage-free graph) or "graph"."""
+        return "native" if self.stage is not None else "graph"
+
+    def run(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool | None = None) -> list[np.ndarray]:
+        """(B, 3, H, W) float32 padded views -> the manifest's outputs, each (B, H, W) float32."""
+        split = batch_splits(self.session.get_providers()) if split is None else split
+        outs = run_batch(self.session, self.manifest, left, right, run_options, split=split)
+        if self.stage is not None:
+            outs[0] = np.stack([self.stage(outs[0][i], left[i], right[i]) for i in range(left.shape[0])])
+        return outs
+
+
+class OnnxStereo(StereoRuntime):
+    """A model directory (model.onnx + model.json) ready to predict one pair at a time."""
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         """left, right: (H, W[, C]) images -> (H, W) float32 disparity in pixels."""
@@ -137,7 +193,6 @@ class OnnxStereo:
     def predict_all(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """(disparity, confidence or None), each (H, W) float32."""
         lt, rt, (h, w) = prepare_views(left, right, self.manifest.divisor, self.manifest.value_range)
-        feed = dict(zip(self.manifest.input_names, (lt[None], rt[None]), strict=True))
-        outs = self.session.run(self.manifest.output_names, feed)
+        outs = self.run(lt[None], rt[None])
         disp = outs[0][0, :h, :w]
         return disp, (outs[1][0, :h, :w] if len(outs) > 1 else None)

@@ -104,7 +104,7 @@ def container(service: str) -> str:
     return ids[0]
 
 
-def wait_ready(port: int, timeout: float = 120) -> float:
+def wait_ready(port: int, timeout: float = 300) -> float:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         try:

@@ -6,12 +6,11 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
 from dbstereo.manifest import Manifest
-from dbstereo.onnx_runner import batch_splits, open_verified, run_batch
+from dbstereo.onnx_runner import StereoRuntime
 
 log = logging.getLogger("dbstereo.service")
 
@@ -19,7 +18,7 @@ log = logging.getLogger("dbstereo.service")
 @dataclass
 class LoadedModel:
     manifest: Manifest
-    session: Any  # onnxruntime.InferenceSession (onnxruntime is imported lazily)
+    runtime: StereoRuntime  # its session, and the native stage where one runs
     providers_requested: list[str]
     providers_active: list[str]
     warmed: bool = False
@@ -51,8 +50,7 @@ class LoadedModel:
         if left.shape[0] * left.shape[2] * left.shape[3] > self.warm_pixels:
             opts = opts or ort.RunOptions()
             opts.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
-        outs = run_batch(self.session, self.manifest, left, right, opts, split=batch_splits(self.providers_active))
-        return np.stack(outs, axis=1)
+        return np.stack(self.runtime.run(left, right, opts), axis=1)
 
     @staticmethod
     def new_run_options() -> object:
@@ -67,7 +65,7 @@ class LoadedModel:
             "divisor": m.divisor, "parameters": m.parameters, "opset": m.opset,
             "providers": self.providers_active, "providers_requested": self.providers_requested,
             "provider_fallback": self.fallback, "ready": self.warmed, "metrics": m.metrics,
-            "outputs": m.output_names,
+            "outputs": m.output_names, "stage": self.runtime.implementation,
             "training": m.training,
         }
 
@@ -90,10 +88,11 @@ def provider_options(providers: list[str], trt_cache: Path) -> list:
 
 
 def load_model(folder: Path, providers: list[str], threads: int, trt_cache: Path) -> LoadedModel:
-    manifest, session = open_verified(folder, provider_options(providers, trt_cache), threads)
+    runtime = StereoRuntime(folder, provider_options(providers, trt_cache), threads)
+    manifest = runtime.manifest
     if manifest.name != folder.name:
         raise ValueError(f"manifest name {manifest.name!r} differs from its folder {folder.name!r}")
-    return LoadedModel(manifest, session, list(providers), list(session.get_providers()))
+    return LoadedModel(manifest, runtime, list(providers), list(runtime.session.get_providers()))
 
 
 def load_store(root: Path, providers: list[str], threads: int, trt_cache: Path

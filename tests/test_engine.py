@@ -68,15 +68,16 @@ def test_answer_does_not_depend_on_batch_mates_or_thread_count(model_store):
     runners = {t: OnnxStereo(model_store / "dbstereo-tiny", intra_threads=t) for t in (1, 2, 3)}
     base = runners[2]
     assert batch_splits(base.session.get_providers())
-    batched = run_batch(base.session, base.manifest, left, right)[0]
+    batched = base.run(left, right)[0]
     for i in range(4):
         for t, runner in runners.items():
-            alone = run_batch(runner.session, runner.manifest, left[i : i + 1], right[i : i + 1])[0][0]
+            alone = runner.run(left[i : i + 1], right[i : i + 1])[0][0]
             assert (np.abs(batched[i] - alone) > 0.01).mean() <= 0.001, (i, t)
     # Without the split, a batch is computed with other rounding (this is what the split is for):
     # still the same pair's answer, a stage's near-tie pixel aside.
-    whole = run_batch(base.session, base.manifest, left, right, split=False)[0]
+    whole = base.run(left, right, split=False)[0]
     assert np.median(np.abs(whole - batched)) < 1e-4
+    assert run_batch(base.session, base.manifest, left[:1], right[:1])[0].shape == (1, 96, 128)
 
 
 @pytest.mark.anyio

@@ -8,7 +8,7 @@ import ast
 from conftest import ROOT
 
 TORCH_SIDE = ("dbstereo/net/", "dbstereo/training/trainer.py", "dbstereo/training/checkpoints.py",
-              "dbstereo/training/store_weights.py")
+              "dbstereo/training/store_weights.py", "dbstereo/training/gpu_session.py")
 
 
 def _top_level_imports(path) -> set[str]:

@@ -126,3 +126,24 @@ def with_stage_settings(model: DBStereo, **settings) -> DBStereo:
     rebuilt = DBStereo(model.cfg.with_overrides(**settings))
     rebuilt.load_state_dict(model.state_dict())
     return rebuilt.train(model.training)
+
+
+STAGE_GRAPH_FILE = "model.bare.onnx"
+
+
+def has_native_stage(model: DBStereo) -> bool:
+    """Whether the model's full-resolution stage has a native runtime implementation
+    (dbstereo/runtime/guided_stage.py), so its folder should carry the stage-free graph too."""
+    from ..runtime.guided_stage import supports
+
+    return supports(model.cfg.to_dict())
+
+
+def export_stage_graph(model: DBStereo, folder: Path) -> dict:
+    """Write the network without its full-resolution stage beside the full graph; returns the
+    manifest's ``stage_graph`` entry."""
+    bare = with_stage_settings(model, search_radius=0, propagation_steps=())
+    path = folder / STAGE_GRAPH_FILE
+    export_onnx(bare, path)
+    return {"file": path.name, "sha256": sha256_of(path), "stage": model.cfg.full_res_matching,
+            "implementation": "dbstereo.runtime.guided_stage"}

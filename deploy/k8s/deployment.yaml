@@ -59,12 +59,13 @@ spec:
           volumeMounts:
             - {name: tmp, mountPath: /tmp}   # the only path the service writes (TensorRT cache on GPU)
             - {name: rigs, mountPath: /etc/dbstereo/rigs, readOnly: true}
-          # Warm-up (models loaded and run once per warm-up shape) happens before the port opens;
-          # give it up to 2 minutes before liveness may restart the pod.
+          # Warm-up (models loaded and run once per warm-up shape, the native stage compiled into
+          # /tmp: about 40 s on 2 cores) happens before the port opens; give it up to 5 minutes
+          # before liveness may restart the pod.
           startupProbe:
             httpGet: {path: /healthz, port: http}
             periodSeconds: 2
-            failureThreshold: 60
+            failureThreshold: 150
           livenessProbe:
             httpGet: {path: /healthz, port: http}
             periodSeconds: 10

@@ -1,0 +1,378 @@
+"""The guided full-resolution stage (net/guided_matching.py) as native CPU code (numba).
+
+Why: in the exported graph the stage scores 49 hypothesis planes at full resolution with 25-30
+elementwise ops each, and onnxruntime's CPU provider fuses none of them: every op streams the
+whole plane through memory. Here each plane's cost is made in one pass (warp, intensity and
+gradient residual, the guided filter's 2x2 pooling) straight into the half-resolution grid the
+filter works on, the filter's boxes run there, and one last pass upsamples every plane's
+aggregated cost, adds the prior and keeps the best hypothesis per pixel. Planes run in
+parallel over the cores; a pair moves a few MB, not a few GB.
+
+Same numbers as the graph up to float rounding (sums in another order): its argmin and margins
+may flip at near-tie pixels (tests/test_native_stage.py counts them). Only the shipped settings
+are implemented (the filter fitted on 2x2-pooled images, its output upsampled); ``supports``
+says whether a manifest's stage can run here.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+# The guided stage's fixed constants (GuidedMatching's defaults, which every export uses).
+FILTER_RADIUS, FILTER_EPS = 4, 1e-4
+GRADIENT_WEIGHT, MAX_INTENSITY, MAX_GRADIENT = 0.9, 1.0, 0.3
+NORMALIZE_WINDOW, NORMALIZE_EPS = 15, 0.02
+MIN_TEXTURE, TEXTURE_WINDOW = 0.02, 7
+
+
+@dataclass(frozen=True)
+class StageSettings:
+    steps: tuple[int, ...]
+    rounds: int
+    radius: int
+    prior_weight: float
+    prior_cap: float | None
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> StageSettings:
+        return cls(tuple(int(s) for s in cfg["propagation_steps"]), int(cfg["propagation_rounds"]),
+                   int(cfg["search_radius"]), float(cfg["guided_prior_weight"]),
+                   None if cfg.get("guided_prior_cap") is None else float(cfg["guided_prior_cap"]))
+
+
+def supports(cfg: dict) -> bool:
+    """Whether a manifest's variant config has a stage this module implements."""
+    return (cfg.get("full_res_matching") == "guided" and int(cfg.get("search_radius", 0)) >= 1
+            and int(cfg.get("guided_filter_subsample", 1)) == 2 and cfg.get("guided_filter_upsample") == "output")
+
+
+def _numba():
+    os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.environ.get("TMPDIR", "/tmp"), "dbstereo-numba"))
+    import numba
+
+    return numba
+
+
+_KERNELS: dict = {}
+# numba's default threading layer (workqueue) must not run parallel kernels from two threads at
+# once (it aborts the process): the service's models each have their own inference thread.
+_RUN_LOCK = threading.Lock()
+
+
+def set_threads(n: int) -> None:
+    """The stage's threads (numba's pool): the runtime's intra-op count, 0 = numba's default."""
+    nb = _numba()
+    if n > 0:
+        nb.set_num_threads(min(n, nb.config.NUMBA_NUM_THREADS))
+
+
+def kernels() -> dict:
+    """The compiled kernels (numba compiles on first use and caches to NUMBA_CACHE_DIR)."""
+    if _KERNELS:
+        return _KERNELS
+    nb = _numba()
+    njit = nb.njit(cache=True, nogil=True)
+    pjit = nb.njit(cache=True, nogil=True, parallel=True)
+    prange = nb.prange
+
+    @njit
+    def box_mean(x, n):
+        """Mean over the in-image part of an n x n box, separably ((1 x n) then (n x 1)) with
+        running sums: two adds per pixel and pass, whatever n."""
+        h, w = x.shape
+        r = n // 2
+        tmp = np.empty((h, w), np.float32)
+        for y in range(h):
+            s = 0.0  # float64 running sums: no drift along a row
+            for k in range(min(r, w)):
+                s += x[y, k]
+            for c in range(w):
+                if c + r < w:
+                    s += x[y, c + r]
+                if c - r - 1 >= 0:
+                    s -= x[y, c - r - 1]
+                tmp[y, c] = np.float32(s / (min(w, c + r + 1) - max(0, c - r)))
+        out = np.empty((h, w), np.float32)
+        acc = np.zeros(w, np.float64)
+        for k in range(min(r, h)):
+            for c in range(w):
+                acc[c] += tmp[k, c]
+        for y in range(h):
+            cnt = min(h, y + r + 1) - max(0, y - r)
+            add, sub = y + r, y - r - 1
+            for c in range(w):
+                v = acc[c]
+                if add < h:
+                    v += tmp[add, c]
+                if sub >= 0:
+                    v -= tmp[sub, c]
+                acc[c] = v
+                out[y, c] = np.float32(v / cnt)
+        return out
+
+    @njit
+    def contrast_normalize(g, n, eps, scale):
+        mean = box_mean(g, n)
+        sq = box_mean(g * g, n)
+        h, w = g.shape
+        out = np.empty((h, w), np.float32)
+        for y in range(h):
+            for x in range(w):
+                var = max(sq[y, x] - mean[y, x] * mean[y, x], np.float32(0.0))
+                out[y, x] = scale * ((g[y, x] - mean[y, x]) / (np.sqrt(var) + eps))
+        return out
+
+    @njit
+    def guided_small(pixel_small, small, mean_i, inv_var, n):
+        """The guided filter's output on the pooled grid for one plane's pooled cost."""
+        mean_p = box_mean(pixel_small, n)
+        ip = box_mean(small * pixel_small, n)
+        hh, ww = small.shape
+        a = np.empty((hh, ww), np.float32)
+        b = np.empty((hh, ww), np.float32)
+        for y in range(hh):
+            for x in range(ww):
+                av = (ip[y, x] - mean_i[y, x] * mean_p[y, x]) * inv_var[y, x]
+                a[y, x] = av
+                b[y, x] = mean_p[y, x] - av * mean_i[y, x]
+        ma = box_mean(a, n)
+        mb = box_mean(b, n)
+        return ma * small + mb
+
+    fjit = nb.njit(cache=True, nogil=True, fastmath=True)
+
+    @fjit
+    def pixel_cost_row(nl_row, res, w, cap_i, cap_g, gw, pixrow):
+        """The per-pixel cost of one row from its residual ``res`` (length w + 1, res[w] = 0)."""
+        for x in range(w - 1):
+            pixrow[x] = min(abs(res[x]), cap_i) + min(abs(res[x + 1] - res[x]), cap_g) * gw
+        pixrow[w - 1] = min(abs(res[w - 1]), cap_i)
+
+    @fjit
+    def pool_row(pixrow, pooled_row, ww):
+        for i in range(ww):
+            pooled_row[i] += pixrow[2 * i] + pixrow[2 * i + 1]
+
+    @fjit
+    def plane_cost_prop(nl, nr, disp, dx, dy, small, mean_i, inv_var, n):
+        """The aggregated cost, on the pooled grid, of the plane whose hypothesis at (y, x) is
+        the disparity at (y + dy, x + dx) (edge-replicated): right row sampled at x - d,
+        linearly, zero outside (the graph's two-tap gather into a zero-bordered row)."""
+        h, w = nl.shape
+        hh, ww = h // 2, w // 2
+        scale = np.float32(1.0 - GRADIENT_WEIGHT)
+        cap_i, cap_g = scale * np.float32(MAX_INTENSITY), scale * np.float32(MAX_GRADIENT)
+        gw = np.float32(GRADIENT_WEIGHT / (1.0 - GRADIENT_WEIGHT))
+        pooled = np.zeros((hh, ww), np.float32)
+        res = np.zeros(w + 1, np.float32)
+        pixrow = np.empty(w, np.float32)
+        for y in range(h):
+            row, lrow = nr[y], nl[y]
+            drow = disp[min(max(y + dy, 0), h - 1)]
+            for x in range(w):
+                pos = np.float32(x + 2) - drow[min(max(x + dx, 0), w - 1)]
+                fb = np.floor(pos)
+                frac = pos - fb
+                i = min(max(np.int64(fb), 0), w + 2)
+                v0 = row[i - 2] if 2 <= i <= w + 1 else np.float32(0.0)
+                v1 = row[i - 1] if 1 <= i <= w else np.float32(0.0)
+                res[x] = lrow[x] - (v0 + frac * (v1 - v0))
+            pixel_cost_row(lrow, res, w, cap_i, cap_g, gw, pixrow)
+            pool_row(pixrow, pooled[y // 2], ww)
+        for y in range(hh):
+            for x in range(ww):
+                pooled[y, x] = pooled[y, x] * np.float32(0.25)
+        return guided_small(pooled, small, mean_i, inv_var, n)
+
+    @fjit
+    def plane_cost_offset(nl, nr, disp, o, small, mean_i, inv_var, n):
+        """The same for the search's plane d + o: every offset shares the fraction of x - d."""
+        h, w = nl.shape
+        hh, ww = h // 2, w // 2
+        scale = np.float32(1.0 - GRADIENT_WEIGHT)
+        cap_i, cap_g = scale * np.float32(MAX_INTENSITY), scale * np.float32(MAX_GRADIENT)
+        gw = np.float32(GRADIENT_WEIGHT / (1.0 - GRADIENT_WEIGHT))
+        pooled = np.zeros((hh, ww), np.float32)
+        res = np.zeros(w + 1, np.float32)
+        pixrow = np.empty(w, np.float32)
+        one = np.float32(1.0)
+        for y in range(h):
+            row, lrow, drow = nr[y], nl[y], disp[y]
+            for x in range(w):
+                pos = np.float32(x) - drow[x]
+                fb = np.floor(pos)
+                frac = pos - fb
+                c0 = np.int64(fb) - o
+                v0 = row[c0] if 0 <= c0 < w else np.float32(0.0)
+                v1 = row[c0 + 1] if 0 <= c0 + 1 < w else np.float32(0.0)
+                res[x] = lrow[x] - (v0 * (one - frac) + v1 * frac)
+            pixel_cost_row(lrow, res, w, cap_i, cap_g, gw, pixrow)
+            pool_row(pixrow, pooled[y // 2], ww)
+        for y in range(hh):
+            for x in range(ww):
+                pooled[y, x] = pooled[y, x] * np.float32(0.25)
+        return guided_small(pooled, small, mean_i, inv_var, n)
+
+    @njit
+    def upsample_table(n_out, n_in):
+        """Bilinear 2x upsampling (half-pixel centres, as Resize / F.interpolate): per output
+        index its two source indices and the second one's weight."""
+        i0 = np.empty(n_out, np.int64)
+        i1 = np.empty(n_out, np.int64)
+        lam = np.empty(n_out, np.float32)
+        for o in range(n_out):
+            src = max((o + 0.5) / 2.0 - 0.5, 0.0)
+            a = int(src)
+            i0[o], i1[o], lam[o] = a, min(a + 1, n_in - 1), np.float32(src - a)
+        return i0, i1, lam
+
+    @fjit
+    def upsample_row(q, y0, y1, ly, vrow, out):
+        """One full-resolution row of a pooled plane, bilinearly: the two source rows blended
+        (vertical), then each source column spread to two output columns with the 2x weights
+        (0.25, 0.75) and (0.75, 0.25) (half-pixel centres, edge-clamped)."""
+        one = np.float32(1.0)
+        r0, r1 = q[y0], q[y1]
+        ww = vrow.shape[0]
+        for i in range(ww):
+            vrow[i] = r0[i] * (one - ly) + r1[i] * ly
+        a, b = np.float32(0.25), np.float32(0.75)
+        out[0] = vrow[0]
+        for i in range(1, ww):
+            out[2 * i] = vrow[i - 1] * a + vrow[i] * b
+        for i in range(ww - 1):
+            out[2 * i + 1] = vrow[i] * b + vrow[i + 1] * a
+        out[2 * ww - 1] = vrow[ww - 1]
+
+    @fjit
+    def shifted_row(drow, dx, out):
+        """out[x] = drow[x + dx], edge-replicated."""
+        w = drow.shape[0]
+        for x in range(w):
+            out[x] = drow[min(max(x + dx, 0), w - 1)]
+
+    @fjit
+    def capped(jump, cap, prior_cap):
+        return min(jump, cap) if prior_cap >= 0 else jump
+
+    @pjit
+    def propagate(disp, prior, nl, nr, small, mean_i, inv_var, n, dx, dy, prior_weight, prior_cap):
+        """One round: every pixel takes the best of its own and its neighbours' disparities."""
+        h, w = disp.shape
+        k = dx.shape[0]
+        hh, ww = h // 2, w // 2
+        costs = np.empty((k, hh, ww), np.float32)
+        for p in prange(k):
+            costs[p] = plane_cost_prop(nl, nr, disp, dx[p], dy[p], small, mean_i, inv_var, n)
+        out = np.empty((h, w), np.float32)
+        ty0, ty1, tly = upsample_table(h, hh)
+        pw = np.float32(prior_weight)
+        cap = np.float32(prior_cap)
+        for y in prange(h):
+            best_c = np.empty(w, np.float32)
+            best_d = np.empty(w, np.float32)
+            c = np.empty(w, np.float32)
+            vrow = np.empty(ww, np.float32)
+            hyp = np.empty(w, np.float32)
+            prow = prior[y]
+            for p in range(k):
+                upsample_row(costs[p], ty0[y], ty1[y], tly[y], vrow, c)
+                shifted_row(disp[min(max(y + dy[p], 0), h - 1)], dx[p], hyp)
+                if p == 0:
+                    for x in range(w):
+                        best_c[x] = c[x] + pw * capped(abs(hyp[x] - prow[x]), cap, prior_cap)
+                        best_d[x] = hyp[x]
+                    continue
+                for x in range(w):  # the first minimum wins, as ArgMin
+                    cc = c[x] + pw * capped(abs(hyp[x] - prow[x]), cap, prior_cap)
+                    take = cc < best_c[x]
+                    best_c[x] = cc if take else best_c[x]
+                    best_d[x] = hyp[x] if take else best_d[x]
+            out[y] = best_d
+        return out
+
+    @pjit
+    def search(disp, nl, nr, small, mean_i, inv_var, n, radius, usable):
+        """+-radius whole-pixel search with a parabola fit (subpixel_step, margin 0)."""
+        h, w = disp.shape
+        k = 2 * radius + 1
+        hh, ww = h // 2, w // 2
+        costs = np.empty((k, hh, ww), np.float32)
+        for i in prange(k):
+            costs[i] = plane_cost_offset(nl, nr, disp, i - radius, small, mean_i, inv_var, n)
+        out = np.empty((h, w), np.float32)
+        ty0, ty1, tly = upsample_table(h, hh)
+        for y in prange(h):
+            c = np.empty((k, w), np.float32)
+            vrow = np.empty(ww, np.float32)
+            for i in range(k):
+                upsample_row(costs[i], ty0[y], ty1[y], tly[y], vrow, c[i])
+            for x in range(w):
+                best = 0
+                for i in range(1, k):
+                    if c[i, x] < c[best, x]:
+                        best = i
+                c0 = c[best, x]
+                cm = c[best - 1, x] if best > 0 else np.float32(1e4)
+                cp = c[best + 1, x] if best < k - 1 else np.float32(1e4)
+                curv = cm - np.float32(2.0) * c0 + cp
+                interior = (0 < best < k - 1) and curv > 1e-6 and usable[y, x] and c0 < c[radius, x]
+                if interior:
+                    delta = min(max(np.float32(0.5) * (cm - cp) / curv, np.float32(-0.5)), np.float32(0.5))
+                    out[y, x] = max(disp[y, x] + (np.float32(best - radius) + delta), np.float32(0.0))
+                else:
+                    out[y, x] = disp[y, x]
+        return out
+
+    _KERNELS.update(box_mean=box_mean, contrast_normalize=contrast_normalize, propagate=propagate, search=search,
+                    plane_cost_prop=plane_cost_prop, guided_small=guided_small)
+    return _KERNELS
+
+
+class GuidedStage:
+    """The stage for one model's settings: ``__call__(disp, left, right)`` on (H, W) float32
+    disparity and (3, H, W) float32 RGB views in [0, 1], H and W even (the runner's padding)."""
+
+    def __init__(self, settings: StageSettings) -> None:
+        self.s = settings
+        self.k = kernels()
+        dx, dy = [0], [0]
+        for step in settings.steps if settings.rounds else ():
+            for ddx, ddy in ((step, 0), (-step, 0), (0, step), (0, -step)):
+                dx.append(ddx)
+                dy.append(ddy)
+        self.dx, self.dy = np.array(dx, np.int64), np.array(dy, np.int64)
+
+    def __call__(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        with _RUN_LOCK:
+            return self._run(disp, left, right)
+
+    def _run(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        k, s = self.k, self.s
+        gl = (left.sum(axis=0, dtype=np.float32) / np.float32(3.0)).astype(np.float32)
+        gr = (right.sum(axis=0, dtype=np.float32) / np.float32(3.0)).astype(np.float32)
+        scale = np.float32(1.0 - GRADIENT_WEIGHT)
+        nl = k["contrast_normalize"](gl, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale)
+        nr = k["contrast_normalize"](gr, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale)
+        h, w = gl.shape
+        small = (gl.reshape(h // 2, 2, w // 2, 2)[:, 0, :, 0] + gl.reshape(h // 2, 2, w // 2, 2)[:, 0, :, 1]
+                 + gl.reshape(h // 2, 2, w // 2, 2)[:, 1, :, 0] + gl.reshape(h // 2, 2, w // 2, 2)[:, 1, :, 1])
+        small = np.ascontiguousarray(small / np.float32(4.0), dtype=np.float32)
+        n = 2 * (FILTER_RADIUS // 2) + 1
+        mean_i = k["box_mean"](small, n)
+        var = np.maximum(k["box_mean"](small * small, n) - mean_i * mean_i, np.float32(0.0))
+        inv_var = (np.float32(1.0) / (var + np.float32(FILTER_EPS))).astype(np.float32)
+        disp = np.ascontiguousarray(disp, dtype=np.float32)
+        prior = disp
+        cap = -1.0 if s.prior_cap is None else s.prior_cap
+        for _ in range(s.rounds if len(self.dx) > 1 else 0):
+            disp = k["propagate"](disp, prior, nl, nr, small, mean_i, inv_var, n, self.dx, self.dy,
+                                  s.prior_weight, cap)
+        mean7 = k["box_mean"](gl, TEXTURE_WINDOW)
+        var7 = np.maximum(k["box_mean"](gl * gl, TEXTURE_WINDOW) - mean7 * mean7, np.float32(0.0))
+        usable = np.sqrt(var7 + np.float32(1e-12)) > np.float32(MIN_TEXTURE)
+        return k["search"](disp, nl, nr, small, mean_i, inv_var, n, s.radius, usable)

@@ -1,0 +1,57 @@
+"""The native CPU full-resolution stage (dbstereo/runtime/guided_stage.py) against the graph's:
+the shipped folder's full graph, and its stage-free graph followed by the native stage, on the
+same pairs (issue: the full-resolution stage at native speed)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import ROOT, stereo_pair
+
+from dbstereo.data.datasets import SyntheticSplit
+from dbstereo.manifest import Manifest
+from dbstereo.onnx_runner import StereoRuntime, native_stage_for, prepare_views
+
+SHIPPED = sorted(p for p in (ROOT / "model_store").iterdir() if (p / "model.json").exists())
+
+
+def _pairs():
+    ds = SyntheticSplit("test", 2, 192, 384)
+    return [(ds[i]["left"], ds[i]["right"]) for i in range(2)] + [stereo_pair(96, 160, shift=9, seed=3)]
+
+
+@pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_native_stage_reproduces_the_graphs_stage(folder):
+    man = Manifest.read(folder / "model.json")
+    assert man.stage_graph is not None, f"{folder.name} ships no stage-free graph"
+    graph = StereoRuntime(folder, intra_threads=2, native=False)
+    native = StereoRuntime(folder, intra_threads=2)
+    assert graph.implementation == "graph" and native.implementation == "native"
+    flips = total = 0
+    for left, right in _pairs():
+        lt, rt, (h, w) = prepare_views(left, right, man.divisor)
+        a = graph.run(lt[None], rt[None])[0][0, :h, :w]
+        b = native.run(lt[None], rt[None])[0][0, :h, :w]
+        diff = np.abs(a - b)
+        # Everything but the near-tie flips agrees to float rounding ...
+        assert np.median(diff) < 1e-4
+        flips += int((diff > 0.01).sum())
+        total += diff.size
+    # ... and the flips (a hypothesis that wins by less than the float noise of its cost) are
+    # at most 0.5 % of the pixels.
+    assert flips / total <= 0.005, f"{flips} of {total} pixels differ by more than 0.01 px"
+
+
+def test_the_runtime_chooses_native_on_cpu_and_the_graph_on_gpu_providers():
+    folder = ROOT / "model_store" / "dbstereo-tiny"
+    man = Manifest.read(folder / "model.json")
+    assert native_stage_for(man, ["CPUExecutionProvider"]) is not None
+    assert native_stage_for(man, None) is not None
+    assert native_stage_for(man, ["CUDAExecutionProvider", "CPUExecutionProvider"]) is None
+    assert native_stage_for(man, [("TensorrtExecutionProvider", {}), "CPUExecutionProvider"]) is None
+    assert native_stage_for(man.model_copy(update={"stage_graph": None}), ["CPUExecutionProvider"]) is None
+
+
+def test_the_service_says_where_the_stage_runs(client):
+    models = {m["name"]: m for m in client.get("/v1/models").json()["models"]}
+    assert models["dbstereo-tiny"]["stage"] == "native"
