@@ -79,6 +79,10 @@ def _cmd_export(args: argparse.Namespace) -> int:
     if has_native_stage(model):
         manifest.stage_graph = export_stage_graph(model, out)
     manifest.write(out / "model.json")
+    if args.checkpoint:  # the shipped folder carries its PyTorch weights (export --from-store, train --init)
+        from .training.store_weights import save_store_weights
+
+        save_store_weights(model, out, f"exported from {args.checkpoint}")
     print(json.dumps({"onnx": str(onnx_path), "bytes": onnx_path.stat().st_size, "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256, "parameters": manifest.parameters}))
     return 0

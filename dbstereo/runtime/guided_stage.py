@@ -79,6 +79,18 @@ def kernels() -> dict:
     pjit = nb.njit(cache=True, nogil=True, parallel=True)
     prange = nb.prange
 
+    fjit = nb.njit(cache=True, nogil=True, fastmath=True)
+
+    @fjit
+    def add_rows(acc, row, sign):
+        for c in range(acc.shape[0]):
+            acc[c] += sign * row[c]
+
+    @fjit
+    def scale_rows(out, acc, inv):
+        for c in range(out.shape[0]):
+            out[c] = np.float32(acc[c] * inv)
+
     @njit
     def box_mean(x, n):
         """Mean over the in-image part of an n x n box, separably ((1 x n) then (n x 1)) with
@@ -127,10 +139,52 @@ def kernels() -> dict:
         return out
 
     @njit
+    def box_mean2(x1, x2, n):
+        """box_mean of two planes in one sweep (the filter's pairs: p and I p, then a and b),
+        float64 running sums; the vertical pass runs along whole rows (vectorised)."""
+        h, w = x1.shape
+        r = n // 2
+        t1 = np.empty((h, w), np.float32)
+        t2 = np.empty((h, w), np.float32)
+        for y in range(h):
+            s1 = 0.0
+            s2 = 0.0
+            for k in range(min(r, w)):
+                s1 += x1[y, k]
+                s2 += x2[y, k]
+            for c in range(w):
+                if c + r < w:
+                    s1 += x1[y, c + r]
+                    s2 += x2[y, c + r]
+                if c - r - 1 >= 0:
+                    s1 -= x1[y, c - r - 1]
+                    s2 -= x2[y, c - r - 1]
+                inv = 1.0 / (min(w, c + r + 1) - max(0, c - r))
+                t1[y, c] = np.float32(s1 * inv)
+                t2[y, c] = np.float32(s2 * inv)
+        o1 = np.empty((h, w), np.float32)
+        o2 = np.empty((h, w), np.float32)
+        a1 = np.zeros(w, np.float64)
+        a2 = np.zeros(w, np.float64)
+        for k in range(min(r, h)):
+            add_rows(a1, t1[k], 1.0)
+            add_rows(a2, t2[k], 1.0)
+        for y in range(h):
+            if y + r < h:
+                add_rows(a1, t1[y + r], 1.0)
+                add_rows(a2, t2[y + r], 1.0)
+            if y - r - 1 >= 0:
+                add_rows(a1, t1[y - r - 1], -1.0)
+                add_rows(a2, t2[y - r - 1], -1.0)
+            inv = 1.0 / (min(h, y + r + 1) - max(0, y - r))
+            scale_rows(o1[y], a1, inv)
+            scale_rows(o2[y], a2, inv)
+        return o1, o2
+
+    @njit
     def guided_small(pixel_small, small, mean_i, inv_var, n):
         """The guided filter's output on the pooled grid for one plane's pooled cost."""
-        mean_p = box_mean(pixel_small, n)
-        ip = box_mean(small * pixel_small, n)
+        mean_p, ip = box_mean2(pixel_small, small * pixel_small, n)
         hh, ww = small.shape
         a = np.empty((hh, ww), np.float32)
         b = np.empty((hh, ww), np.float32)
@@ -139,11 +193,9 @@ def kernels() -> dict:
                 av = (ip[y, x] - mean_i[y, x] * mean_p[y, x]) * inv_var[y, x]
                 a[y, x] = av
                 b[y, x] = mean_p[y, x] - av * mean_i[y, x]
-        ma = box_mean(a, n)
-        mb = box_mean(b, n)
+        ma, mb = box_mean2(a, b, n)
         return ma * small + mb
 
-    fjit = nb.njit(cache=True, nogil=True, fastmath=True)
 
     @fjit
     def pixel_cost_row(nl_row, res, w, cap_i, cap_g, gw, pixrow):
@@ -158,7 +210,7 @@ def kernels() -> dict:
             pooled_row[i] += pixrow[2 * i] + pixrow[2 * i + 1]
 
     @fjit
-    def plane_cost_prop(nl, nr, disp, dx, dy, small, mean_i, inv_var, n):
+    def plane_cost_prop(nl, nrp, disp, dx, dy, small, mean_i, inv_var, n):
         """The aggregated cost, on the pooled grid, of the plane whose hypothesis at (y, x) is
         the disparity at (y + dy, x + dx) (edge-replicated): right row sampled at x - d,
         linearly, zero outside (the graph's two-tap gather into a zero-bordered row)."""
@@ -170,17 +222,19 @@ def kernels() -> dict:
         pooled = np.zeros((hh, ww), np.float32)
         res = np.zeros(w + 1, np.float32)
         pixrow = np.empty(w, np.float32)
+        hyp = np.empty(w, np.float32)
         for y in range(h):
-            row, lrow = nr[y], nl[y]
+            row, lrow = nrp[y], nl[y]  # row: the right row with two zero columns on each side
             drow = disp[min(max(y + dy, 0), h - 1)]
             for x in range(w):
-                pos = np.float32(x + 2) - drow[min(max(x + dx, 0), w - 1)]
+                hyp[x] = drow[min(max(x + dx, 0), w - 1)]
+            for x in range(w):
+                pos = np.float32(x + 2) - hyp[x]
                 fb = np.floor(pos)
                 frac = pos - fb
                 i = min(max(np.int64(fb), 0), w + 2)
-                v0 = row[i - 2] if 2 <= i <= w + 1 else np.float32(0.0)
-                v1 = row[i - 1] if 1 <= i <= w else np.float32(0.0)
-                res[x] = lrow[x] - (v0 + frac * (v1 - v0))
+                v0 = row[i]
+                res[x] = lrow[x] - (v0 + frac * (row[i + 1] - v0))
             pixel_cost_row(lrow, res, w, cap_i, cap_g, gw, pixrow)
             pool_row(pixrow, pooled[y // 2], ww)
         for y in range(hh):
@@ -189,7 +243,7 @@ def kernels() -> dict:
         return guided_small(pooled, small, mean_i, inv_var, n)
 
     @fjit
-    def plane_cost_offset(nl, nr, disp, o, small, mean_i, inv_var, n):
+    def plane_cost_offset(nl, nrp, disp, o, small, mean_i, inv_var, n):
         """The same for the search's plane d + o: every offset shares the fraction of x - d."""
         h, w = nl.shape
         hh, ww = h // 2, w // 2
@@ -201,15 +255,13 @@ def kernels() -> dict:
         pixrow = np.empty(w, np.float32)
         one = np.float32(1.0)
         for y in range(h):
-            row, lrow, drow = nr[y], nl[y], disp[y]
+            row, lrow, drow = nrp[y], nl[y], disp[y]
             for x in range(w):
                 pos = np.float32(x) - drow[x]
                 fb = np.floor(pos)
                 frac = pos - fb
-                c0 = np.int64(fb) - o
-                v0 = row[c0] if 0 <= c0 < w else np.float32(0.0)
-                v1 = row[c0 + 1] if 0 <= c0 + 1 < w else np.float32(0.0)
-                res[x] = lrow[x] - (v0 * (one - frac) + v1 * frac)
+                c0 = min(max(np.int64(fb) - o + 2, 0), w + 2)  # a clamped index lands on a zero column
+                res[x] = lrow[x] - (row[c0] * (one - frac) + row[c0 + 1] * frac)
             pixel_cost_row(lrow, res, w, cap_i, cap_g, gw, pixrow)
             pool_row(pixrow, pooled[y // 2], ww)
         for y in range(hh):
@@ -260,14 +312,14 @@ def kernels() -> dict:
         return min(jump, cap) if prior_cap >= 0 else jump
 
     @pjit
-    def propagate(disp, prior, nl, nr, small, mean_i, inv_var, n, dx, dy, prior_weight, prior_cap):
+    def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_weight, prior_cap):
         """One round: every pixel takes the best of its own and its neighbours' disparities."""
         h, w = disp.shape
         k = dx.shape[0]
         hh, ww = h // 2, w // 2
         costs = np.empty((k, hh, ww), np.float32)
         for p in prange(k):
-            costs[p] = plane_cost_prop(nl, nr, disp, dx[p], dy[p], small, mean_i, inv_var, n)
+            costs[p] = plane_cost_prop(nl, nrp, disp, dx[p], dy[p], small, mean_i, inv_var, n)
         out = np.empty((h, w), np.float32)
         ty0, ty1, tly = upsample_table(h, hh)
         pw = np.float32(prior_weight)
@@ -296,14 +348,14 @@ def kernels() -> dict:
         return out
 
     @pjit
-    def search(disp, nl, nr, small, mean_i, inv_var, n, radius, usable):
+    def search(disp, nl, nrp, small, mean_i, inv_var, n, radius, usable):
         """+-radius whole-pixel search with a parabola fit (subpixel_step, margin 0)."""
         h, w = disp.shape
         k = 2 * radius + 1
         hh, ww = h // 2, w // 2
         costs = np.empty((k, hh, ww), np.float32)
         for i in prange(k):
-            costs[i] = plane_cost_offset(nl, nr, disp, i - radius, small, mean_i, inv_var, n)
+            costs[i] = plane_cost_offset(nl, nrp, disp, i - radius, small, mean_i, inv_var, n)
         out = np.empty((h, w), np.float32)
         ty0, ty1, tly = upsample_table(h, hh)
         for y in prange(h):
@@ -367,12 +419,14 @@ class GuidedStage:
         var = np.maximum(k["box_mean"](small * small, n) - mean_i * mean_i, np.float32(0.0))
         inv_var = (np.float32(1.0) / (var + np.float32(FILTER_EPS))).astype(np.float32)
         disp = np.ascontiguousarray(disp, dtype=np.float32)
+        nrp = np.zeros((h, w + 4), np.float32)  # zero columns stand for "outside the image"
+        nrp[:, 2 : w + 2] = nr
         prior = disp
         cap = -1.0 if s.prior_cap is None else s.prior_cap
         for _ in range(s.rounds if len(self.dx) > 1 else 0):
-            disp = k["propagate"](disp, prior, nl, nr, small, mean_i, inv_var, n, self.dx, self.dy,
+            disp = k["propagate"](disp, prior, nl, nrp, small, mean_i, inv_var, n, self.dx, self.dy,
                                   s.prior_weight, cap)
         mean7 = k["box_mean"](gl, TEXTURE_WINDOW)
         var7 = np.maximum(k["box_mean"](gl * gl, TEXTURE_WINDOW) - mean7 * mean7, np.float32(0.0))
         usable = np.sqrt(var7 + np.float32(1e-12)) > np.float32(MIN_TEXTURE)
-        return k["search"](disp, nl, nr, small, mean_i, inv_var, n, s.radius, usable)
+        return k["search"](disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable)
