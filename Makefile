@@ -9,7 +9,7 @@ STAMP  := $(VENV)/.dev-stamp
 HOST   ?= 0.0.0.0
 PORT   ?= 8000
 
-.PHONY: venv serve test test-fast lint openapi bench fuzz deploy-test gpu-session gpu-session-check clean
+.PHONY: venv serve test test-fast lint openapi docs screenshots bench fuzz deploy-test gpu-session gpu-session-check clean
 
 # The service's base dependencies only (pyproject's `dependencies`): what the Docker image has.
 $(SERVE_STAMP): pyproject.toml
@@ -43,6 +43,23 @@ test-fast: $(STAMP) lint
 
 openapi: $(STAMP)
 	$(PY) -m service.openapi > openapi.yaml
+
+# The docs site (docs/, mkdocs.yml) into runs/site; --strict: a broken link or anchor fails.
+# docs/changelog.md is CHANGELOG.md, copied so the site and the repository show one file.
+docs: $(STAMP)
+	$(PY) -m pip install -q -e '.[docs]'
+	cp CHANGELOG.md docs/changelog.md
+	NO_MKDOCS_2_WARNING=1 $(PY) -m mkdocs build --strict
+
+# The page screenshot (docs/page.png + docs/page.json, the version it shows) in headless
+# Chromium, and the previews; then the benchmarks page and the README summary re-rendered.
+screenshots: $(STAMP)
+	DBSTEREO_SCREENSHOT=docs/page.png $(PY) -m pytest -q tests/test_live_clients.py -k page_in_headless_chromium
+	$(PY) -m dbstereo.cli preview --model model_store/dbstereo-tiny --data middlebury:../shared/realval/middlebury --pairs 1 --output docs/preview-aloe.png
+	$(PY) -m dbstereo.cli preview --model model_store/dbstereo-tiny --data synthetic --output docs/preview.png
+	$(PY) -m dbstereo.cli preview --model model_store/dbstereo-tiny --data photos --output docs/preview-photos.png
+	$(PY) -m dbstereo.cli preview --model model_store/dbstereo-s --data photos --output docs/preview-s-photos.png
+	$(PY) -m bench.report --write
 
 # Benches write runs/bench/*.json; add --record to replace bench/results/*.json, the README's sources.
 bench: $(STAMP)

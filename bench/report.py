@@ -1,6 +1,7 @@
-"""Render the README's results section from what the commands wrote: the model cards in
-model_store/*/model.json and bench/results/*.json. ``python -m bench.report --write-readme``
-replaces the block between the results markers; a test keeps README and sources in step."""
+"""Render the benchmarks page (docs/benchmarks.md) and the README's short results from what the
+commands wrote: the model cards in model_store/*/model.json and bench/results/*.json.
+``python -m bench.report --write`` replaces both blocks between their markers; a test keeps them
+and their sources in step."""
 
 from __future__ import annotations
 
@@ -65,10 +66,36 @@ def _accuracy_block(man: Manifest, key: str, res: dict) -> list[str]:
     return out + [""]
 
 
+def _corner_block(man: Manifest, key: str, res: dict) -> list[str]:
+    """A rig-corners card entry: disparity at a real rig's chessboard corners (rig_corners.py)."""
+    m, sg = res["model_corners"], res.get("sgbm_corners")
+    out = [f"**{man.name}** {man.version} at a real rig's chessboard corners, `{key}` ({m['corners']} corners, "
+           f"{res['pairs']} pairs, rectified f {down(res['focal_px'], 1)} px, baseline {res['baseline']:.4f} m; "
+           f"calibration: {res['calibration']}; {res['machine']}):", "", f"`{res['command']}`", "",
+           "| method | median error px | corners off by > 1 px % | corners off by > 3 px % |",
+           "| --- | --- | --- | --- |",
+           f"| {man.name} | {up(m['median_px'], 2)} | {up(m['over1_percent'], 1)} | {up(m['over3_percent'], 1)} |"]
+    if sg:
+        out.append(f"| OpenCV SGBM 3-way, holes counted as errors | {down(sg['median_px'], 2)} | "
+                   f"{down(sg['over1_percent'], 1)} | {down(sg['over3_percent'], 1)} |")
+    by = m.get("over3_by_confidence")
+    if by:
+        out += ["", "Confidence: corners off by > 3 px among the most confident ones:", "",
+                "| corners kept | " + " | ".join(f"{k:g} %" for k in by["kept_percent"]) + " |",
+                "| --- | " + " | ".join("---" for _ in by["kept_percent"]) + " |",
+                f"| {man.name} > 3 px % | " + " | ".join(up(v, 1) for v in by["over3_percent"]) + " |"]
+    return out + [""]
+
+
 def accuracy_section() -> list[str]:
     """Real scenes first (what users judge us by), then the synthetic test split."""
     cards = [Manifest.read(p) for p in sorted((ROOT / "model_store").glob("*/model.json"))]
     out: list[str] = []
+    corners = [(man, key, res) for man in cards for key, res in man.metrics.items() if "model_corners" in res]
+    if corners:
+        out += ["### A real rig: near, repetitive targets", ""]
+        for man, key, res in corners:
+            out += _corner_block(man, key, res)
     for real in (True, False):
         blocks = [(man, key, res) for man in cards for key, res in man.metrics.items()
                   if "model" in res and _is_real(key) == real]
@@ -246,12 +273,20 @@ def deploy_section() -> list[str]:
 
 
 def render() -> str:
-    body = ["## Results", "", "Measured on the 2-core development machine; every number below is read from the "
-            "file the quoted command wrote (`python -m bench.report` renders this section), rounded against us: "
+    """The benchmarks page (docs/benchmarks.md) between its markers."""
+    body = ["# Benchmarks", "", "Measured on the 2-core development machine; every number below is read from the "
+            "file the quoted command wrote (`python -m bench.report --write` renders this page), rounded against us: "
             "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
     body += accuracy_section() + latency_section() + quantization_section() + service_section() + peers_section()
     body += soak_section()
     body += deploy_section()
+    body += _figures()
+    body = [line.replace("](docs/", "](") for line in body]
+    return "\n".join([START, *body, END])
+
+
+def _figures() -> list[str]:
+    body: list[str] = []
     if (ROOT / "docs/page.png").exists():
         body += ["The page at `GET /` (headless Chromium, `tests/test_live_clients.py::test_page_in_headless_chromium`, "
                  "which writes `runs/page.png`): the bundled sample pair, its disparity and confidence, and the "
@@ -272,24 +307,79 @@ def render() -> str:
     if (ROOT / "docs/preview-s-photos.png").exists():
         body += ["dbstereo-s on the same photograph scenes (`dbstereo preview --model model_store/dbstereo-s --data photos"
                  " --output docs/preview-s-photos.png`):", "", "![photos, s](docs/preview-s-photos.png)", ""]
-    return "\n".join([START, *body, END])
+    return body
+
+
+SUMMARY_START, SUMMARY_END = "<!-- summary -->", "<!-- /summary -->"
+
+
+def render_summary() -> str:
+    """The README's short results: real data first, SGBM beside it, then latency."""
+    cards = [Manifest.read(p) for p in sorted((ROOT / "model_store").glob("*/model.json"))]
+    out = ["| model | Aloe EPE px | Aloe bad-2 % | rig corners: median px | rig corners > 3 px % | synthetic test EPE px |",
+           "| --- | --- | --- | --- | --- | --- |"]
+    sgbm = {}
+    for man in cards:
+        aloe = next((r for k, r in man.metrics.items() if "middlebury" in k and "model" in r), None)
+        rig = next((r for r in man.metrics.values() if "model_corners" in r), None)
+        syn = next((r for k, r in man.metrics.items() if k.startswith("synthetic-test") and "model" in r), None)
+        cells = [up(aloe["model"]["epe"], 2) if aloe else "-", up(aloe["model"]["bad2"], 1) if aloe else "-",
+                 up(rig["model_corners"]["median_px"], 2) if rig else "-",
+                 up(rig["model_corners"]["over3_percent"], 1) if rig else "-", up(syn["model"]["epe"], 2) if syn else "-"]
+        out.append(f"| {man.name} {man.version} | " + " | ".join(cells) + " |")
+        if aloe and "sgbm_filled" in aloe:
+            sgbm["aloe"] = aloe["sgbm_filled"]
+        if rig and "sgbm_corners" in rig:
+            sgbm["rig"] = rig["sgbm_corners"]
+        if syn and "sgbm_filled" in syn:
+            sgbm["syn"] = syn["sgbm_filled"]
+    a, r, y = sgbm.get("aloe"), sgbm.get("rig"), sgbm.get("syn")
+    out.append("| OpenCV SGBM 3-way | " + " | ".join([
+        down(a["epe"], 2) if a else "-", down(a["bad2"], 1) if a else "-", down(r["median_px"], 2) if r else "-",
+        down(r["over3_percent"], 1) if r else "-", down(y["epe"], 2) if y else "-"]) + " |")
+    out += ["", "Aloe: Middlebury 2006, half size (SGBM's holes filled); rig: OpenCV's stereo calibration sample, "
+                "a chessboard 0.4-0.8 m from an 8 cm baseline (SGBM's holes count as errors); synthetic: the project's "
+                "test split, 200 pairs at 384x768. Commands beside every number: [benchmarks](docs/benchmarks.md)."]
+    lat = _result("latency")
+    if lat:
+        res = lat["results"]
+        sg = res.get("opencv-sgbm-3way", {}).get("median_ms")
+        parts = [f"{k} {up(v['median_ms'], 1)} ms ({up(v['ratio_to_sgbm'], 2)}x SGBM)" for k, v in res.items()
+                 if not k.startswith("opencv")]
+        if parts and sg:
+            out += ["", "Latency per pair at 640x480 on 2 CPU threads (`python -m bench.latency`, one interleaved run): "
+                    + ", ".join(parts) + f"; OpenCV SGBM 3-way {down(sg, 1)} ms."]
+    return "\n".join([SUMMARY_START, *out, SUMMARY_END])
+
+
+def _replace(path: Path, start: str, end: str, text: str) -> None:
+    cur = path.read_text() if path.exists() else f"{start}\n{end}\n"
+    if start in cur and end in cur:
+        cur = cur[: cur.index(start)] + text + cur[cur.index(end) + len(end):]
+    else:
+        cur = cur.replace(start, text, 1)
+    path.write_text(cur)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
-    ap.add_argument("--write-readme", action="store_true")
+    ap.add_argument("--write", action="store_true", help="write docs/benchmarks.md and the README's summary")
     args = ap.parse_args()
-    text = render()
-    if not args.write_readme:
-        print(text)
+    if not args.write:
+        print(render())
+        print(render_summary())
         return
-    readme = ROOT / "README.md"
-    cur = readme.read_text()
-    if START in cur and END in cur:
-        cur = cur[: cur.index(START)] + text + cur[cur.index(END) + len(END):]
-    else:
-        cur = cur.replace(START, text, 1)
-    readme.write_text(cur)
+    _replace(ROOT / "docs/benchmarks.md", START, END, render())
+    _replace(ROOT / "README.md", SUMMARY_START, SUMMARY_END, render_summary())
+    from service.problems import errors_table
+    from service.settings import settings_table
+
+    api = ROOT / "docs/api.md"
+    _replace(api, "<!-- errors -->", "<!-- /errors -->", f"<!-- errors -->\n{errors_table()}\n<!-- /errors -->")
+    text = api.read_text()
+    head = text.index("| variable | default | meaning |")
+    tail = text.index("\n\n", head) if "\n\n" in text[head:] else len(text)
+    api.write_text(text[:head] + settings_table() + text[tail:])
 
 
 if __name__ == "__main__":

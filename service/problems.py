@@ -64,3 +64,14 @@ async def problem_handler(request: Request, exc: Problem) -> JSONResponse:
     the one place that counts rejections, counts it once (the guard also adds X-Request-ID)."""
     request.state.problem = exc.slug
     return problem_response(exc.slug, exc.detail, instance=request.url.path, headers=dict(exc.headers), **exc.extra)
+
+
+def errors_table() -> str:
+    """The docs' errors table, generated from PROBLEMS: one source of truth."""
+    rows = ["| type | status | meaning |", "| --- | --- | --- |"]
+    rows += [f"| `{problem_type(slug)}` | {status} | {title} |" for slug, (status, title) in PROBLEMS.items()]
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":
+    print(errors_table())

@@ -22,10 +22,41 @@ def test_openapi_documents_binary_media_types():
     assert "multipart/form-data" in body
 
 
-def test_readme_settings_table_is_current():
+def test_settings_table_is_current():
     from service.settings import settings_table
 
-    assert settings_table() in (ROOT / "README.md").read_text(), "README settings table is stale"
+    assert settings_table() in (ROOT / "docs/api.md").read_text(), "docs/api.md's settings table is stale"
+
+
+def test_errors_table_is_generated_from_the_problem_types():
+    from service.problems import PROBLEMS, errors_table
+
+    text = (ROOT / "docs/api.md").read_text()
+    block = text[text.index("<!-- errors -->"):text.index("<!-- /errors -->")]
+    assert errors_table() in block, "docs/api.md's errors table is stale: python -m bench.report --write"
+    assert all(f"/problems/{slug}" in block for slug in PROBLEMS)
+
+
+def test_readme_is_a_short_users_page():
+    lines = (ROOT / "README.md").read_text().splitlines()
+    assert len(lines) <= 300, f"README has {len(lines)} lines"
+    text = "\n".join(lines)
+    for page in ("docs/api.md", "docs/models.md", "docs/deployment.md", "docs/development.md", "docs/benchmarks.md"):
+        assert page in text and (ROOT / page).exists(), page
+    assert (ROOT / "CHANGELOG.md").read_text().startswith("# Changelog")
+
+
+def test_the_page_screenshot_shows_the_shipped_model():
+    import json
+
+    from dbstereo.manifest import Manifest
+    from service.settings import Settings
+
+    shown = json.loads((ROOT / "docs/page.json").read_text())
+    default = Settings().default_model
+    shipped = Manifest.read(ROOT / "model_store" / default / "model.json")
+    assert (shown["model"], shown["version"]) == (shipped.name, shipped.version), \
+        "docs/page.png shows another model: make screenshots"
 
 
 def test_readme_starts_with_the_two_commands():
@@ -33,10 +64,11 @@ def test_readme_starts_with_the_two_commands():
     assert any("make serve" in part and "make test" in part for part in head)
 
 
-def test_readme_results_match_their_sources():
-    from bench.report import render
+def test_results_match_their_sources():
+    from bench.report import render, render_summary
 
-    assert render() in (ROOT / "README.md").read_text(), "README results are stale: python -m bench.report --write-readme"
+    assert render() in (ROOT / "docs/benchmarks.md").read_text(), "benchmarks page stale: python -m bench.report --write"
+    assert render_summary() in (ROOT / "README.md").read_text(), "README summary stale: python -m bench.report --write"
 
 
 def test_report_rounds_against_us():

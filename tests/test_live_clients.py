@@ -4,6 +4,7 @@ in headless Chromium."""
 
 import asyncio
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -219,7 +220,10 @@ def test_page_in_headless_chromium(live_server, tmp_path):
             shot = tmp_path / "page.png"
             page.screenshot(path=str(shot), full_page=True)
             assert shot.stat().st_size > 10_000
-            if (ROOT / "runs").exists():
-                (ROOT / "runs" / "page.png").write_bytes(shot.read_bytes())  # for docs/page.png, by hand
+            target = os.environ.get("DBSTEREO_SCREENSHOT")  # make screenshots: docs/page.png + its sidecar
+            if target:
+                (ROOT / target).write_bytes(shot.read_bytes())
+                name, version = page.text_content("#model-info").replace(",", " ").split()[:2]
+                (ROOT / target).with_suffix(".json").write_text(json.dumps({"model": name, "version": version}) + "\n")
         finally:
             browser.close()
