@@ -125,6 +125,10 @@ def make_session(path: str | Path, providers: list | None = None, intra_threads:
     opts.inter_op_num_threads = 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # onnxruntime's pool threads spin for a while after each parallel section; beside the
+    # service's codec threads (decode, encode) and the native stage's threads on the same cores,
+    # that spinning takes the CPU those need. They sleep instead.
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(str(path), sess_options=opts, providers=providers or ["CPUExecutionProvider"])
 
 
