@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dbstereo.onnx_runner import OnnxStereo
+from dbstereo.onnx_runner import OnnxStereo, open_verified, prepare_views, run_batch
 from dbstereo.sgbm import sgbm_disparity
 
 from .common import add_record_flag, machine, png, textured_pair, write
@@ -109,9 +109,22 @@ def main() -> None:
     for _, other in others:
         if other.manifest.name not in shipped:
             raise SystemExit(f"--compare: no shipped model named {other.manifest.name!r} in {store}")
+    # Where a shipped model runs its stage natively: its stage-free graph alone (the network) and
+    # its full graph (the stage inside onnxruntime) in the same loop, so the stage's cost each way
+    # is a difference of medians from one run.
+    native = {name: (OnnxStereo(store / name, intra_threads=args.threads, native=False),
+                     open_verified(store / name, intra_threads=args.threads, bare=True))
+              for name, r in shipped.items() if r.implementation == "native"}
     predict = lambda r: (lambda: r.predict(left, right))  # noqa: E731
+
+    def bare(man_sess):
+        man, sess = man_sess
+        lt, rt, _ = prepare_views(left, right, man.divisor, man.value_range)
+        return lambda: run_batch(sess, man, lt[None], rt[None])
+
     fns = [lambda: sgbm_disparity(left, right, 192)] + [predict(r) for r in shipped.values()] + \
-        [predict(r) for r in staged.values()] + [predict(r) for _, r in others]
+        [predict(r) for r in staged.values()] + [predict(r) for _, r in others] + \
+        [f for full, b in native.values() for f in (predict(full), bare(b))]
     times = iter(interleaved(fns, args.repeats))
     stat = lambda t: {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000)}  # noqa: E731
     rows = {"opencv-sgbm-3way": {"median_ms": float(np.median(next(times)) * 1000)}}
@@ -125,7 +138,14 @@ def main() -> None:
         compare[f"{other.manifest.name} {other.manifest.version}"] = {
             "dir": str(model_dir), "shipped_version": shipped[other.manifest.name].manifest.version,
             "median_ms": theirs, "shipped_median_ms": mine, "shipped_over_other": mine / theirs}
-    del shipped, staged, others
+    runtime = {}
+    for name in native:
+        graph_ms, bare_ms = float(np.median(next(times)) * 1000), float(np.median(next(times)) * 1000)
+        shipped_ms = rows[name]["median_ms"]
+        runtime[name] = {"native_ms": shipped_ms, "graph_ms": graph_ms, "bare_network_ms": bare_ms,
+                         "native_stage_ms": shipped_ms - bare_ms, "graph_stage_ms": graph_ms - bare_ms,
+                         "native_stage_over_bare": (shipped_ms - bare_ms) / bare_ms}
+    del shipped, staged, others, native
     for name in rows:
         if name != "opencv-sgbm-3way":
             rows[name]["service"] = through_service(store, name, left, right, args.threads, args.repeats)
@@ -140,12 +160,15 @@ def main() -> None:
         print(f"{name:<22}{r['median_ms']:>9.1f}{r['ratio_to_sgbm']:>9.2f}{extra}")
     for name, r in stages.items():
         print(f"{name:<22}{r['median_ms']:>9.1f}{r['median_ms'] / base:>9.2f}  (stage ablation {r['config']})")
+    for name, r in runtime.items():
+        print(f"{name}: network alone {r['bare_network_ms']:.1f} ms; stage native {r['native_stage_ms']:.1f} ms "
+              f"({r['native_stage_over_bare']:.2f}x the network), in the graph {r['graph_stage_ms']:.1f} ms")
     for name, r in compare.items():
         print(f"{name}: {r['median_ms']:.1f} ms against the shipped {r['shipped_version']}'s "
               f"{r['shipped_median_ms']:.1f} (ratio {r['shipped_over_other']:.3f})")
     path = write("latency", {"size": [args.height, args.width], "threads": args.threads, "repeats": args.repeats,
                              "sgbm_num_disparities": 192, "machine": machine(), "results": rows,
-                             "stages": stages, "compare": compare}, args.record)
+                             "stages": stages, "compare": compare, "runtime": runtime}, args.record)
     print(f"wrote {path}")
 
 

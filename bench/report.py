@@ -162,6 +162,16 @@ def latency_section() -> list[str]:
         for name, r in stages.items():
             diff = f"{up(full - r['median_ms'], 1)} ms less" if full is not None else "-"
             out.append(f"| {name} | {_stages(r['config'])} | {up(r['median_ms'], 1)} | {diff} |")
+    runtime = d.get("runtime", {})
+    if runtime:
+        out += ["", "The full-resolution stage, native (numba, after the stage-free graph: what runs on CPU) and "
+                    "inside the full graph (onnxruntime: what runs on GPU providers), in the same run:", "",
+                "| model | network alone ms | + native stage ms | stage native ms | x the network | "
+                "full graph ms | stage in the graph ms |", "| --- | --- | --- | --- | --- | --- | --- |"]
+        for name, r in runtime.items():
+            out.append(f"| {name} | {down(r['bare_network_ms'], 1)} | {up(r['native_ms'], 1)} | "
+                       f"{up(r['native_stage_ms'], 1)} | {up(r['native_stage_over_bare'], 2)} | "
+                       f"{up(r['graph_ms'], 1)} | {up(r['graph_stage_ms'], 1)} |")
     compare = d.get("compare") or {}
     if compare:
         out += ["", "Against other graphs of the same model, in the same run (`--compare`, raw `session.run`):", "",
