@@ -189,7 +189,8 @@ def service_section() -> list[str]:
         return []
     raw = d["raw"]
     out = [f"Service vs raw onnxruntime, `make bench` / `python -m bench.service` ({d['model']}, 640x480, "
-           f"{d['threads']} threads): raw `session.run` p50 {up(raw['infer']['p50_ms'], 1)} ms, codec (two PNG decodes + "
+           f"{d['threads']} threads): raw run (the service's runtime, no HTTP) p50 {up(raw['infer']['p50_ms'], 1)} ms, "
+           "codec (two PNG decodes + "
            f"16-bit PNG encode) p50 {up(raw['codec']['p50_ms'], 1)} ms, raw sequential throughput "
            f"{down(raw['throughput_rps'], 2)} pairs/s.", "",
            "| concurrency | ok | errors | p50 ms | p95 ms | p99 ms | pairs/s | p50 / (raw + codec) | throughput / raw "

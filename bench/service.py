@@ -12,7 +12,7 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from dbstereo.onnx_runner import open_verified, prepare_views
+from dbstereo.onnx_runner import StereoRuntime, prepare_views
 from service.codecs import decode_image, encode_disparity_png
 from service.cpu import available_cpus
 
@@ -22,14 +22,16 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def raw_baseline(model_dir: Path, left: np.ndarray, right: np.ndarray, threads: int, n: int) -> dict:
-    man, sess = open_verified(model_dir, intra_threads=threads)
+    """The model run bare, through the same runtime the service uses (StereoRuntime: on CPU the
+    stage-free graph and the native stage), no HTTP, no codec, one pair after the other."""
+    runtime = StereoRuntime(model_dir, intra_threads=threads)
+    man = runtime.manifest
     lt, rt, (h, w) = prepare_views(left, right, man.divisor, man.value_range)
-    feed = dict(zip(man.input_names, (lt[None], rt[None]), strict=True))
-    sess.run(None, feed)
+    runtime.run(lt[None], rt[None])
     infer = []
     for _ in range(n):
         t0 = time.perf_counter()
-        out = sess.run(None, feed)[0][0, :h, :w]
+        out = runtime.run(lt[None], rt[None])[0][0, :h, :w]
         infer.append(time.perf_counter() - t0)
     lb, rb = png(left), png(right)
     codec = []
@@ -88,7 +90,7 @@ def main() -> None:
 
     raw_ms = raw["infer"]["p50_ms"]
     codec_ms = raw["codec"]["p50_ms"]
-    print(f"model {args.model}, 640x480, {threads} intra-op threads; raw session.run p50 {raw_ms:.1f} ms, "
+    print(f"model {args.model}, 640x480, {threads} intra-op threads; raw run p50 {raw_ms:.1f} ms, "
           f"codec (2 PNG decodes + 16-bit PNG encode) p50 {codec_ms:.1f} ms, raw throughput "
           f"{raw['throughput_rps']:.2f} pairs/s")
     print(f"{'conc':>5}{'ok':>5}{'err':>5}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}{'pairs/s':>9}"
