@@ -211,8 +211,9 @@ def peers_section() -> list[str]:
     out = [f"Against a peer serving the same ONNX, `python -m bench.peers --record` ({d['peer']}, one worker, no "
            f"batching, OpenCV decode and encode; {d['model']}, 640x480 multipart PNGs in, 16-bit PNG out, "
            f"{d['threads']} threads each, {d['rounds']} interleaved rounds, loopback; largest difference between "
-           f"the two answers {up(d['max_abs_diff_px'], 4)} px). Throughput is the median of the rounds, p99 the "
-           "worst round's:", "",
+           f"the two answers {up(d['max_abs_diff_px'], 4)} px, at near-tie pixels of the stage). BentoML runs "
+           "`model.onnx` whole, as a team given our ONNX would; ours runs the stage-free graph and the native "
+           "stage, as it does on every CPU. Throughput is the median of the rounds, p99 the worst round's:", "",
            "| concurrency | ours pairs/s | BentoML pairs/s | ours / BentoML | ours p99 ms | BentoML p99 ms |",
            "| --- | --- | --- | --- | --- | --- |"]
     for lv in d["levels"]:
