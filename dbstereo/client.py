@@ -102,14 +102,37 @@ def parse_ply(data: bytes) -> tuple[np.ndarray, np.ndarray | None]:
     return pts, colors
 
 
+def calibration_text(calibration: Any) -> str | None:
+    """The ``calibration`` form field from a dict (the JSON format), a StereoCalibration, a file
+    (JSON, or OpenCV FileStorage YAML/XML) or JSON text."""
+    import json
+    from pathlib import Path
+
+    if calibration is None or isinstance(calibration, str) and calibration.lstrip().startswith("{"):
+        return calibration
+    if isinstance(calibration, dict):
+        return json.dumps(calibration)
+    if hasattr(calibration, "to_json"):
+        return json.dumps(calibration.to_json())
+    from .calibration import read_calibration
+
+    return json.dumps(read_calibration(Path(calibration)).to_json())
+
+
 class _Calls:
     """The service's operations as :class:`Call` objects."""
 
-    def __init__(self, model: str | None) -> None:
+    def __init__(self, model: str | None, rig: str | None = None, calibration: Any = None) -> None:
         self.model = model
+        # Every pair the client sends is raw from this rig (rectified by the service) when given.
+        self.rig, self.calibration = rig, calibration_text(calibration)
 
     def _pair(self, path: str, left: Image, right: Image, parse: Callable, **kw: Any) -> Call:
         kw.setdefault("model", self.model)
+        if "calibration" in kw:
+            kw["calibration"] = calibration_text(kw["calibration"])
+        if "rig" not in kw and "calibration" not in kw:
+            kw["rig"], kw["calibration"] = self.rig, self.calibration
         return Call(path, _fields(**kw), {"left": _encode(left, "left"), "right": _encode(right, "right")}, parse)
 
     def raw(self, path: str, left: Image, right: Image, **kw: Any) -> Call:
@@ -125,8 +148,13 @@ class _Calls:
 
         return self._pair("/v1/disparity", left, right, parse, format="npz", **kw)
 
-    def depth(self, left: Image, right: Image, fx: float, baseline: float, doffs: float = 0.0, **kw: Any) -> Call:
+    def depth(self, left: Image, right: Image, fx: float | None = None, baseline: float | None = None,
+              doffs: float | None = None, **kw: Any) -> Call:
+        """fx and baseline, or none of them with a rig or calibration (its rectified camera)."""
         return self._pair("/v1/depth", left, right, _npy, format="npy", fx=fx, baseline=baseline, doffs=doffs, **kw)
+
+    def rectify(self, left: Image, right: Image, **kw: Any) -> Call:
+        return self._pair("/v1/rectify", left, right, _npz, format="npz", **kw)
 
     def pointcloud(self, left: Image, right: Image, *, Q: np.ndarray | list[float] | None = None, **kw: Any) -> Call:
         if Q is not None:
@@ -175,9 +203,10 @@ class StereoClient:
     """Synchronous client; thread-safe (one httpx pool), usable as a context manager."""
 
     def __init__(self, url: str = "http://127.0.0.1:8000", *, model: str | None = None, timeout: float = 30.0,
-                 retries: int = 3, max_retry_wait: float = 10.0) -> None:
+                 retries: int = 3, max_retry_wait: float = 10.0, rig: str | None = None, calibration: Any = None
+                 ) -> None:
         self._policy = _Policy(timeout, retries, max_retry_wait)
-        self._calls = _Calls(model)
+        self._calls = _Calls(model, rig, calibration)
         self._http = httpx.Client(base_url=url, timeout=timeout + 5.0, headers=self._policy.headers())
 
     def _send(self, call: Call) -> Any:
@@ -205,8 +234,8 @@ class StereoClient:
                                  ) -> tuple[np.ndarray, np.ndarray | None]:
         return self._send(self._calls.disparity_and_confidence(left, right, **fields))
 
-    def depth(self, left: Image, right: Image, fx: float, baseline: float, doffs: float = 0.0,
-              **fields: Any) -> np.ndarray:
+    def depth(self, left: Image, right: Image, fx: float | None = None, baseline: float | None = None,
+              doffs: float | None = None, **fields: Any) -> np.ndarray:
         """(H, W) float32 depth in metres, 0 where invalid."""
         return self._send(self._calls.depth(left, right, fx, baseline, doffs, **fields))
 
@@ -214,6 +243,11 @@ class StereoClient:
         """(N, 3) float32 points in metres and (N, 3) uint8 RGB colours; pass fx, cx, cy, baseline
         (fy, doffs, stride, min_confidence optional) or ``Q``."""
         return self._send(self._calls.pointcloud(left, right, **fields))
+
+    def rectify(self, left: Image, right: Image, **fields: Any) -> dict[str, np.ndarray]:
+        """The raw pair rectified with the client's (or ``rig=`` / ``calibration=``) calibration:
+        ``left``, ``right`` (the rectified images), ``Q``, ``P1``, ``P2``."""
+        return self._send(self._calls.rectify(left, right, **fields))
 
     def close(self) -> None:
         self._http.close()
@@ -229,9 +263,10 @@ class AsyncStereoClient:
     """The same operations for asyncio; one pool, as a context manager (``async with``)."""
 
     def __init__(self, url: str = "http://127.0.0.1:8000", *, model: str | None = None, timeout: float = 30.0,
-                 retries: int = 3, max_retry_wait: float = 10.0) -> None:
+                 retries: int = 3, max_retry_wait: float = 10.0, rig: str | None = None, calibration: Any = None
+                 ) -> None:
         self._policy = _Policy(timeout, retries, max_retry_wait)
-        self._calls = _Calls(model)
+        self._calls = _Calls(model, rig, calibration)
         self._http = httpx.AsyncClient(base_url=url, timeout=timeout + 5.0, headers=self._policy.headers())
 
     async def _send(self, call: Call) -> Any:
@@ -257,12 +292,15 @@ class AsyncStereoClient:
                                        ) -> tuple[np.ndarray, np.ndarray | None]:
         return await self._send(self._calls.disparity_and_confidence(left, right, **fields))
 
-    async def depth(self, left: Image, right: Image, fx: float, baseline: float, doffs: float = 0.0,
-                    **fields: Any) -> np.ndarray:
+    async def depth(self, left: Image, right: Image, fx: float | None = None, baseline: float | None = None,
+                    doffs: float | None = None, **fields: Any) -> np.ndarray:
         return await self._send(self._calls.depth(left, right, fx, baseline, doffs, **fields))
 
     async def pointcloud(self, left: Image, right: Image, **fields: Any) -> tuple[np.ndarray, np.ndarray | None]:
         return await self._send(self._calls.pointcloud(left, right, **fields))
+
+    async def rectify(self, left: Image, right: Image, **fields: Any) -> dict[str, np.ndarray]:
+        return await self._send(self._calls.rectify(left, right, **fields))
 
     async def aclose(self) -> None:
         await self._http.aclose()

@@ -183,6 +183,7 @@ def rewrite(model_dir: Path, output_dir: Path, version: str | None = None, confi
     output_dir.mkdir(parents=True, exist_ok=True)
     onnx.save(model, str(output_dir / man.file))
     man.sha256 = sha256_of(output_dir / man.file)
+    man.stage_graph = None  # only the full graph is rewritten: the folder runs it everywhere
     if version:
         man.version = version
     man.training = {**man.training, "graph_rewrites": {**man.training.get("graph_rewrites", {}), **done}}

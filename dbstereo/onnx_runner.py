@@ -75,11 +75,17 @@ def open_verified(model_dir: str | Path, providers: list | None = None, intra_th
         raise ValueError(f"{model_dir.name}: the manifest names no stage-free graph")
     file, want = ((manifest.stage_graph["file"], manifest.stage_graph["sha256"]) if bare and manifest.stage_graph
                   else (manifest.file, manifest.sha256))
+    # Every graph the manifest names is checked, the one that runs and the other: a folder with a
+    # damaged file is refused whichever runtime would have been chosen.
+    files = {manifest.file: manifest.sha256}
+    if manifest.stage_graph is not None:
+        files[manifest.stage_graph["file"]] = manifest.stage_graph["sha256"]
+    for name, expected in files.items():
+        digest = sha256_of(model_dir / name)
+        if digest != expected:
+            raise ValueError(f"{name}: sha256 {digest[:12]}... does not match the manifest's {expected[:12]}...")
     onnx_path = model_dir / file
-    digest = sha256_of(onnx_path)
-    if digest != want:
-        raise ValueError(f"{onnx_path.name}: sha256 {digest[:12]}... does not match the manifest's "
-                         f"{want[:12]}...")
+    assert files[file] == want
     session = make_session(onnx_path, providers, intra_threads)
     names = [i.name for i in session.get_inputs()]
     if names != manifest.input_names:

@@ -56,8 +56,11 @@ class Progress:
 
 
 def _fields(args: argparse.Namespace) -> dict:
+    from .client import calibration_text
+
     return {k: v for k, v in {"format": args.format, "model": args.model, "min_confidence": args.min_confidence,
-                              "max_side": args.max_side}.items() if v is not None}
+                              "max_side": args.max_side, "rig": args.rig,
+                              "calibration": calibration_text(args.calibration)}.items() if v is not None}
 
 
 def run(args: argparse.Namespace) -> int:
@@ -111,6 +114,8 @@ def add_parser(sub) -> None:
     q.add_argument("--model")
     q.add_argument("--min-confidence", dest="min_confidence", type=float)
     q.add_argument("--max-side", dest="max_side", type=int)
+    q.add_argument("--rig", help="raw frames of a rig the service loaded (GET /v1/rigs): rectified first")
+    q.add_argument("--calibration", help="raw frames, with this calibration (JSON, or OpenCV FileStorage YAML/XML)")
     q.add_argument("--jobs", type=int, default=2, help="pairs in flight at once (--pairs)")
     q.add_argument("--timeout", type=float, default=30.0, help="per-request deadline, seconds")
     q.add_argument("--retries", type=int, default=3, help="retries of 503 and refused connections")

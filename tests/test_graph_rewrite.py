@@ -28,7 +28,7 @@ def test_grafted_confidence_equals_the_exported_one(tmp_path, pair):
     done = rewrite(stripped, tmp_path / "grafted")
     assert done["confidence"] is True
     left, right = pair
-    d0, c0 = OnnxStereo(src).predict_all(left, right)
+    d0, c0 = OnnxStereo(src, native=False).predict_all(left, right)
     d1, c1 = OnnxStereo(tmp_path / "grafted").predict_all(left, right)
     np.testing.assert_array_equal(d1, d0)
     assert c0.std() > 1e-3
@@ -64,7 +64,7 @@ def test_shipped_models_need_no_rewrite(tmp_path, pair, name):
     done = rewrite(tmp_path / "m", tmp_path / "again")
     assert done == {"softmax_as_exp": 0}
     left, right = pair
-    d0, c0 = OnnxStereo(STORE / name).predict_all(left, right)
+    d0, c0 = OnnxStereo(STORE / name, native=False).predict_all(left, right)
     d1, c1 = OnnxStereo(tmp_path / "again").predict_all(left, right)
     np.testing.assert_array_equal(d0, d1)
     np.testing.assert_array_equal(c0, c1)

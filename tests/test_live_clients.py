@@ -227,3 +227,25 @@ def test_page_in_headless_chromium(live_server, tmp_path):
                 (ROOT / target).with_suffix(".json").write_text(json.dumps({"model": name, "version": version}) + "\n")
         finally:
             browser.close()
+
+
+def test_clients_send_raw_frames_with_a_calibration(live_server, tmp_path):
+    """StereoClient(calibration=...) and dbstereo infer --calibration FILE: the service rectifies
+    the raw pair with it; depth needs no fx or baseline."""
+    from test_rig_corners import make_rig
+    from test_rigs import ROTATED
+
+    make_rig(tmp_path / "rig", with_calibration=False)
+    left, right = tmp_path / "rig/left00.png", tmp_path / "rig/right00.png"
+    with StereoClient(live_server, calibration=ROTATED.to_json()) as c:
+        npz = c.rectify(left, right)
+        assert npz["left"].shape == (480, 640) and npz["Q"].shape == (4, 4)
+        depth = c.depth(left, right)
+        assert depth.shape == (480, 640) and (depth > 0).mean() > 0.5
+    (tmp_path / "front.json").write_text(json.dumps(ROTATED.to_json()))
+    out = tmp_path / "d.npy"
+    r = subprocess.run([sys.executable, "-m", "service.cli", "infer", str(left), str(right), "-o", str(out),
+                        "--url", live_server, "--format", "npy", "--calibration", str(tmp_path / "front.json")],
+                       capture_output=True, text=True, timeout=120, cwd=ROOT)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert np.load(out).shape == (480, 640)

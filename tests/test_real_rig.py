@@ -1,0 +1,109 @@
+"""A real rig end to end (issue: camera rigs): OpenCV's stereo calibration sample (9x6 corners,
+640x480), calibrated here with OpenCV, served as a rig in each format; its raw pairs come back
+rectified (corner rows agree), with depth from the rig's own rectified camera."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import ROOT
+from fastapi.testclient import TestClient
+from test_rigs import write_ros_pair
+from test_service import assert_problem
+
+from dbstereo.calibration import calibrate_chessboard_pairs, find_corners
+from dbstereo.rig_corners import rig_pairs
+from service.app import create_app
+
+# The sample: the project's validation copy, or Debian's opencv-doc (.ci/run installs it).
+SOURCES = (ROOT.parent / "shared" / "realval" / "rig", Path("/usr/share/doc/opencv-doc/examples/data"))
+FOLDER = next((p for p in SOURCES if (p / "left01.jpg").exists() and (p / "right01.jpg").exists()), None)
+pytestmark = pytest.mark.skipif(FOLDER is None, reason="OpenCV's stereo sample is not installed (opencv-doc)")
+PATTERN = (9, 6)
+
+
+@pytest.fixture(scope="module")
+def sample():
+    pairs = [(pid, lp, rp) for pid, lp, rp in rig_pairs(FOLDER) if (FOLDER / f"left{pid}.jpg").exists()]
+    gray = [(cv2.imread(str(lp), cv2.IMREAD_GRAYSCALE), cv2.imread(str(rp), cv2.IMREAD_GRAYSCALE))
+            for _, lp, rp in pairs]
+    cal, rms = calibrate_chessboard_pairs(gray, PATTERN, 0.025)
+    assert rms < 1.0
+    return cal, [(lp.read_bytes(), rp.read_bytes()) for _, lp, rp in pairs[:3]]
+
+
+@pytest.fixture(scope="module")
+def client(settings_factory, sample, tmp_path_factory):
+    cal = sample[0]
+    root = tmp_path_factory.mktemp("real-rigs")
+    (root / "sample.json").write_text(json.dumps(cal.to_json()))
+    fs = cv2.FileStorage(str(root / "sample-opencv.yml"), cv2.FILE_STORAGE_WRITE)
+    for key, value in (("M1", cal.k_left), ("D1", cal.d_left[None]), ("M2", cal.k_right), ("D2", cal.d_right[None]),
+                       ("R", cal.rotation), ("T", cal.translation[:, None]),
+                       ("image_size", np.array([list(cal.image_size)], np.float64))):
+        fs.write(key, value)
+    fs.release()
+    write_ros_pair(root / "sample-ros", cal)
+    with TestClient(create_app(settings_factory(rigs_dir=root, warmup_shapes=["480x640"]))) as c:
+        yield c
+
+
+def _files(pair):
+    return {"left": ("l.jpg", pair[0], "image/jpeg"), "right": ("r.jpg", pair[1], "image/jpeg")}
+
+
+def test_rectified_corners_lie_on_the_same_rows(client, sample):
+    dys = []
+    for pair in sample[1]:
+        r = client.post("/v1/rectify", files=_files(pair), data={"rig": "sample"}, headers={"Accept": "application/x-npz"})
+        assert r.status_code == 200, r.text
+        npz = np.load(io.BytesIO(r.content))
+        cl, cr = find_corners(npz["left"], PATTERN), find_corners(npz["right"], PATTERN)
+        assert cl is not None and cr is not None
+        if np.abs(cl[:, 1] - cr[::-1, 1]).mean() < np.abs(cl[:, 1] - cr[:, 1]).mean():
+            cr = cr[::-1]
+        dys.append(np.abs(cl[:, 1] - cr[:, 1]))
+        # Q's baseline is |T| (in the calibration's units, metres here).
+        assert abs(1.0 / abs(npz["Q"][3, 2]) - np.linalg.norm(sample[0].translation)) < 1e-6
+    assert np.median(np.concatenate(dys)) <= 0.5
+
+
+def test_depth_is_q_applied_to_the_disparity(client, sample):
+    pair = sample[1][0]
+    d = client.post("/v1/disparity", files=_files(pair), data={"rig": "sample", "format": "npy"})
+    z = client.post("/v1/depth", files=_files(pair), data={"rig": "sample", "format": "npy"})
+    assert d.status_code == z.status_code == 200, (d.text, z.text)
+    assert "rectify;dur=" in z.headers["server-timing"] and z.headers["x-rig"] == "sample"
+    disp, depth = np.load(io.BytesIO(d.content)), np.load(io.BytesIO(z.content))
+    q = np.array(client.get("/v1/rigs/sample").json()["rectified"]["Q"])
+    ok = (disp > 1) & (depth > 0)
+    assert ok.mean() > 0.5
+    # Q (x, y, d, 1) -> (X, Y, Z, W): Z / W = Q[2, 3] / (Q[3, 2] d + Q[3, 3]).
+    z_q = q[2, 3] / (q[3, 2] * disp[ok] + q[3, 3])
+    np.testing.assert_allclose(depth[ok], z_q, rtol=1e-4)
+    pc = client.post("/v1/pointcloud", files=_files(pair), data={"rig": "sample-ros", "stride": "8"})
+    assert pc.status_code == 200 and int(pc.headers["x-point-count"]) > 100
+
+
+def test_every_form_gives_the_same_rectification(client):
+    got = {name: client.get(f"/v1/rigs/{name}").json()["rectified"] for name in ("sample", "sample-opencv", "sample-ros")}
+    for name in ("sample-opencv", "sample-ros"):
+        for key in ("P1", "P2", "Q"):
+            np.testing.assert_allclose(got[name][key], got["sample"][key], rtol=1e-4, atol=1e-4, err_msg=f"{name} {key}")
+
+
+@pytest.mark.parametrize("change,slug", [
+    (lambda c: {k: v for k, v in c.items() if k != "T"}, "invalid-calibration"),                 # a missing key
+    (lambda c: {**c, "T": [float("nan"), 0.0, 0.0]}, "invalid-calibration"),                     # non-finite
+    (lambda c: {**c, "left": {**c["left"], "K": [[-500, 0, 320], [0, 500, 240], [0, 0, 1]]}}, "invalid-calibration"),
+    (lambda c: {**c, "R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, "invalid-calibration"),         # not a rotation
+    (lambda c: {**c, "image_size": [320, 240]}, "calibration-mismatch"),
+])
+def test_bad_calibrations_are_422(client, sample, change, slug):
+    body = json.dumps(change(sample[0].to_json()))
+    assert_problem(client.post("/v1/disparity", files=_files(sample[1][0]), data={"calibration": body}), 422, slug)
