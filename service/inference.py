@@ -18,7 +18,7 @@ from dbstereo.calibration import Rectification, StereoCalibration
 from .batcher import DeadlineExceeded, Job, MicroBatcher, QueueFull, ShuttingDown
 from .engine import Engine
 from .model_store import LoadedModel
-from .pipeline import Plan, Prepared, plan_arrays, plan_pair, prepare, prepare_arrays, restore
+from .pipeline import Plan, Prepared, plan_arrays, plan_pair, prepare, prepare_arrays, rectify_pair, restore
 from .problems import Problem
 from .settings import Settings
 
@@ -94,7 +94,8 @@ async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settin
 
 
 async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, model: LoadedModel,
-                       engine: Engine, settings: Settings, timeout_ms: str | None = None) -> InferenceResult:
+                       engine: Engine, settings: Settings, timeout_ms: str | None = None,
+                       calibration: StereoCalibration | None = None) -> InferenceResult:
     """A decoded pair ((H, W) or (H, W, 3) uint8), as the Open Inference Protocol sends it, for a
     model the caller resolved (``resolve_model``) before reading the body, and sizes it checked
     before building the arrays (oip.parse_request)."""
@@ -104,8 +105,20 @@ async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, mo
     m = model.manifest
     plan = plan_arrays(left, right, divisor=m.divisor, max_side=None, scale=None,
                        max_work_pixels=settings.max_work_pixels)
-    return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare_arrays(
-        left, right, plan, divisor=m.divisor, value_range=m.value_range))
+    if calibration is None:
+        return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare_arrays(
+            left, right, plan, divisor=m.divisor, value_range=m.value_range))
+    cal = calibration
+
+    def rectified() -> Prepared:
+        t0 = time.perf_counter()
+        rl, rr, rect = rectify_pair(left, right, lambda: engine.rigs.cache.get(cal))
+        rectify_s = time.perf_counter() - t0
+        prep = prepare_arrays(rl, rr, plan, divisor=m.divisor, value_range=m.value_range)
+        prep.rectify_s, prep.rectification = rectify_s, rect
+        return prep
+
+    return await run_planned(request, engine, model, plan, deadline, started, rectified)
 
 
 async def run_planned(request: Request, engine: Engine, model: LoadedModel, plan: Plan, deadline: float,

@@ -30,6 +30,9 @@ class InferRequest:
     right: np.ndarray
     outputs: list[str]  # names, in the order asked
     binary: dict[str, bool] = field(default_factory=dict)  # output name -> raw bytes in the answer
+    # parameters.calibration: a rig's calibration (the /v1 field's JSON, as text or an object): the
+    # raw pair is rectified first, as with /v1's ``calibration``.
+    calibration: str | None = None
 
 
 def _json(body: bytes, header_length: str | None) -> tuple[dict, bytes]:
@@ -117,7 +120,15 @@ def parse_request(body: bytes, header_length: str | None, available_outputs: lis
     if offset != len(rest):
         raise ProtocolError(f"{len(rest) - offset} binary bytes after the last declared tensor")
 
-    default_binary = bool((doc.get("parameters") or {}).get("binary_data_output", False))
+    params = doc.get("parameters") or {}
+    if not isinstance(params, dict):
+        raise ProtocolError("parameters must be an object")
+    calibration = params.get("calibration")
+    if calibration is not None and not isinstance(calibration, (str, dict)):
+        raise ProtocolError("parameters.calibration must be the calibration's JSON, as an object or a string")
+    if isinstance(calibration, dict):
+        calibration = json.dumps(calibration)
+    default_binary = bool(params.get("binary_data_output", False))
     requested = doc.get("outputs")
     if requested is None:
         outputs, binary = list(available_outputs), {n: default_binary for n in available_outputs}
@@ -132,7 +143,8 @@ def parse_request(body: bytes, header_length: str | None, available_outputs: lis
             outputs.append(name)
             binary[name] = bool((o.get("parameters") or {}).get("binary_data", default_binary))
     rid = doc.get("id")
-    return InferRequest(rid if isinstance(rid, str) else None, arrays["left"], arrays["right"], outputs, binary)
+    return InferRequest(rid if isinstance(rid, str) else None, arrays["left"], arrays["right"], outputs, binary,
+                        calibration)
 
 
 def write_response(req: InferRequest, model: str, version: str, tensors: dict[str, np.ndarray]

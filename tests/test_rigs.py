@@ -146,3 +146,23 @@ def test_depth_with_a_rig_takes_no_camera_numbers(rig_client, board_pair):
     r = rig_client.post("/v1/depth", files=files(board_pair), data={"rig": "front", "fx": "500", "baseline": "0.1"})
     assert_problem(r, 422, "invalid-parameter")
     assert_problem(rig_client.post("/v1/depth", files=files(board_pair)), 422, "missing-field")
+
+
+def test_open_inference_protocol_takes_a_calibration(rig_client, board_pair):
+    """What the page sends: binary tensors of a raw pair and parameters.calibration."""
+    left = cv2.cvtColor(cv2.imdecode(np.frombuffer(board_pair[0], np.uint8), cv2.IMREAD_GRAYSCALE), cv2.COLOR_GRAY2RGB)
+    right = cv2.cvtColor(cv2.imdecode(np.frombuffer(board_pair[1], np.uint8), cv2.IMREAD_GRAYSCALE), cv2.COLOR_GRAY2RGB)
+    header = json.dumps({"inputs": [{"name": n, "shape": [H, W, 3], "datatype": "UINT8",
+                                     "parameters": {"binary_data_size": a.nbytes}} for n, a in (("left", left),
+                                                                                                 ("right", right))],
+                         "outputs": [{"name": "disparity"}],
+                         "parameters": {"calibration": ROTATED.to_json()}}).encode()
+    r = rig_client.post("/v2/models/dbstereo-tiny/infer", content=header + left.tobytes() + right.tobytes(),
+                        headers={"Inference-Header-Content-Length": str(len(header)),
+                                 "Content-Type": "application/octet-stream"})
+    assert r.status_code == 200, r.text
+    assert r.headers["x-calibration"] == ROTATED.digest and "rectify;dur=" in r.headers["server-timing"]
+    bad = header.replace(b'"parameters": {"calibration"', b'"parameters": {"calibration": 5, "x"')
+    r = rig_client.post("/v2/models/dbstereo-tiny/infer", content=bad + left.tobytes() + right.tobytes(),
+                        headers={"Inference-Header-Content-Length": str(len(bad))})
+    assert r.status_code == 400 and "calibration" in r.json()["error"]

@@ -74,7 +74,9 @@ async def oip_infer(name: str, request: Request, engine: EngineDep, settings: Se
         req = await loop.run_in_executor(engine.codec_pool, lambda: parse_request(
             body, request.headers.get(HEADER_LENGTH), model.manifest.output_names,
             max_pixels=settings.max_pixels, max_side=settings.max_side_limit))
-        result = await infer_arrays(request, req.left, req.right, model, engine, settings, timeout_ms)
+        found = engine.rigs.resolve(None, req.calibration)
+        cal, cal_headers = found if found is not None else (None, {})
+        result = await infer_arrays(request, req.left, req.right, model, engine, settings, timeout_ms, calibration=cal)
     except ProtocolError as e:
         request.state.problem = "invalid-parameter"
         return error(400, str(e))
@@ -88,4 +90,4 @@ async def oip_infer(name: str, request: Request, engine: EngineDep, settings: Se
     content, headers, media = await asyncio.get_running_loop().run_in_executor(
         engine.codec_pool, lambda: write_response(req, result.model.name, result.model.manifest.version, tensors))
     return Response(content, media_type=media,
-                    headers={**headers, **response_headers(result, time.perf_counter() - t0, {})})
+                    headers={**headers, **response_headers(result, time.perf_counter() - t0, cal_headers)})
