@@ -10,10 +10,33 @@ import time
 import httpx
 import pytest
 from conftest import png_bytes, stereo_pair
-from test_hardening import server  # noqa: F401 - the fixture
+from test_process import free_port, wait_ready
 from test_service import assert_problem
 
 from bench.hostile import read_until_closed
+
+
+@pytest.fixture(scope="module")
+def capped_port(model_store):
+    """One real ``dbstereo serve`` for the module, its body cap at CAP (a start costs seconds)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    port = free_port()
+    env = {**os.environ, "DBSTEREO_PORT": str(port), "DBSTEREO_HOST": "127.0.0.1",
+           "DBSTEREO_MODEL_STORE": str(model_store), "DBSTEREO_WARMUP_SHAPES": '["64x96"]',
+           "DBSTEREO_MAX_BODY_BYTES": str(CAP)}
+    proc = subprocess.Popen([str(Path(sys.executable).parent / "dbstereo"), "serve"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.STDOUT, text=True)
+    try:
+        wait_ready(port, proc)
+        yield port
+    finally:
+        proc.kill()
+        proc.wait()
+
 
 BODY_ROUTES = ["/v1/disparity", "/v1/depth", "/v1/pointcloud", "/v1/rectify-not-yet", "/v2/models/dbstereo-tiny/infer"]
 CAP = 1_000_000
@@ -30,8 +53,8 @@ def _status(reply: bytes) -> int:
 
 
 @pytest.mark.parametrize("path", BODY_ROUTES)
-def test_an_oversized_content_length_is_413_before_any_byte_is_read(server, path):  # noqa: F811
-    port, _ = server(DBSTEREO_MAX_BODY_BYTES=str(CAP))
+def test_an_oversized_content_length_is_413_before_any_byte_is_read(capped_port, path):
+    port = capped_port
     ctype = "application/json" if path.startswith("/v2/") else "multipart/form-data; boundary=x"
     t0 = time.monotonic()
     reply, _ = read_until_closed(port, _head(path, str(50 * 1024**3), ctype), 5.0)  # claims 50 GB, sends none
@@ -41,8 +64,8 @@ def test_an_oversized_content_length_is_413_before_any_byte_is_read(server, path
 
 
 @pytest.mark.parametrize("path", BODY_ROUTES)
-def test_a_chunked_body_is_counted_as_it_streams(server, path):  # noqa: F811
-    port, _ = server(DBSTEREO_MAX_BODY_BYTES=str(CAP))
+def test_a_chunked_body_is_counted_as_it_streams(capped_port, path):
+    port = capped_port
     ctype = "application/json" if path.startswith("/v2/") else "multipart/form-data; boundary=x"
     chunk = b"x" * 65536
     sent = 0
@@ -67,8 +90,8 @@ def test_a_chunked_body_is_counted_as_it_streams(server, path):  # noqa: F811
     assert _status(reply) == 413 and b"/problems/payload-too-large" in reply, reply[:300]
 
 
-def test_metrics_count_every_body_route(server):  # noqa: F811
-    port, _ = server()
+def test_metrics_count_every_body_route(capped_port):
+    port = capped_port
     url = f"http://127.0.0.1:{port}"
     httpx.post(f"{url}/v2/models/dbstereo-tiny/infer", content=b"{}", headers={"Content-Type": "application/json"})
     left, right = stereo_pair(64, 96)
