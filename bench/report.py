@@ -112,6 +112,11 @@ def accuracy_section() -> list[str]:
     return out
 
 
+def _targets(targets: dict[str, bool]) -> str:
+    """A bench's targets line: each target and whether the recorded run holds it."""
+    return "Targets: " + ", ".join(f"{k} {'holds' if v else 'MISSED'}" for k, v in targets.items()) + "."
+
+
 def _result(name: str) -> dict | None:
     """What ``python -m bench.NAME --record`` wrote (bench/results/NAME.json), None before it ran."""
     path = ROOT / "bench/results" / f"{name}.json"
@@ -200,7 +205,7 @@ def service_section() -> list[str]:
                    f"{up(lv['p95_ms'], 1)} | {up(lv['p99_ms'], 1)} | {down(lv['throughput_rps'], 2)} | "
                    f"{up(lv['p50_over_raw_plus_codec'], 2)} | {down(lv['throughput_over_raw'], 2)} | "
                    f"{up(lv['p99_over_p50'], 2)} |")
-    out += ["", "Targets: " + ", ".join(f"{k} {'holds' if v else 'MISSED'}" for k, v in d["targets"].items()) + "."]
+    out += ["", _targets(d["targets"])]
     return out + [""]
 
 
@@ -220,7 +225,7 @@ def peers_section() -> list[str]:
         o, b = lv["ours"], lv["bentoml"]
         out.append(f"| {lv['concurrency']} | {down(o['throughput_rps'], 2)} | {up(b['throughput_rps'], 2)} | "
                    f"{down(lv['throughput_ratio'], 2)} | {up(o['p99_ms'], 1)} | {down(b['p99_ms'], 1)} |")
-    out += ["", "Targets: " + ", ".join(f"{k} {'holds' if v else 'MISSED'}" for k, v in d["targets"].items()) + "."]
+    out += ["", _targets(d["targets"])]
     return out + [""]
 
 
@@ -234,8 +239,7 @@ def soak_section() -> list[str]:
             f"/v1/pointcloud in turn. Answers {codes}; p50 {up(d['latency']['p50_ms'], 0)} ms, p99 "
             f"{up(d['latency']['p99_ms'], 0)} ms. Server RSS {up(d['rss_mb_after_warmup'], 0)} MB after warm-up, "
             f"{up(d['rss_mb_last'], 0)} MB at the end ({up(100 * d['rss_growth'], 1)} %), at most "
-            f"{up(d['rss_mb_max'], 0)} MB. Targets: " + ", ".join(
-                f"{k} {'holds' if v else 'MISSED'}" for k, v in d["targets"].items()) + ".", ""]
+            f"{up(d['rss_mb_max'], 0)} MB. " + _targets(d["targets"]), ""]
 
 
 def quantization_section() -> list[str]:

@@ -198,16 +198,34 @@ def kernels() -> dict:
 
 
     @fjit
-    def pixel_cost_row(nl_row, res, w, cap_i, cap_g, gw, pixrow):
-        """The per-pixel cost of one row from its residual ``res`` (length w + 1, res[w] = 0)."""
+    def shifted_row(drow, dx, out):
+        """out[x] = drow[x + dx], edge-replicated."""
+        w = drow.shape[0]
+        for x in range(w):
+            out[x] = drow[min(max(x + dx, 0), w - 1)]
+
+    @fjit
+    def pool_residual_row(res, w, pixrow, pooled_row):
+        """One row's per-pixel cost from its residual ``res`` (length w + 1, res[w] = 0): the
+        capped intensity term plus the capped forward difference (no gradient term in the last
+        column), added pairwise into its row of the 2x2-pooled grid."""
+        scale = np.float32(1.0 - GRADIENT_WEIGHT)
+        cap_i, cap_g = scale * np.float32(MAX_INTENSITY), scale * np.float32(MAX_GRADIENT)
+        gw = np.float32(GRADIENT_WEIGHT / (1.0 - GRADIENT_WEIGHT))
         for x in range(w - 1):
             pixrow[x] = min(abs(res[x]), cap_i) + min(abs(res[x + 1] - res[x]), cap_g) * gw
         pixrow[w - 1] = min(abs(res[w - 1]), cap_i)
+        for i in range(w // 2):
+            pooled_row[i] += pixrow[2 * i] + pixrow[2 * i + 1]
 
     @fjit
-    def pool_row(pixrow, pooled_row, ww):
-        for i in range(ww):
-            pooled_row[i] += pixrow[2 * i] + pixrow[2 * i + 1]
+    def filter_pooled(pooled, small, mean_i, inv_var, n):
+        """The pooled sums made means (2x2), then the guided filter's output on that grid."""
+        hh, ww = pooled.shape
+        for y in range(hh):
+            for x in range(ww):
+                pooled[y, x] = pooled[y, x] * np.float32(0.25)
+        return guided_small(pooled, small, mean_i, inv_var, n)
 
     @fjit
     def plane_cost_prop(nl, nrp, disp, dx, dy, small, mean_i, inv_var, n):
@@ -215,19 +233,13 @@ def kernels() -> dict:
         the disparity at (y + dy, x + dx) (edge-replicated): right row sampled at x - d,
         linearly, zero outside (the graph's two-tap gather into a zero-bordered row)."""
         h, w = nl.shape
-        hh, ww = h // 2, w // 2
-        scale = np.float32(1.0 - GRADIENT_WEIGHT)
-        cap_i, cap_g = scale * np.float32(MAX_INTENSITY), scale * np.float32(MAX_GRADIENT)
-        gw = np.float32(GRADIENT_WEIGHT / (1.0 - GRADIENT_WEIGHT))
-        pooled = np.zeros((hh, ww), np.float32)
+        pooled = np.zeros((h // 2, w // 2), np.float32)
         res = np.zeros(w + 1, np.float32)
         pixrow = np.empty(w, np.float32)
         hyp = np.empty(w, np.float32)
         for y in range(h):
             row, lrow = nrp[y], nl[y]  # row: the right row with two zero columns on each side
-            drow = disp[min(max(y + dy, 0), h - 1)]
-            for x in range(w):
-                hyp[x] = drow[min(max(x + dx, 0), w - 1)]
+            shifted_row(disp[min(max(y + dy, 0), h - 1)], dx, hyp)
             for x in range(w):
                 pos = np.float32(x + 2) - hyp[x]
                 fb = np.floor(pos)
@@ -235,22 +247,14 @@ def kernels() -> dict:
                 i = min(max(np.int64(fb), 0), w + 2)
                 v0 = row[i]
                 res[x] = lrow[x] - (v0 + frac * (row[i + 1] - v0))
-            pixel_cost_row(lrow, res, w, cap_i, cap_g, gw, pixrow)
-            pool_row(pixrow, pooled[y // 2], ww)
-        for y in range(hh):
-            for x in range(ww):
-                pooled[y, x] = pooled[y, x] * np.float32(0.25)
-        return guided_small(pooled, small, mean_i, inv_var, n)
+            pool_residual_row(res, w, pixrow, pooled[y // 2])
+        return filter_pooled(pooled, small, mean_i, inv_var, n)
 
     @fjit
     def plane_cost_offset(nl, nrp, disp, o, small, mean_i, inv_var, n):
         """The same for the search's plane d + o: every offset shares the fraction of x - d."""
         h, w = nl.shape
-        hh, ww = h // 2, w // 2
-        scale = np.float32(1.0 - GRADIENT_WEIGHT)
-        cap_i, cap_g = scale * np.float32(MAX_INTENSITY), scale * np.float32(MAX_GRADIENT)
-        gw = np.float32(GRADIENT_WEIGHT / (1.0 - GRADIENT_WEIGHT))
-        pooled = np.zeros((hh, ww), np.float32)
+        pooled = np.zeros((h // 2, w // 2), np.float32)
         res = np.zeros(w + 1, np.float32)
         pixrow = np.empty(w, np.float32)
         one = np.float32(1.0)
@@ -262,12 +266,8 @@ def kernels() -> dict:
                 frac = pos - fb
                 c0 = min(max(np.int64(fb) - o + 2, 0), w + 2)  # a clamped index lands on a zero column
                 res[x] = lrow[x] - (row[c0] * (one - frac) + row[c0 + 1] * frac)
-            pixel_cost_row(lrow, res, w, cap_i, cap_g, gw, pixrow)
-            pool_row(pixrow, pooled[y // 2], ww)
-        for y in range(hh):
-            for x in range(ww):
-                pooled[y, x] = pooled[y, x] * np.float32(0.25)
-        return guided_small(pooled, small, mean_i, inv_var, n)
+            pool_residual_row(res, w, pixrow, pooled[y // 2])
+        return filter_pooled(pooled, small, mean_i, inv_var, n)
 
     @njit
     def upsample_table(n_out, n_in):
@@ -299,13 +299,6 @@ def kernels() -> dict:
         for i in range(ww - 1):
             out[2 * i + 1] = vrow[i] * b + vrow[i + 1] * a
         out[2 * ww - 1] = vrow[ww - 1]
-
-    @fjit
-    def shifted_row(drow, dx, out):
-        """out[x] = drow[x + dx], edge-replicated."""
-        w = drow.shape[0]
-        for x in range(w):
-            out[x] = drow[min(max(x + dx, 0), w - 1)]
 
     @fjit
     def capped(jump, cap, prior_cap):
@@ -380,8 +373,7 @@ def kernels() -> dict:
                     out[y, x] = disp[y, x]
         return out
 
-    _KERNELS.update(box_mean=box_mean, contrast_normalize=contrast_normalize, propagate=propagate, search=search,
-                    plane_cost_prop=plane_cost_prop, guided_small=guided_small)
+    _KERNELS.update(box_mean=box_mean, contrast_normalize=contrast_normalize, propagate=propagate, search=search)
     return _KERNELS
 
 
