@@ -18,7 +18,17 @@ from dbstereo.calibration import Rectification, StereoCalibration
 from .batcher import DeadlineExceeded, Job, MicroBatcher, QueueFull, ShuttingDown
 from .engine import Engine
 from .model_store import LoadedModel
-from .pipeline import Plan, Prepared, plan_arrays, plan_pair, prepare, prepare_arrays, rectify_pair, restore
+from .pipeline import (
+    Plan,
+    Prepared,
+    check_calibration_size,
+    plan_arrays,
+    plan_pair,
+    prepare,
+    prepare_arrays,
+    rectify_pair,
+    restore,
+)
 from .problems import Problem
 from .settings import Settings
 
@@ -83,9 +93,8 @@ async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settin
     if pair.check_size is not None:
         pair.check_size(plan.size)
     cal = pair.calibration
-    if cal is not None and (plan.size[1], plan.size[0]) != cal.image_size:  # from the headers, before decoding
-        raise Problem("calibration-mismatch", f"the images are {plan.size[1]}x{plan.size[0]}; the calibration is "
-                                              f"for {cal.image_size[0]}x{cal.image_size[1]} (width x height)")
+    if cal is not None:  # from the headers, before decoding
+        check_calibration_size(plan.size, cal.image_size)
     rectifier = (lambda: engine.rigs.cache.get(cal)) if cal is not None else None
     return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare(
         left_bytes, right_bytes, plan, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,

@@ -90,14 +90,19 @@ def decode_pair(left_bytes: bytes, right_bytes: bytes, *, max_pixels: int, max_s
             decode_image(right_bytes, "right", max_pixels, max_side_limit, max_jpeg_scans))
 
 
+def check_calibration_size(hw: tuple[int, int], image_size: tuple[int, int]) -> None:
+    """Images (h, w) must be the calibration's size (width, height); else 422 calibration-mismatch."""
+    h, w = hw
+    if (w, h) != tuple(image_size):
+        raise Problem("calibration-mismatch", f"the images are {w}x{h}; the calibration is for "
+                                              f"{image_size[0]}x{image_size[1]} (width x height)")
+
+
 def rectify_pair(left: np.ndarray, right: np.ndarray, rectifier: Callable[[], Rectification]
                  ) -> tuple[np.ndarray, np.ndarray, Rectification]:
     """Both views in the rig's rectified frame (same size); the images must be the calibration's size."""
     rect = rectifier()
-    h, w = left.shape[:2]
-    if (w, h) != rect.size:
-        raise Problem("calibration-mismatch", f"the images are {w}x{h}; the calibration is for "
-                                              f"{rect.size[0]}x{rect.size[1]} (width x height)")
+    check_calibration_size(left.shape[:2], rect.size)
     rl, rr = rect.rectify(left, right)
     return rl, rr, rect
 

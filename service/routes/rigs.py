@@ -15,7 +15,7 @@ from fastapi.responses import Response
 from ..contract import reject_unknown_fields
 from ..deps import EngineDep, SettingsDep
 from ..outputs import encode_npz
-from ..pipeline import decode_pair, plan_pair, rectify_pair
+from ..pipeline import check_calibration_size, decode_pair, plan_pair, rectify_pair
 from ..problems import Problem
 from ..schema import BINARY, PROBLEM
 from .inference import CalibrationField, RigField
@@ -76,9 +76,7 @@ async def rectify(request: Request, engine: EngineDep, settings: SettingsDep,
     lb, rb = await left.read(), await right.read()
     plan = plan_pair(lb, rb, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit, divisor=1,
                      max_side=None, scale=None, max_work_pixels=1 << 62)
-    if (plan.size[1], plan.size[0]) != cal.image_size:
-        raise Problem("calibration-mismatch", f"the images are {plan.size[1]}x{plan.size[0]}; the calibration is "
-                                              f"for {cal.image_size[0]}x{cal.image_size[1]} (width x height)")
+    check_calibration_size(plan.size, cal.image_size)  # from the headers, before decoding
 
     def work() -> tuple[bytes, float, float]:
         t1 = time.perf_counter()
