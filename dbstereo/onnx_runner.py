@@ -148,13 +148,9 @@ def native_stage_for(manifest: Manifest, providers: list | None):
     first = first[0] if isinstance(first, tuple) else first
     if manifest.stage_graph is None or first != "CPUExecutionProvider":
         return None
-    from .runtime.guided_stage import GuidedStage, StageSettings, supports
+    from .runtime.guided_stage import GuidedStage, StageSettings, available, supports
 
-    if manifest.stage_graph.get("stage") != "guided" or not supports(manifest.config):
-        return None
-    try:
-        import numba  # noqa: F401
-    except ImportError:
+    if manifest.stage_graph.get("stage") != "guided" or not supports(manifest.config) or not available():
         return None
     return GuidedStage(StageSettings.from_config(manifest.config))
 

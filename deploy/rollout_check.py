@@ -113,6 +113,14 @@ def wait_ready(port: int, timeout: float = 300) -> float:
         except httpx.HTTPError:
             pass
         time.sleep(0.25)
+    # Say why: the replica's own log (less the probes), where a model that failed to load says so.
+    name = next(n for n, p in REPLICAS.items() if p == port)
+    try:
+        logs = sh("docker", "logs", "--tail", "400", container(name), quiet=True)
+        lines = [ln for ln in (logs.stdout + logs.stderr).splitlines() if "/readyz" not in ln and "/healthz" not in ln]
+        print(f"--- {name} log (probes left out) ---", *lines[-40:], sep="\n", file=sys.stderr)
+    except Exception as exc:  # noqa: BLE001 - the timeout below is the error; the log is a courtesy
+        print(f"(no log from {name}: {exc})", file=sys.stderr)
     raise RuntimeError(f"replica on :{port} not ready after {timeout} s")
 
 

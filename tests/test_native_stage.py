@@ -55,3 +55,22 @@ def test_the_runtime_chooses_native_on_cpu_and_the_graph_on_gpu_providers():
 def test_the_service_says_where_the_stage_runs(client):
     models = {m["name"]: m for m in client.get("/v1/models").json()["models"]}
     assert models["dbstereo-tiny"]["stage"] == "native"
+
+
+def test_kernel_cache_goes_to_the_writable_directory_even_if_numba_was_imported_first(tmp_path):
+    """In the read-only container only $TMPDIR is writable: numba's default cache places (next to
+    the source, $HOME) fail there with "no locator available". numba reads NUMBA_CACHE_DIR once, at
+    its first import, so the stage must point it at the cache itself, whoever imported numba first."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"} | {"TMPDIR": str(tmp_path)}
+    code = ("import numba\n"
+            "from dbstereo.manifest import Manifest\n"
+            "from dbstereo.onnx_runner import native_stage_for\n"
+            f"assert native_stage_for(Manifest.read({str(SHIPPED[0] / 'model.json')!r}), None) is not None\n"
+            "print(numba.config.CACHE_DIR)\n")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == str(tmp_path / "dbstereo-numba")

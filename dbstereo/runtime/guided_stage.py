@@ -51,10 +51,29 @@ def supports(cfg: dict) -> bool:
 
 
 def _numba():
-    os.environ.setdefault("NUMBA_CACHE_DIR", os.path.join(os.environ.get("TMPDIR", "/tmp"), "dbstereo-numba"))
+    """numba, its kernel cache pointed at NUMBA_CACHE_DIR (default $TMPDIR/dbstereo-numba).
+
+    The cache directory must be set here, not only in the environment: numba reads the variable
+    once, when it is first imported, and whoever imported it first (a probe, a test) would leave
+    it unset. Unset, numba caches next to the source or under $HOME, and in the read-only
+    container neither is writable: every kernel then fails to compile ("no locator available").
+    """
+    cache = os.environ.setdefault("NUMBA_CACHE_DIR",
+                                  os.path.join(os.environ.get("TMPDIR", "/tmp"), "dbstereo-numba"))
     import numba
 
+    if numba.config.CACHE_DIR != cache:
+        numba.config.CACHE_DIR = cache
     return numba
+
+
+def available() -> bool:
+    """Whether numba is installed (the native stage can run)."""
+    try:
+        _numba()
+    except ImportError:
+        return False
+    return True
 
 
 _KERNELS: dict = {}
