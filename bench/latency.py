@@ -109,11 +109,13 @@ def main() -> None:
     for _, other in others:
         if other.manifest.name not in shipped:
             raise SystemExit(f"--compare: no shipped model named {other.manifest.name!r} in {store}")
-    # Where a shipped model runs its stage natively: its stage-free graph alone (the network) and
-    # its full graph (the stage inside onnxruntime) in the same loop, so the stage's cost each way
-    # is a difference of medians from one run.
-    native = {name: (OnnxStereo(store / name, intra_threads=args.threads, native=False),
-                     open_verified(store / name, intra_threads=args.threads, bare=True))
+    # Where a shipped model runs its stage natively: its stage-free graph alone (the network), its
+    # full graph (the stage inside onnxruntime) and one pass with the native stage (no wide-range
+    # pass) in the same loop, so the stage's cost each way and the wide-range pass's cost are
+    # differences of medians from one run.
+    native = {name: (OnnxStereo(store / name, intra_threads=args.threads, native=False, wide_range=False),
+                     open_verified(store / name, intra_threads=args.threads, bare=True),
+                     OnnxStereo(store / name, intra_threads=args.threads, wide_range=False))
               for name, r in shipped.items() if r.implementation == "native"}
     predict = lambda r: (lambda: r.predict(left, right))  # noqa: E731
 
@@ -124,7 +126,7 @@ def main() -> None:
 
     fns = [lambda: sgbm_disparity(left, right, 192)] + [predict(r) for r in shipped.values()] + \
         [predict(r) for r in staged.values()] + [predict(r) for _, r in others] + \
-        [f for full, b in native.values() for f in (predict(full), bare(b))]
+        [f for full, b, one in native.values() for f in (predict(full), bare(b), predict(one))]
     times = iter(interleaved(fns, args.repeats))
     stat = lambda t: {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000)}  # noqa: E731
     rows = {"opencv-sgbm-3way": {"median_ms": float(np.median(next(times)) * 1000)}}
@@ -140,11 +142,12 @@ def main() -> None:
             "median_ms": theirs, "shipped_median_ms": mine, "shipped_over_other": mine / theirs}
     runtime = {}
     for name in native:
-        graph_ms, bare_ms = float(np.median(next(times)) * 1000), float(np.median(next(times)) * 1000)
+        graph_ms, bare_ms, one_ms = (float(np.median(next(times)) * 1000) for _ in range(3))
         shipped_ms = rows[name]["median_ms"]
-        runtime[name] = {"native_ms": shipped_ms, "graph_ms": graph_ms, "bare_network_ms": bare_ms,
-                         "native_stage_ms": shipped_ms - bare_ms, "graph_stage_ms": graph_ms - bare_ms,
-                         "native_stage_over_bare": (shipped_ms - bare_ms) / bare_ms}
+        runtime[name] = {"native_ms": one_ms, "graph_ms": graph_ms, "bare_network_ms": bare_ms,
+                         "native_stage_ms": one_ms - bare_ms, "graph_stage_ms": graph_ms - bare_ms,
+                         "native_stage_over_bare": (one_ms - bare_ms) / bare_ms,
+                         "shipped_ms": shipped_ms, "wide_range_ms": shipped_ms - one_ms}
     del shipped, staged, others, native
     for name in rows:
         if name != "opencv-sgbm-3way":
@@ -162,7 +165,8 @@ def main() -> None:
         print(f"{name:<22}{r['median_ms']:>9.1f}{r['median_ms'] / base:>9.2f}  (stage ablation {r['config']})")
     for name, r in runtime.items():
         print(f"{name}: network alone {r['bare_network_ms']:.1f} ms; stage native {r['native_stage_ms']:.1f} ms "
-              f"({r['native_stage_over_bare']:.2f}x the network), in the graph {r['graph_stage_ms']:.1f} ms")
+              f"({r['native_stage_over_bare']:.2f}x the network), in the graph {r['graph_stage_ms']:.1f} ms; "
+              f"one pass {r['native_ms']:.1f} ms, the wide-range pass {r['wide_range_ms']:.1f} ms more")
     for name, r in compare.items():
         print(f"{name}: {r['median_ms']:.1f} ms against the shipped {r['shipped_version']}'s "
               f"{r['shipped_median_ms']:.1f} (ratio {r['shipped_over_other']:.3f})")

@@ -172,11 +172,13 @@ def latency_section() -> list[str]:
         out += ["", "The full-resolution stage, native (numba, after the stage-free graph: what runs on CPU) and "
                     "inside the full graph (onnxruntime: what runs on GPU providers), in the same run:", "",
                 "| model | network alone ms | + native stage ms | stage native ms | x the network | "
-                "full graph ms | stage in the graph ms |", "| --- | --- | --- | --- | --- | --- | --- |"]
+                "full graph ms | stage in the graph ms | + wide-range pass ms (shipped) |",
+                "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for name, r in runtime.items():
+            wide = f"{up(r['shipped_ms'], 1)} (+{up(r['wide_range_ms'], 1)})" if "wide_range_ms" in r else "-"
             out.append(f"| {name} | {down(r['bare_network_ms'], 1)} | {up(r['native_ms'], 1)} | "
                        f"{up(r['native_stage_ms'], 1)} | {up(r['native_stage_over_bare'], 2)} | "
-                       f"{up(r['graph_ms'], 1)} | {up(r['graph_stage_ms'], 1)} |")
+                       f"{up(r['graph_ms'], 1)} | {up(r['graph_stage_ms'], 1)} | {wide} |")
     compare = d.get("compare") or {}
     if compare:
         out += ["", "Against other graphs of the same model, in the same run (`--compare`, raw `session.run`):", "",

@@ -78,6 +78,10 @@ def _cmd_export(args: argparse.Namespace) -> int:
     manifest = build_manifest(model, onnx_path, name, args.version, training=training, metrics=card.get("metrics", {}))
     if has_native_stage(model):
         manifest.stage_graph = export_stage_graph(model, out)
+    if args.wide_range:
+        from .runtime.wide_range import WideRange
+
+        manifest.wide_range = WideRange.for_max_disparity(manifest.max_disparity).to_manifest()
     manifest.write(out / "model.json")
     if args.checkpoint:  # the shipped folder carries its PyTorch weights (export --from-store, train --init)
         from .training.store_weights import save_store_weights
@@ -105,9 +109,24 @@ def _export_from_store(args: argparse.Namespace) -> int:
                               training=shipped.training, metrics=shipped.metrics)
     if has_native_stage(model):
         manifest.stage_graph = export_stage_graph(model, out)
+    manifest.wide_range = shipped.wide_range
     manifest.write(out / "model.json")
     print(json.dumps({"onnx": str(onnx_path), "from": str(src), "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256}))
+    return 0
+
+
+def _cmd_set_wide_range(args: argparse.Namespace) -> int:
+    """Turn a model folder's wide-range pass on (settings for its max_disparity) or off; the
+    graphs are untouched."""
+    from .manifest import Manifest
+    from .runtime.wide_range import WideRange
+
+    path = Path(args.model) / "model.json"
+    manifest = Manifest.read(path)
+    manifest.wide_range = None if args.off else WideRange.for_max_disparity(manifest.max_disparity).to_manifest()
+    manifest.write(path)
+    print(json.dumps({"model": manifest.name, "wide_range": manifest.wide_range}))
     return 0
 
 
@@ -171,8 +190,11 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     from .data.datasets import is_generated
     from .evaluate import evaluate, format_table, record_in_card, write_json
 
+    if args.card and not args.wide_range:
+        print("error: --card records the model as shipped; leave out --no-wide-range", file=sys.stderr)
+        return 2
     result = evaluate(args.model, args.data, args.baseline, args.count, args.height, args.width,
-                      args.max_disparity, args.threads, args.split)
+                      args.max_disparity, args.threads, args.split, wide_range=args.wide_range)
     print(format_table(result["summary"]))
     if args.json:
         write_json(result, args.json)
@@ -226,6 +248,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--matching", choices=("checkpoint", "guided"), default="checkpoint",
                    help="full-resolution stages: as the checkpoint's config has them, or config.GUIDED_MATCHING "
                         "(guided_matching.py: edge-aware aggregation)")
+    q.add_argument("--no-wide-range", dest="wide_range", action="store_false",
+                   help="no wide-range pass in the manifest (runtime/wide_range.py: a second pass at half "
+                        "resolution for near surfaces)")
     q.set_defaults(func=_cmd_export)
 
     d = TrainConfig()
@@ -279,6 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--threads", type=int, default=0)
             q.add_argument("--json", help="write summary + per-image results here")
             q.add_argument("--card", action="store_true", help="record the results in the model's manifest")
+            q.add_argument("--no-wide-range", dest="wide_range", action="store_false",
+                           help="ONNX models: one pass at full resolution, without the manifest's wide-range pass")
         else:
             q.add_argument("--output", required=True)
             q.add_argument("--pairs", type=int, default=3)
@@ -294,6 +321,12 @@ def build_parser() -> argparse.ArgumentParser:
                                                "weights.pt, for the native CPU stage")
     q.add_argument("--model", required=True, help="model folder (model.onnx + model.json + weights.pt)")
     q.set_defaults(func=_cmd_add_stage_graph)
+
+    q = sub.add_parser("set-wide-range", help="turn a model folder's wide-range pass (a second pass at half "
+                                              "resolution for near surfaces) on or off in its manifest")
+    q.add_argument("--model", required=True, help="model folder (model.json)")
+    q.add_argument("--off", action="store_true", help="remove it: one pass at full resolution")
+    q.set_defaults(func=_cmd_set_wide_range)
 
     q = sub.add_parser("rewrite-onnx", help="exp/sum softmaxes and a confidence output for an exported model "
                                             "(same results, no checkpoint needed)")

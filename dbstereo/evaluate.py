@@ -21,13 +21,15 @@ RIG_CORNERS = "rig-corners:"
 Predictor = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None]]
 
 
-def load_predictor(path: str | Path, threads: int = 0) -> tuple[Predictor, str]:
-    """An ONNX file/model directory runs through onnxruntime (as served); a .pt checkpoint
-    runs through PyTorch with the same padding."""
+def load_predictor(path: str | Path, threads: int = 0, wide_range: bool = True) -> tuple[Predictor, str]:
+    """An ONNX file/model directory runs through onnxruntime (as served: with the manifest's
+    wide-range pass unless ``wide_range`` is False); a .pt checkpoint runs through PyTorch with
+    the same padding (the network alone)."""
     path = Path(path)
     if path.suffix == ".onnx" or (path.is_dir() and (path / "model.json").exists()):
-        runner = OnnxStereo(path, intra_threads=threads)
-        return runner.predict_all, f"{runner.manifest.name} (onnx)"
+        runner = OnnxStereo(path, intra_threads=threads, wide_range=wide_range)
+        one_pass = runner.manifest.wide_range is not None and runner.wide_range is None
+        return runner.predict_all, f"{runner.manifest.name} (onnx{', one pass' if one_pass else ''})"
     import torch
 
     from .net.model import DIVISOR
@@ -47,13 +49,14 @@ def load_predictor(path: str | Path, threads: int = 0) -> tuple[Predictor, str]:
     return predict, f"{path.name} (checkpoint)"
 
 
-def _predictor(model: str | Path | Predictor | None, threads: int) -> tuple[Predictor | None, str | None]:
+def _predictor(model: str | Path | Predictor | None, threads: int, wide_range: bool = True
+               ) -> tuple[Predictor | None, str | None]:
     """A model path through ``load_predictor``, or a predictor as it is (the GPU session's)."""
     if model is None or model == "":
         return None, None
     if callable(model):
         return model, "model"
-    return load_predictor(model, threads)
+    return load_predictor(model, threads, wide_range)
 
 
 def evaluate(
@@ -66,17 +69,18 @@ def evaluate(
     max_disparity: int = 192,
     threads: int = 0,
     split: str = "test",
+    wide_range: bool = True,
 ) -> dict:
     if data.startswith(RIG_CORNERS):
         from .rig_corners import evaluate_rig_corners
 
-        predict, label = _predictor(model, threads)
+        predict, label = _predictor(model, threads, wide_range)
         result = evaluate_rig_corners(predict, data.removeprefix(RIG_CORNERS), baseline)
         if label:
             result["summary"]["model_corners"]["name"] = label
         return result
     sources = parse_spec(data, split=split, count=count, height=height, width=width, max_disparity=max_disparity)
-    predict, label = _predictor(model, threads)
+    predict, label = _predictor(model, threads, wide_range)
     rows: list[dict] = []
     t_model = t_sgbm = 0.0
     for src in sources:

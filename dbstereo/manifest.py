@@ -48,6 +48,10 @@ class Manifest(BaseModel):
     # (onnx_runner.StereoRuntime on CPU): {"file", "sha256", "stage"}; the stage's settings are
     # ``config``'s. None: only the full graph (``file``) exists.
     stage_graph: dict[str, Any] | None = None
+    # The wide-range pass the runtime adds (dbstereo/runtime/wide_range.py): the same graph on the
+    # pair at half resolution, merged where the full pass fails on near surfaces;
+    # {"trust_full_below_px", "tolerance_px", "scale"}. None: one pass at full resolution.
+    wide_range: dict[str, Any] | None = None
 
     @property
     def input_names(self) -> list[str]:

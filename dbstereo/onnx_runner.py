@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .manifest import Manifest
+from .runtime.wide_range import WideRange, downsample_views, merge
 
 
 def to_float_rgb(img: np.ndarray) -> np.ndarray:
@@ -161,7 +162,7 @@ class StereoRuntime:
     service, ``dbstereo evaluate`` and the benches run a model."""
 
     def __init__(self, model_dir: str | Path, providers: list | None = None, intra_threads: int = 0,
-                 native: bool | None = None) -> None:
+                 native: bool | None = None, wide_range: bool = True) -> None:
         model_dir = Path(model_dir)
         if model_dir.suffix == ".onnx":
             model_dir = model_dir.parent
@@ -170,6 +171,9 @@ class StereoRuntime:
         if native and self.stage is None:
             raise ValueError(f"{model_dir.name}: no native stage for these providers and this model")
         self.manifest, self.session = open_verified(model_dir, providers, intra_threads, bare=self.stage is not None)
+        # The manifest's wide-range pass (runtime/wide_range.py), unless the caller turns it off.
+        self.wide_range = (WideRange.from_manifest(manifest.wide_range)
+                           if wide_range and manifest.wide_range is not None else None)
         if self.stage is not None:
             from .runtime.guided_stage import set_threads
 
@@ -181,8 +185,19 @@ class StereoRuntime:
         return "native" if self.stage is not None else "graph"
 
     def run(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool | None = None) -> list[np.ndarray]:
-        """(B, 3, H, W) float32 padded views -> the manifest's outputs, each (B, H, W) float32."""
+        """(B, 3, H, W) float32 padded views -> the manifest's outputs, each (B, H, W) float32:
+        the network and its stage, then, where the manifest has one, the wide-range pass merged in."""
         split = batch_splits(self.session.get_providers()) if split is None else split
+        outs = self._pass(left, right, run_options, split)
+        if self.wide_range is None:
+            return outs
+        h, w = left.shape[2] // 2, left.shape[3] // 2
+        ph, pw = padded_size(h, w, self.manifest.divisor)
+        small = [np.stack([pad_to(v, ph, pw) for v in downsample_views(views)]) for views in (left, right)]
+        half = [o[:, :h, :w] for o in self._pass(small[0], small[1], run_options, split)]
+        return merge(outs, half, self.wide_range)
+
+    def _pass(self, left: np.ndarray, right: np.ndarray, run_options, split: bool) -> list[np.ndarray]:
         outs = run_batch(self.session, self.manifest, left, right, run_options, split=split)
         if self.stage is not None:
             outs[0] = np.stack([self.stage(outs[0][i], left[i], right[i]) for i in range(left.shape[0])])

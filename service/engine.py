@@ -41,7 +41,7 @@ class Engine:
     async def start(self) -> None:
         s = self.settings
         self.models, self.failures = await asyncio.to_thread(
-            load_store, s.model_store, s.providers, self.threads, s.tensorrt_cache_dir
+            load_store, s.model_store, s.providers, self.threads, s.tensorrt_cache_dir, s.wide_range
         )
         for name, model in self.models.items():
             ex = ThreadPoolExecutor(s.engine_slots, thread_name_prefix=f"infer-{name}")

@@ -66,6 +66,7 @@ class LoadedModel:
             "providers": self.providers_active, "providers_requested": self.providers_requested,
             "provider_fallback": self.fallback, "ready": self.warmed, "metrics": m.metrics,
             "outputs": m.output_names, "stage": self.runtime.implementation,
+            "wide_range": self.runtime.wide_range.to_manifest() if self.runtime.wide_range else None,
             "training": m.training,
         }
 
@@ -87,15 +88,16 @@ def provider_options(providers: list[str], trt_cache: Path) -> list:
     return chosen or ["CPUExecutionProvider"]
 
 
-def load_model(folder: Path, providers: list[str], threads: int, trt_cache: Path) -> LoadedModel:
-    runtime = StereoRuntime(folder, provider_options(providers, trt_cache), threads)
+def load_model(folder: Path, providers: list[str], threads: int, trt_cache: Path, wide_range: bool = True
+               ) -> LoadedModel:
+    runtime = StereoRuntime(folder, provider_options(providers, trt_cache), threads, wide_range=wide_range)
     manifest = runtime.manifest
     if manifest.name != folder.name:
         raise ValueError(f"manifest name {manifest.name!r} differs from its folder {folder.name!r}")
     return LoadedModel(manifest, runtime, list(providers), list(runtime.session.get_providers()))
 
 
-def load_store(root: Path, providers: list[str], threads: int, trt_cache: Path
+def load_store(root: Path, providers: list[str], threads: int, trt_cache: Path, wide_range: bool = True
                ) -> tuple[dict[str, LoadedModel], dict[str, str]]:
     """(loaded models by name, load failures by folder name). A bad model never stops the rest."""
     models: dict[str, LoadedModel] = {}
@@ -106,7 +108,7 @@ def load_store(root: Path, providers: list[str], threads: int, trt_cache: Path
         if not (folder / "model.json").exists():
             continue
         try:
-            model = load_model(folder, providers, threads, trt_cache)
+            model = load_model(folder, providers, threads, trt_cache, wide_range)
             models[model.name] = model
             log.info("loaded %s %s on %s", model.name, model.manifest.version, model.providers_active)
         except Exception as e:  # noqa: BLE001 - reported and left out, by design

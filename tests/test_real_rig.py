@@ -17,7 +17,8 @@ from test_rigs import write_ros_pair
 from test_service import assert_problem
 
 from dbstereo.calibration import calibrate_chessboard_pairs, find_corners
-from dbstereo.rig_corners import rig_pairs
+from dbstereo.rig_corners import corner_truth, rig_pairs
+from dbstereo.rig_corners import sample as sample_at
 from service.app import create_app
 
 # The sample: the project's validation copy, or Debian's opencv-doc (.ci/run installs it).
@@ -107,3 +108,22 @@ def test_every_form_gives_the_same_rectification(client):
 def test_bad_calibrations_are_422(client, sample, change, slug):
     body = json.dumps(change(sample[0].to_json()))
     assert_problem(client.post("/v1/disparity", files=_files(sample[1][0]), data={"calibration": body}), 422, slug)
+
+
+@pytest.mark.parametrize("index", [1, 2], ids=["pair02", "pair03"])
+def test_a_near_chessboard_is_matched_at_its_corners(client, sample, index):
+    """Pairs 02 and 03 hold the board 122-178 px away, in the top of the network's 192 px range,
+    where one pass at full resolution matched the pattern a period off (tiny 3.0.0: 14.8 and
+    67.1 px median corner error). Served as shipped (the wide-range pass), the corners are right."""
+    pair = sample[1][index]
+    r = client.post("/v1/rectify", files=_files(pair), data={"rig": "sample"}, headers={"Accept": "application/x-npz"})
+    assert r.status_code == 200, r.text
+    npz = np.load(io.BytesIO(r.content))
+    truth = corner_truth(npz["left"], npz["right"], PATTERN)
+    assert truth is not None
+    points, disparity = truth
+    assert disparity.max() > 120
+    d = client.post("/v1/disparity", files=_files(pair), data={"rig": "sample", "format": "npy"})
+    assert d.status_code == 200, d.text
+    error = np.abs(sample_at(np.load(io.BytesIO(d.content)), points) - disparity)
+    assert np.median(error) <= 1.0, np.median(error)

@@ -48,7 +48,7 @@ def test_every_shipped_model_carries_weights_that_compute_its_graph(folder):
     model = load_store_weights(folder)
     left, right = _pair()
     disp, conf = _torch_predict(model, left, right)
-    want, want_conf = OnnxStereo(folder, intra_threads=2).predict_all(left, right)
+    want, want_conf = OnnxStereo(folder, intra_threads=2, wide_range=False).predict_all(left, right)
     _same_function(disp, conf, want, want_conf)
 
 
@@ -58,7 +58,7 @@ def test_weights_recovered_from_a_graph_compute_that_graph():
     model = weights_from_onnx(folder)
     left, right = _pair(1)
     disp, conf = _torch_predict(model, left, right)
-    want, want_conf = OnnxStereo(folder, intra_threads=2).predict_all(left, right)
+    want, want_conf = OnnxStereo(folder, intra_threads=2, wide_range=False).predict_all(left, right)
     _same_function(disp, conf, want, want_conf)
 
 
@@ -72,7 +72,7 @@ def test_export_from_store_rebuilds_the_shipped_graph(tmp_path):
     shipped, rebuilt = json.loads((folder / "model.json").read_text()), json.loads((out / "model.json").read_text())
     for key in ("name", "version", "config", "parameters", "inputs", "training"):
         assert rebuilt[key] == shipped[key], key
-    a, b = OnnxStereo(folder, intra_threads=2), OnnxStereo(out, intra_threads=2)
+    a, b = OnnxStereo(folder, intra_threads=2, wide_range=False), OnnxStereo(out, intra_threads=2, wide_range=False)
     for i in range(2):
         left, right = _pair(i, 192, 384)
         (da, ca), (db, cb) = a.predict_all(left, right), b.predict_all(left, right)

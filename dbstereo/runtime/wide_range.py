@@ -1,0 +1,83 @@
+"""The wide-range pass: the same network on the pair at half resolution, where its cost volume
+reaches twice as far, and the rule that merges that answer into the full-resolution one.
+
+Why: the cost volume ends at ``max_disparity`` (192 px), and in the upper part of that range,
+where training saw few scenes, the full-resolution answer fails on near objects. On a real rig's
+chessboard held 0.4-0.8 m away (100-180 px), tiny 3.0.0 matched whole boards one pattern period
+off: median corner error 1.41 px, 40.7 % of corners off by more than 3 px. At half resolution the
+same boards lie at 50-90 px, inside the range the network knows well, and it gets them right
+(0.48 px, 3.4 %), but half resolution loses detail everywhere else. The period of a repetitive
+pattern is a global decision (issue 27, lever 2); this is the coarse full-range proposal with
+the weights the model already has, no second network.
+
+The merge: the full-resolution answer stands wherever the half-resolution one agrees with it
+(within ``tolerance_px``) or lies in the lower part of the full pass's range (below
+``trust_full_below_px``, by default half of ``max_disparity``, where the full pass is reliable and
+sharper). Elsewhere, a near surface the full pass got wrong or could not reach, the
+half-resolution answer replaces it. The confidence is the product of both passes' confidences
+(a pixel is sure only where both scales are), cut to ``disagreement_weight`` of that where the
+passes disagree and the full answer stands: two scales that see different surfaces there are a
+sign of ambiguity (on the validation sets this ranked errors better than the product alone).
+Plain numpy and OpenCV: no torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import cv2
+import numpy as np
+
+# The pass runs at 1/SCALE of the request's working resolution in each direction.
+SCALE = 2
+
+
+@dataclass(frozen=True)
+class WideRange:
+    """The merge's settings, as the manifest's ``wide_range`` entry records them."""
+
+    trust_full_below_px: float
+    tolerance_px: float = 3.0
+    disagreement_weight: float = 0.25
+    scale: int = SCALE
+
+    @classmethod
+    def for_max_disparity(cls, max_disparity: float) -> WideRange:
+        return cls(trust_full_below_px=float(max_disparity) / 2)
+
+    @classmethod
+    def from_manifest(cls, entry: dict) -> WideRange:
+        settings = cls(**entry)
+        if settings.scale != SCALE:
+            raise ValueError(f"wide_range.scale {settings.scale}: only {SCALE} is implemented")
+        return settings
+
+    def to_manifest(self) -> dict:
+        return asdict(self)
+
+
+def downsample_views(views: np.ndarray) -> np.ndarray:
+    """(B, C, H, W) with even H, W -> (B, C, H/2, W/2): the mean of each 2x2 block."""
+    b, c, h, w = views.shape
+    blocks = views.reshape(b, c, h // 2, 2, w // 2, 2)
+    return blocks.mean(axis=(3, 5), dtype=np.float32)
+
+
+def upsample(maps: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(B, h, w) -> (B, height, width), bilinear (pixel centres aligned)."""
+    return np.stack([cv2.resize(m, (width, height), interpolation=cv2.INTER_LINEAR) for m in maps])
+
+
+def merge(full: list[np.ndarray], half: list[np.ndarray], settings: WideRange) -> list[np.ndarray]:
+    """[disparity, confidence?] of the full pass and of the half pass (each (B, H, W) and
+    (B, H/2, W/2), disparity in its own pass's pixels) -> the merged [disparity, confidence?]."""
+    height, width = full[0].shape[1:]
+    wide = upsample(half[0], height, width) * np.float32(width / half[0].shape[2])
+    disagree = np.abs(full[0] - wide) > np.float32(settings.tolerance_px)
+    replace = disagree & (wide >= np.float32(settings.trust_full_below_px))
+    out = [np.where(replace, wide, full[0]).astype(np.float32)]
+    if len(full) > 1:
+        both = full[1] * upsample(half[1], height, width)
+        out.append(np.where(disagree & ~replace, both * np.float32(settings.disagreement_weight), both)
+                   .astype(np.float32))
+    return out
