@@ -92,6 +92,127 @@ class Server:
         return code, time.monotonic() - t0
 
 
+class HealthProbe:
+    """GET /healthz every 50 ms on its own thread while a case runs: the slowest answer says
+    whether the event loop was ever blocked (issue 32: within 0.5 s throughout)."""
+
+    def __init__(self, url: str) -> None:
+        import threading
+
+        self.url, self.worst, self._stop = url, 0.0, threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        with httpx.Client(timeout=30) as c:
+            while not self._stop.is_set():
+                t0 = time.monotonic()
+                try:
+                    c.get(self.url)
+                except httpx.HTTPError:
+                    pass
+                self.worst = max(self.worst, time.monotonic() - t0)
+                self._stop.wait(0.05)
+
+    def __enter__(self) -> HealthProbe:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
+
+
+def tiff_size_trick() -> bytes:
+    """A deflate TIFF listing 20000x20000 first (what libtiff decodes) and 64x64 last."""
+    import struct
+    import zlib
+
+    pixels = zlib.compress(bytes(20000 * 64), 9)
+    entries = [(256, 4, 20000), (257, 4, 20000), (258, 3, 8), (259, 3, 8), (262, 3, 1), (273, 4, 0),
+               (277, 3, 1), (278, 4, 20000), (279, 4, len(pixels)), (256, 3, 64), (257, 3, 64)]
+    head = 8 + 2 + 12 * len(entries) + 4
+    ifd = struct.pack("<H", len(entries))
+    for tag, typ, value in entries:
+        value = head if tag == 273 else value
+        ifd += struct.pack("<HHI", tag, typ, 1) + (struct.pack("<HH", value, 0) if typ == 3 else struct.pack("<I", value))
+    return b"II*\x00" + struct.pack("<I", 8) + ifd + b"\x00\x00\x00\x00" + pixels
+
+
+def oip_json(shape: list[int], value: int = 7, **extra) -> bytes:
+    import json
+
+    n = int(np.prod(shape))
+    return json.dumps({"inputs": [{"name": k, "shape": shape, "datatype": "UINT8", "data": [value] * n}
+                                  for k in ("left", "right")], **extra}).encode()
+
+
+def round_two(srv: Server, rows: dict[str, dict], ok_files: dict) -> None:
+    """Issue 32's cases, each with the /healthz probe running."""
+    pid, url = srv.proc.pid, srv.url("/v1/disparity")
+    health = srv.url("/healthz")
+    trick = tiff_size_trick()
+    rss0 = rss_mb(pid)
+    with HealthProbe(health) as probe:
+        code, took, _ = timed_post(url, {"left": ("t.tif", trick, "image/tiff"), "right": ("t.tif", trick, "image/tiff")})
+    rows["11 TIFF listing 20000x20000 first, 64x64 last"] = {
+        "status": code, "seconds": round(took, 2), "bytes": len(trick), "rss_growth_mb": round(rss_mb(pid) - rss0),
+        "healthz_worst_s": round(probe.worst, 2)}
+    ok, buf = cv2.imencode(".jpg", np.zeros((48, 64, 3), np.uint8))
+    jpg = buf.tobytes()
+    for label, blob in (("30 MB of fill bytes before a marker", jpg[:2] + b"\xff" * 30_000_000 + jpg[2:]),
+                        ("20 MB of 0xFF00 in the scan", jpg[:-2] + b"\xff\x00" * 10_000_000 + jpg[-2:])):
+        with HealthProbe(health) as probe:
+            code, took, _ = timed_post(url, {"left": ("f.jpg", blob, "image/jpeg"), "right": ("f.jpg", blob, "image/jpeg")})
+        rows[f"12 JPEG with {label}"] = {"status": code, "seconds": round(took, 2), "healthz_worst_s": round(probe.worst, 2)}
+    oip = srv.url("/v2/models/dbstereo-tiny/infer")
+    for label, body in (("41 MB JSON request (2048x1536x3 gray data)", oip_json([1536, 2048, 3])),
+                        ("JSON answer of 2048x1536 x 2 outputs", oip_json([1536, 2048]))):
+        with HealthProbe(health) as probe:
+            t0 = time.monotonic()
+            r = httpx.post(oip, content=body, headers={"Content-Type": "application/json"}, timeout=120)
+        rows[f"13 OIP {label}"] = {"status": r.status_code, "seconds": round(time.monotonic() - t0, 2),
+                                   "bytes": len(body), "answer_bytes": len(r.content),
+                                   "healthz_worst_s": round(probe.worst, 2)}
+    for label, body in (("5000-digit integer", b'{"inputs": [], "id": ' + b"9" * 5000 + b"}"),
+                        ("3000-deep nesting", b"[" * 3000 + b"]" * 3000),
+                        ("parameters: [1]", oip_json([2, 2], parameters=[1])),
+                        ("outputs[].parameters: 5", oip_json([2, 2], outputs=[{"name": "disparity", "parameters": 5}])),
+                        ("pixel 0.9", oip_json([2, 2]).replace(b"7", b"0.9")),
+                        ("binary_data_output: \"false\"", oip_json([2, 2], parameters={"binary_data_output": "false"})),
+                        ("numeric id", oip_json([2, 2], id=7))):
+        r = httpx.post(oip, content=body, headers={"Content-Type": "application/json"}, timeout=30)
+        rows[f"14 OIP {label}"] = {"status": r.status_code}
+    for label, data, route in (("scale=1e-9", {"scale": "1e-9"}, "/v1/disparity"),
+                               ("fx=1e200, baseline=1e100", {"fx": "1e200", "baseline": "1e100"}, "/v1/depth"),
+                               ("Q with W row 1e-45", {"Q": "1 0 0 -320 0 1 0 -240 0 0 0 500 0 0 1e-45 0"},
+                                "/v1/pointcloud"),
+                               ("fx=1e-320", {"fx": "1e-320", "cx": "320", "cy": "240", "baseline": "0.1"},
+                                "/v1/pointcloud")):
+        code, _, _ = timed_post(srv.url(route), ok_files, data=data)
+        rows[f"15 {route} {label}"] = {"status": code}
+    code, _, _ = timed_post(srv.url("/v1/pointcloud"), ok_files, headers={"Accept": "application/json"},
+                            data={"fx": "500", "cx": "320", "cy": "240", "baseline": "0.1"})
+    rows["16 /v1/pointcloud with Accept: application/json"] = {"status": code}
+    # 300 connections that each send one request and then sit idle, then a new client.
+    idle = []
+    try:
+        for _ in range(300):
+            sock = socket.create_connection(("127.0.0.1", srv.port))
+            sock.sendall(b"GET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+            idle.append(sock)
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        try:
+            status: int | str = httpx.get(health, timeout=10).status_code
+        except httpx.HTTPError as e:
+            status = type(e).__name__
+        rows["17 a new client after 300 idle keep-alive connections"] = {"status": status,
+                                                                          "seconds": round(time.monotonic() - t0, 2)}
+    finally:
+        for sock in idle:
+            sock.close()
+
+
 def timed_post(url: str, files: dict, data: dict | None = None, headers: dict | None = None,
                timeout: float = 120) -> tuple[int | str, float, list[tuple[str, str]]]:
     t0 = time.monotonic()
@@ -200,6 +321,7 @@ def main() -> None:
         dup = [("left", ("l.png", png(left), "image/png")), ("left", ("l.png", png(left), "image/png")),
                ("right", ("r.png", png(right), "image/png"))]
         rows["10 'left' sent twice"] = {"status": httpx.post(url, files=dup, timeout=60).status_code}
+        round_two(srv, rows, ok_files)
         # 8. a request that expires while queued, counted how many times?
         timed_post(url, ok_files, headers={"X-Request-Timeout-Ms": "0.001"})
         text = httpx.get(srv.url("/metrics")).text

@@ -6,6 +6,7 @@ batching in ``batcher``, per-request image work in ``pipeline``."""
 from __future__ import annotations
 
 import logging
+import os
 from contextlib import asynccontextmanager
 
 from fastapi import FastAPI, Request
@@ -27,6 +28,9 @@ log = logging.getLogger("dbstereo.service")
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or Settings()
+    # OpenCV's own decode limit, below its 2^30 default: a second line behind the header check
+    # (codecs.read_header). OpenCV reads it once, at the process's first decode.
+    os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(settings.max_pixels))
     metrics = Metrics()
     engine = Engine(settings, metrics)
 

@@ -58,7 +58,11 @@ def decode_image(data: bytes, field: str, max_pixels: int, max_side: int, max_jp
     if fmt == "JPEG" and (scans := jpeg_scan_count(data, max_jpeg_scans)) > max_jpeg_scans:
         raise Problem("invalid-image", f"'{field}' is a JPEG with more than {max_jpeg_scans} scans ({scans} counted "
                                        "so far): refused before decoding")
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    try:
+        img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:  # the decoder's own limits (OPENCV_IO_MAX_IMAGE_PIXELS), corrupt data
+        raise Problem("invalid-image", f"'{field}': the {fmt} data could not be decoded "
+                                       f"({str(e).strip().splitlines()[-1][:200]})") from None
     if img is None:
         raise Problem("invalid-image", f"'{field}': the {fmt} data could not be decoded")
     if img.shape[0] != height or img.shape[1] != width:

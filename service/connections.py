@@ -32,11 +32,31 @@ class GuardedH11Protocol(H11Protocol):
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
         self._header_timer: asyncio.TimerHandle | None = None
-        if len(self.connections) > self.max_connections:
+        self._last_active = self.loop.time()
+        over = len(self.connections) - self.max_connections
+        if over > 0:
+            over -= self._close_idle(over)
+        if over > 0:
             self._reject(503, "not-ready", f"more than {self.max_connections} open connections; retry shortly",
                          [(b"retry-after", b"1")])
             return
         self._arm_header_timer()
+
+    def _idle_keep_alive(self) -> bool:
+        """Served at least one request and now waits, with nothing half-sent, for another."""
+        return (self.cycle is not None and self.cycle.response_complete and self.conn.their_state is h11.IDLE
+                and not self.conn.trailing_data[0] and not self.transport.is_closing())
+
+    def _close_idle(self, wanted: int) -> int:
+        """Close up to ``wanted`` idle keep-alive connections, longest idle first, to make room for
+        a new client at the cap: an idle connection costs its client nothing to reopen, while a
+        new client refused would wait. Returns how many were closed."""
+        idle = sorted((c for c in self.connections if c is not self and isinstance(c, GuardedH11Protocol)
+                       and c._idle_keep_alive()), key=lambda c: c._last_active)
+        for c in idle[:wanted]:
+            c._disarm_header_timer()
+            c.transport.close()
+        return min(wanted, len(idle))
 
     def _arm_header_timer(self) -> None:
         if self._header_timer is None:
@@ -51,6 +71,7 @@ class GuardedH11Protocol(H11Protocol):
         return self.conn.their_state is h11.IDLE and (self.cycle is None or self.cycle.response_complete)
 
     def data_received(self, data: bytes) -> None:
+        self._last_active = self.loop.time()
         super().data_received(data)
         if self.transport.is_closing():
             return

@@ -6,15 +6,18 @@ chunked body streams in, before any multipart or JSON parsing."""
 from __future__ import annotations
 
 import asyncio
+import logging
 import re
 import time
 import uuid
 
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from .metrics import Metrics
 from .problems import problem_response
 
+log = logging.getLogger("dbstereo.service")
 _RID = re.compile(r"^[A-Za-z0-9._:-]{1,128}$")
 # Every request that may carry a body goes through the limits, whatever its path: a route added
 # later is guarded without a list to update, and an unknown path cannot be used to stream gigabytes.
@@ -59,6 +62,15 @@ class _Refused(Exception):
     def __init__(self, slug: str, detail: str, headers: dict[str, str] | None = None) -> None:
         super().__init__(detail)
         self.slug, self.detail, self.headers = slug, detail, headers or {}
+
+
+class _ClientGone(Exception):
+    """The client hung up before its request was read: nobody to answer."""
+
+
+# How a request the client abandoned is counted: its own outcome, neither a 4xx nor a 500
+# (nginx's 499, "client closed request").
+CLIENT_GONE, CLIENT_GONE_STATUS = "client-gone", 499
 
 
 class UploadBudget:
@@ -120,6 +132,10 @@ class RequestGuard:
                 try:
                     self._precheck(headers, path)
                     receive = await self._buffer(receive, held)
+                except _ClientGone:
+                    state["problem"], status_box["status"] = CLIENT_GONE, CLIENT_GONE_STATUS
+                    log.info("%s %s: the client hung up during the upload (%s)", scope["method"], path, CLIENT_GONE)
+                    return
                 except _Refused as e:
                     # The rest of the body is never read, so the connection cannot carry another
                     # request: say so rather than leave the client to find out.
@@ -128,6 +144,12 @@ class RequestGuard:
                         scope, receive, send_wrapped)
                     return
             await self.app(scope, receive, send_wrapped)
+        except ClientDisconnect:
+            # The app read a body the client stopped sending (a route that reads past the guard's
+            # buffer): the same outcome as above, not a 500 and a traceback.
+            state["problem"] = CLIENT_GONE
+            if not status_box["started"]:
+                status_box["status"] = CLIENT_GONE_STATUS
         except asyncio.CancelledError:
             # uvicorn cancels what is still running when the graceful period ends (a slow upload,
             # a long inference): answer 503 instead of its bare 500 and traceback. The task ends
@@ -177,8 +199,7 @@ class RequestGuard:
                 raise _Refused("request-timeout", f"the request body did not arrive within {self.body_timeout:g} s",
                                {"Connection": "close"}) from None
             if message["type"] == "http.disconnect":
-                pending.append(message)
-                break
+                raise _ClientGone
             body = message.get("body", b"")
             total += len(body)
             if total > self.max_body:

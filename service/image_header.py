@@ -7,8 +7,24 @@ allocates more than the header. (This replaced Pillow, a 22 MB dependency used f
 
 from __future__ import annotations
 
+import re
 import struct
 from collections.abc import Iterator
+
+import numpy as np
+
+# A run of 0xFF fill bytes, skipped in one C-speed step, not one loop turn per byte.
+_FILL = re.compile(rb"\xff+")
+
+
+def _marker_offsets(data: bytes) -> np.ndarray:
+    """Offsets of every 0xFF that starts a marker: followed by neither a stuffed 0x00, a restart
+    marker (0xD0-0xD7) nor another 0xFF. One vectorised pass (numpy releases the GIL), so
+    entropy-coded data full of 0xFF00 or 0xFFFF costs milliseconds, not a Python turn per pair."""
+    a = np.frombuffer(data, np.uint8)
+    nxt = a[1:]
+    starts = (a[:-1] == 0xFF) & (((nxt >= 0x01) & (nxt <= 0xCF)) | ((nxt >= 0xD8) & (nxt <= 0xFE)))
+    return np.flatnonzero(starts)
 
 
 class HeaderError(ValueError):
@@ -52,14 +68,18 @@ def jpeg_markers(data: bytes) -> Iterator[tuple[int | None, int]]:
     data after each start-of-scan skipped; ends after EOI or at the end of the data, and yields
     (None, offset) first if it meets a byte that is not a marker. Reads no pixel data."""
     i, n = 2, len(data)
+    offsets: np.ndarray | None = None  # of the markers in entropy-coded data, found at the first scan
     while i + 4 <= n:
         if data[i] != 0xFF:
             yield None, i
             return
+        if data[i + 1] == 0xFF:  # fill bytes: go to the last 0xFF of the run
+            run = _FILL.match(data, i)
+            assert run is not None  # data[i] is 0xFF
+            i = run.end() - 1
+            if i + 4 > n:
+                return
         marker = data[i + 1]
-        if marker == 0xFF:  # fill byte
-            i += 1
-            continue
         if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # markers without a length
             i += 2
             continue
@@ -69,18 +89,13 @@ def jpeg_markers(data: bytes) -> Iterator[tuple[int | None, int]]:
         i += 2 + int.from_bytes(data[i + 2 : i + 4], "big")
         if marker != 0xDA:
             continue
-        while True:  # entropy-coded data runs to the next marker that is not 0xFF00 or a restart
-            j = data.find(b"\xff", i)
-            if j < 0 or j + 1 >= n:
-                return
-            nxt = data[j + 1]
-            if nxt == 0x00 or 0xD0 <= nxt <= 0xD7:
-                i = j + 2
-            elif nxt == 0xFF:
-                i = j + 1
-            else:
-                i = j
-                break
+        # Entropy-coded data runs to the next marker that is not 0xFF00 or a restart.
+        if offsets is None:
+            offsets = _marker_offsets(data)
+        k = int(np.searchsorted(offsets, i))
+        if k == len(offsets):
+            return
+        i = int(offsets[k])
 
 
 def _jpeg(data: bytes) -> tuple[int, int]:
@@ -126,6 +141,10 @@ def _tiff(data: bytes) -> tuple[int, int]:
         tag, typ = struct.unpack(order + "HH", data[at : at + 4])
         if tag not in (256, 257):
             continue
+        # libtiff (OpenCV's decoder) keeps the first entry of a tag; a reader that kept another
+        # would check a size the decoder never uses. A repeated size tag is refused outright.
+        if tag in size:
+            raise HeaderError(f"the IFD repeats {'ImageWidth' if tag == 256 else 'ImageLength'}")
         if typ == 3:  # SHORT, left-justified in the value field
             (size[tag],) = struct.unpack(order + "H", data[at + 8 : at + 10])
         elif typ == 4:  # LONG

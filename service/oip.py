@@ -17,6 +17,10 @@ import numpy as np
 
 INPUTS = ("left", "right")
 HEADER_LENGTH = "inference-header-content-length"
+# Limits of the JSON reader: digits in one number (a pixel needs 3; Python's int() of thousands
+# of digits is quadratic and raises past 4300), and the nesting the C parser may recurse into.
+MAX_NUMBER_CHARS = 40
+MAX_DEPTH = 64
 
 
 class ProtocolError(ValueError):
@@ -47,12 +51,79 @@ def _json(body: bytes, header_length: str | None) -> tuple[dict, bytes]:
             raise ProtocolError(f"Inference-Header-Content-Length {n} is outside the body's {len(body)} bytes")
         head, rest = body[:n], body[n:]
     try:
-        doc = json.loads(head)
+        doc = json.loads(head, parse_int=_bounded(int), parse_float=_bounded(float))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
         raise ProtocolError(f"the inference header is not JSON: {e}") from None
+    except RecursionError:
+        raise ProtocolError(f"the inference header nests deeper than {MAX_DEPTH} levels") from None
     if not isinstance(doc, dict):
         raise ProtocolError("the inference header must be a JSON object")
+    if _depth(doc) > MAX_DEPTH:
+        raise ProtocolError(f"the inference header nests deeper than {MAX_DEPTH} levels")
     return doc, rest
+
+
+def _bounded(kind):
+    def parse(text: str):
+        if len(text) > MAX_NUMBER_CHARS:
+            raise ProtocolError(f"a number of {len(text)} characters in the inference header "
+                                f"(at most {MAX_NUMBER_CHARS})")
+        return kind(text)
+
+    return parse
+
+
+def _depth(doc) -> int:
+    """Nesting depth of parsed JSON, without recursion; a flat list of numbers is one level."""
+    deepest, stack = 0, [(doc, 1)]
+    while stack:
+        node, d = stack.pop()
+        deepest = max(deepest, d)
+        if d > MAX_DEPTH:
+            break
+        children = node.values() if isinstance(node, dict) else node
+        if isinstance(node, list) and not ({dict, list} & set(map(type, node))):
+            continue  # a list of scalars (pixel data): one C-speed pass, no per-item Python work
+        stack.extend((c, d + 1) for c in children if isinstance(c, (dict, list)))
+    return deepest
+
+
+def _object(value, what: str) -> dict:
+    """An optional JSON object (``parameters``): absent is empty, anything but an object is refused."""
+    if value is None:
+        return {}
+    if not isinstance(value, dict):
+        raise ProtocolError(f"{what} must be an object")
+    return value
+
+
+def _flag(params: dict, key: str, default: bool, what: str) -> bool:
+    value = params.get(key, default)
+    if not isinstance(value, bool):
+        raise ProtocolError(f"{what}.{key} must be true or false, not {json.dumps(value)[:40]}")
+    return value
+
+
+def _pixels(name: str, data) -> np.ndarray:
+    """JSON ``data`` -> flat uint8: integers 0..255 exactly (no floats, booleans or strings),
+    flat or nested row-major."""
+    if not isinstance(data, list):
+        raise ProtocolError(f"input {name!r}: 'data' must be a list of integers")
+    try:
+        values = np.asarray(data, dtype=object).reshape(-1)
+    except ValueError:
+        raise ProtocolError(f"input {name!r}: 'data' is ragged") from None
+    kinds = set(map(type, values))
+    if kinds - {int}:
+        bad = sorted(k.__name__ for k in kinds - {int})
+        raise ProtocolError(f"input {name!r}: 'data' must be integers 0..255; it holds {', '.join(bad)}")
+    try:
+        flat = values.astype(np.int64)
+    except OverflowError:
+        raise ProtocolError(f"input {name!r}: UINT8 values must lie in 0..255") from None
+    if flat.size and (flat.min() < 0 or flat.max() > 255):
+        raise ProtocolError(f"input {name!r}: UINT8 values must lie in 0..255")
+    return flat.astype(np.uint8)
 
 
 def _shape(spec: dict, max_pixels: int, max_side: int) -> tuple[int, ...]:
@@ -74,7 +145,7 @@ def _shape(spec: dict, max_pixels: int, max_side: int) -> tuple[int, ...]:
 
 
 def parse_request(body: bytes, header_length: str | None, available_outputs: list[str], *, max_pixels: int,
-                  max_side: int) -> InferRequest:
+                  max_side: int, max_json_values: int = 1 << 62) -> InferRequest:
     """Validate shapes and sizes from the JSON first (limits before any array is built), then read
     the tensors from the JSON ``data`` or the binary part."""
     doc, rest = _json(body, header_length)
@@ -92,12 +163,10 @@ def parse_request(body: bytes, header_length: str | None, available_outputs: lis
     for spec in inputs:
         name, shape = spec["name"], shapes[spec["name"]]
         count = math.prod(shape)
-        params = spec.get("parameters") or {}
-        if not isinstance(params, dict):
-            raise ProtocolError(f"input {name!r}: parameters must be an object")
+        params = _object(spec.get("parameters"), f"input {name!r}: parameters")
         size = params.get("binary_data_size")
         if size is not None:
-            if size != count:
+            if not isinstance(size, int) or isinstance(size, bool) or size != count:
                 raise ProtocolError(f"input {name!r}: binary_data_size {size} is not {count} (the shape's UINT8 count)")
             if offset + count > len(rest):
                 raise ProtocolError(f"input {name!r}: the body holds {len(rest) - offset} binary bytes, "
@@ -108,27 +177,22 @@ def parse_request(body: bytes, header_length: str | None, available_outputs: lis
             data = spec.get("data")
             if data is None:
                 raise ProtocolError(f"input {name!r} has neither 'data' nor parameters.binary_data_size")
-            try:
-                flat = np.asarray(data, dtype=np.int64).reshape(-1)
-            except (ValueError, TypeError, OverflowError):
-                raise ProtocolError(f"input {name!r}: 'data' must be integers") from None
+            if isinstance(data, list) and len(data) not in (count, shape[0]):
+                raise ProtocolError(f"input {name!r}: {len(data)} values for shape {list(shape)} ({count})")
+            flat = _pixels(name, data)
             if flat.size != count:
                 raise ProtocolError(f"input {name!r}: {flat.size} values for shape {list(shape)} ({count})")
-            if flat.size and (flat.min() < 0 or flat.max() > 255):
-                raise ProtocolError(f"input {name!r}: UINT8 values must lie in 0..255")
-            arrays[name] = flat.astype(np.uint8).reshape(shape)
+            arrays[name] = flat.reshape(shape)
     if offset != len(rest):
         raise ProtocolError(f"{len(rest) - offset} binary bytes after the last declared tensor")
 
-    params = doc.get("parameters") or {}
-    if not isinstance(params, dict):
-        raise ProtocolError("parameters must be an object")
+    params = _object(doc.get("parameters"), "parameters")
     calibration = params.get("calibration")
     if calibration is not None and not isinstance(calibration, (str, dict)):
         raise ProtocolError("parameters.calibration must be the calibration's JSON, as an object or a string")
     if isinstance(calibration, dict):
         calibration = json.dumps(calibration)
-    default_binary = bool(params.get("binary_data_output", False))
+    default_binary = _flag(params, "binary_data_output", False, "parameters")
     requested = doc.get("outputs")
     if requested is None:
         outputs, binary = list(available_outputs), {n: default_binary for n in available_outputs}
@@ -141,10 +205,18 @@ def parse_request(body: bytes, header_length: str | None, available_outputs: lis
             if name not in available_outputs:
                 raise ProtocolError(f"unknown output {name!r}; this model has {available_outputs}")
             outputs.append(name)
-            binary[name] = bool((o.get("parameters") or {}).get("binary_data", default_binary))
+            binary[name] = _flag(_object(o.get("parameters"), f"output {name!r}: parameters"), "binary_data",
+                                 default_binary, f"output {name!r}: parameters")
+    # An answer in JSON costs ~10 bytes of text per value (a 4096x3072 disparity: 250 MB): past
+    # ``max_json_values`` it is refused before any work; binary outputs have no such limit.
+    in_json = sum(1 for n in outputs if not binary[n]) * shapes["left"][0] * shapes["left"][1]
+    if in_json > max_json_values:
+        raise ProtocolError(f"{in_json} output values in JSON exceed the {max_json_values} allowed "
+                            "(DBSTEREO_MAX_JSON_OUTPUT_VALUES): ask for binary_data_output")
     rid = doc.get("id")
-    return InferRequest(rid if isinstance(rid, str) else None, arrays["left"], arrays["right"], outputs, binary,
-                        calibration)
+    if rid is not None and not isinstance(rid, str):
+        raise ProtocolError(f"'id' must be a string (it is echoed as given), not {json.dumps(rid)[:40]}")
+    return InferRequest(rid, arrays["left"], arrays["right"], outputs, binary, calibration)
 
 
 def write_response(req: InferRequest, model: str, version: str, tensors: dict[str, np.ndarray]

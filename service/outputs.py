@@ -11,6 +11,8 @@ import io
 import cv2
 import numpy as np
 
+from .problems import Problem
+
 
 def mask_low_confidence(disp: np.ndarray, confidence: np.ndarray | None, min_confidence: float | None) -> np.ndarray:
     """NaN (invalid in every format) where the confidence is below ``min_confidence``."""
@@ -62,6 +64,39 @@ def points_from_disparity(disp: np.ndarray, *, q: np.ndarray, min_disparity: flo
     rr, cc = np.nonzero(ok)
     where = np.stack([rows[rr], cols[cc]], axis=1)[front]
     return pts, where
+
+
+# The float32 range the maths runs in: parameters whose depth or points leave it are refused
+# before any work, rather than answered with inf or all-zero maps.
+F32_TINY, F32_MAX = float(np.finfo(np.float32).tiny), float(np.finfo(np.float32).max)
+
+
+def check_depth_parameters(fx: float, baseline: float, doffs: float, min_disparity: float) -> None:
+    """Z = fx * baseline / (d + doffs) must stay finite and non-zero in float32 for d >= min_disparity."""
+    fb = fx * baseline
+    if not (F32_TINY <= fb <= F32_MAX * min_disparity) or abs(doffs) > F32_MAX:
+        raise Problem("invalid-parameter", f"fx * baseline = {fx!r} * {baseline!r} (doffs {doffs!r}) puts depth outside "
+                                           "the float32 range (Z would be 0 or infinite)")
+
+
+def check_reprojection(q: np.ndarray, size: tuple[int, int], min_disparity: float) -> None:
+    """Q applied in float32 at the image's corners, for the nearest and farthest disparity the
+    image can hold, must give finite points, and not z = 0 everywhere."""
+    with np.errstate(over="ignore"):
+        q32 = q.astype(np.float32)
+    if not np.all(np.isfinite(q32)) or np.any((q32 != 0) & (np.abs(q32) < F32_TINY)):
+        # Subnormal entries too: flushed to zero on CPUs set to (onnxruntime, numba may set it).
+        raise Problem("invalid-parameter", "Q has entries outside float32's normal range")
+    h, w = size
+    u, v, d = np.meshgrid([0.0, w - 1.0], [0.0, h - 1.0], [min_disparity, float(max(h, w))], indexing="ij")
+    uvd1 = np.stack([u.ravel(), v.ravel(), d.ravel(), np.ones(u.size)]).astype(np.float32)
+    with np.errstate(all="ignore"):
+        xyzw = q32 @ uvd1
+        front = xyzw[3] > 0
+        pts = xyzw[:3, front] / xyzw[3, front]
+    if not pts.size or not np.all(np.isfinite(pts)) or not np.any(pts[2] != 0):
+        raise Problem("invalid-parameter", "Q gives no point in front of the camera, points outside the float32 "
+                                           "range, or z = 0 everywhere, for this image's pixels and disparities")
 
 
 def q_matrix(fx: float, fy: float, cx: float, cy: float, baseline: float, doffs: float = 0.0) -> np.ndarray:

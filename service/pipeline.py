@@ -79,8 +79,13 @@ def plan_size(h: int, w: int, *, divisor: int, max_side: int | None, scale: floa
         factor = max_side / max(h, w)
     if scale is not None:
         factor = min(factor, scale)
+    asked = factor
     factor = min(factor, math.sqrt(max_work_pixels / (h * w)))
     work = (h, w) if factor >= 1.0 else (max(1, round(h * factor)), max(1, round(w * factor)))
+    if asked < 1.0 and min(work) < min(h, w, 2 * divisor):
+        # The network would see (nearly) nothing: a 1x1 "image" gives one disparity everywhere.
+        raise Problem("invalid-parameter", f"scale/max_side leave {work[1]}x{work[0]} pixels of the {w}x{h} images; "
+                                           f"the model needs at least {2 * divisor} per side")
     return Plan((h, w), work, padded_size(work[0], work[1], divisor))
 
 

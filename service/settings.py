@@ -24,6 +24,10 @@ class Settings(BaseSettings):
         '["TensorrtExecutionProvider","CUDAExecutionProvider","CPUExecutionProvider"]',
     )
     tensorrt_cache_dir: Path = Field(Path("/tmp/dbstereo-trt-cache"), description="TensorRT engine cache")
+    wide_range: bool = Field(
+        True, description="Run each model's wide-range pass where its manifest has one (a second pass at half "
+        "resolution that reaches twice the disparity range and fixes near surfaces; about a quarter more compute). "
+        "false: one pass, disparities capped at the model's max_disparity")
     intra_op_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads; 0 = from CPU quota/affinity")
     host: str = Field("0.0.0.0", description="Bind address of `dbstereo serve`")
     port: int = Field(8000, ge=1, le=65535, description="Port of `dbstereo serve`")
@@ -49,6 +53,9 @@ class Settings(BaseSettings):
     max_connections: int = Field(
         256, ge=1, description="Open HTTP connections at once; beyond it new ones get 503 and are closed")
 
+    max_json_output_values: int = Field(
+        4 * 1024 * 1024, gt=0, description="Most output values an Open Inference Protocol answer may carry as JSON "
+        "text (about 10 bytes each); larger answers must ask for binary_data_output")
     max_batch: int = Field(4, ge=1, description="Most pairs in one inference batch")
     max_batch_pixels: int = Field(4 * 640 * 480, gt=0, description="Most padded pixels in one batch")
     max_wait_ms: float = Field(

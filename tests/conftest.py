@@ -41,15 +41,16 @@ def png_bytes(img) -> bytes:
 
 
 def stereo_pair(height: int = 96, width: int = 160, shift: int = 6, seed: int = 0):
-    """A textured pair whose right view is the left shifted by ``shift`` px (uint8 RGB)."""
+    """A textured pair of one fronto-parallel surface at disparity ``shift`` px: each left pixel
+    (x, y) is the right view's (x - shift, y) (uint8 RGB)."""
     import cv2
     import numpy as np
 
     rng = np.random.default_rng(seed)
     small = rng.integers(0, 255, (height // 4 + 2, (width + shift) // 4 + 2, 3), dtype=np.uint8)
     big = cv2.resize(small, ((width + shift) // 4 * 4 + 8, height + 8), interpolation=cv2.INTER_CUBIC)[:height]
-    left = np.ascontiguousarray(big[:, shift : shift + width])
-    right = np.ascontiguousarray(big[:, :width])
+    left = np.ascontiguousarray(big[:, :width])
+    right = np.ascontiguousarray(big[:, shift : shift + width])
     return left, right
 
 
@@ -167,3 +168,32 @@ def strip_confidence(src: Path, dst: Path) -> Path:
     man.sha256 = sha256_of(dst / "model.onnx")
     man.write(dst / "model.json")
     return dst
+
+
+@pytest.fixture
+def server(model_store):
+    """Start ``dbstereo serve`` with short timeouts; yields (port, process)."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    procs = []
+
+    def start(**env_extra):
+        port = free_port()
+        env = {**os.environ, "DBSTEREO_PORT": str(port), "DBSTEREO_HOST": "127.0.0.1",
+               "DBSTEREO_MODEL_STORE": str(model_store), "DBSTEREO_WARMUP_SHAPES": '["64x96"]',
+               "DBSTEREO_HEADER_TIMEOUT_S": "1", "DBSTEREO_BODY_TIMEOUT_S": "2", "DBSTEREO_MAX_CONNECTIONS": "8",
+               **env_extra}
+        proc = subprocess.Popen([str(Path(sys.executable).parent / "dbstereo"), "serve"], env=env,
+                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+        procs.append(proc)
+        wait_ready(port, proc)
+        return port, proc
+
+    yield start
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

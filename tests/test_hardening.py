@@ -5,20 +5,15 @@ Through the real app, and through a real uvicorn where the protocol layer is wha
 from __future__ import annotations
 
 import asyncio
-import os
 import signal
 import socket
-import subprocess
-import sys
 import time
-from pathlib import Path
 
 import cv2
 import httpx
 import numpy as np
 import pytest
 from conftest import png_bytes, stereo_pair
-from test_process import free_port, wait_ready
 from test_service import assert_problem, post, read_npy
 
 from bench.hostile import read_until_closed
@@ -227,30 +222,6 @@ def test_head_on_the_health_routes(client):
 
 
 # -- 4, 9, 10: the protocol layer and the drain, through a real uvicorn ------------------------
-
-@pytest.fixture
-def server(model_store):
-    """Start ``dbstereo serve`` with short timeouts; yields (port, process)."""
-    procs = []
-
-    def start(**env_extra):
-        port = free_port()
-        env = {**os.environ, "DBSTEREO_PORT": str(port), "DBSTEREO_HOST": "127.0.0.1",
-               "DBSTEREO_MODEL_STORE": str(model_store), "DBSTEREO_WARMUP_SHAPES": '["64x96"]',
-               "DBSTEREO_HEADER_TIMEOUT_S": "1", "DBSTEREO_BODY_TIMEOUT_S": "2", "DBSTEREO_MAX_CONNECTIONS": "8",
-               **env_extra}
-        proc = subprocess.Popen([str(Path(sys.executable).parent / "dbstereo"), "serve"], env=env,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        procs.append(proc)
-        wait_ready(port, proc)
-        return port, proc
-
-    yield start
-    for proc in procs:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
-
 
 def raw(port: int, payload: bytes, wait_s: float = 5.0) -> tuple[bytes, float]:
     return read_until_closed(port, payload, wait_s)

@@ -21,8 +21,18 @@ from ..contract import reject_unknown_fields
 from ..deps import EngineDep, SettingsDep
 from ..engine import Engine
 from ..inference import InferenceResult, PairRequest, infer_pair, until
-from ..negotiation import choose_format
-from ..outputs import encode_color_png, encode_npz, encode_ply, mask_low_confidence, points_from_disparity, q_matrix, rgb8
+from ..negotiation import PLY, choose_format
+from ..outputs import (
+    check_depth_parameters,
+    check_reprojection,
+    encode_color_png,
+    encode_npz,
+    encode_ply,
+    mask_low_confidence,
+    points_from_disparity,
+    q_matrix,
+    rgb8,
+)
 from ..problems import Problem
 from ..schema import BINARY, INFER_RESPONSES
 from ..settings import Settings
@@ -181,8 +191,7 @@ async def depth(request: Request, engine: EngineDep, settings: SettingsDep, left
     elif fx is None or baseline is None:
         missing = [n for n, v in (("fx", fx), ("baseline", baseline)) if v is None]
         raise Problem("missing-field", f"give fx and baseline, or a rig or calibration (missing: {', '.join(missing)})")
-    if not math.isfinite(fx * baseline):
-        raise Problem("invalid-parameter", f"fx * baseline = {fx!r} * {baseline!r} is not a finite number")
+    check_depth_parameters(fx, baseline, doffs, settings.min_depth_disparity)
     pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None,
                        calibration=cal)
     min_disp = settings.min_depth_disparity
@@ -229,6 +238,7 @@ async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep,
                      model: ModelField = None, max_side: MaxSideField = None, scale: ScaleField = None,
                      min_confidence: MinConfidenceField = None, rig: RigField = None,
                      calibration: CalibrationField = None, timeout_ms: TimeoutHeader = None) -> Response:
+    choose_format(None, request.headers.get("accept"), PLY, "ply")  # 406 before any work if PLY is not acceptable
     cal, cal_headers = calibration_of(engine, rig, calibration)
     if cal is not None:
         if Q is not None or any(v is not None for v in (fx, fy, cx, cy, baseline)):
@@ -246,6 +256,7 @@ async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep,
     limit = settings.max_work_pixels
 
     def check_points(size: tuple[int, int]) -> None:
+        check_reprojection(q, size, settings.min_depth_disparity)
         n = -(-size[0] // stride) * -(-size[1] // stride)
         if n > limit:
             need = math.ceil(math.sqrt(size[0] * size[1] / limit))

@@ -73,7 +73,8 @@ async def oip_infer(name: str, request: Request, engine: EngineDep, settings: Se
         loop = asyncio.get_running_loop()
         req = await loop.run_in_executor(engine.codec_pool, lambda: parse_request(
             body, request.headers.get(HEADER_LENGTH), model.manifest.output_names,
-            max_pixels=settings.max_pixels, max_side=settings.max_side_limit))
+            max_pixels=settings.max_pixels, max_side=settings.max_side_limit,
+            max_json_values=settings.max_json_output_values))
         found = engine.rigs.resolve(None, req.calibration)
         cal, cal_headers = found if found is not None else (None, {})
         result = await infer_arrays(request, req.left, req.right, model, engine, settings, timeout_ms, calibration=cal)
