@@ -15,6 +15,7 @@ import uvicorn
 
 from .app import create_app
 from .connections import protocol_class
+from .heap import limit_heap_growth
 from .settings import Settings
 
 log = logging.getLogger("dbstereo.service")
@@ -42,6 +43,7 @@ def serve(host: str | None = None, port: int | None = None, model_store: str | N
     overrides: dict[str, Any] = {k: v for k, v in {"host": host, "port": port, "model_store": model_store}.items()
                                  if v is not None}
     settings = Settings(**overrides)
+    limit_heap_growth()  # before the threads that allocate exist: see heap.py
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     app = create_app(settings)
     config = uvicorn.Config(

@@ -26,7 +26,7 @@ class Settings(BaseSettings):
     tensorrt_cache_dir: Path = Field(Path("/tmp/dbstereo-trt-cache"), description="TensorRT engine cache")
     wide_range: bool = Field(
         True, description="Run each model's wide-range pass where its manifest has one (a second pass at half "
-        "resolution that reaches twice the disparity range and fixes near surfaces; about a quarter more compute). "
+        "resolution that reaches twice the disparity range and fixes near surfaces; a third to two fifths more time on CPU). "
         "false: one pass, disparities capped at the model's max_disparity")
     intra_op_threads: int = Field(0, ge=0, description="onnxruntime intra-op threads; 0 = from CPU quota/affinity")
     host: str = Field("0.0.0.0", description="Bind address of `dbstereo serve`")
