@@ -21,6 +21,9 @@ HEADER_LENGTH = "inference-header-content-length"
 # of digits is quadratic and raises past 4300), and the nesting the C parser may recurse into.
 MAX_NUMBER_CHARS = 40
 MAX_DEPTH = 64
+# Values per json.dumps call when an answer is written as JSON text: each call holds the GIL
+# (tens of milliseconds per chunk), and between chunks the event loop gets it back.
+JSON_CHUNK = 1 << 16
 
 
 class ProtocolError(ValueError):
@@ -39,7 +42,11 @@ class InferRequest:
     calibration: str | None = None
 
 
-def _json(body: bytes, header_length: str | None) -> tuple[dict, bytes]:
+class TooLarge(ProtocolError):
+    """A JSON part over the configured size: 413."""
+
+
+def _json(body: bytes, header_length: str | None, max_json_bytes: int) -> tuple[dict, bytes]:
     if header_length is None:
         head, rest = body, b""
     else:
@@ -50,6 +57,11 @@ def _json(body: bytes, header_length: str | None) -> tuple[dict, bytes]:
         if not 0 < n <= len(body):
             raise ProtocolError(f"Inference-Header-Content-Length {n} is outside the body's {len(body)} bytes")
         head, rest = body[:n], body[n:]
+    if len(head) > max_json_bytes:
+        # json.loads is one C call that holds the GIL: a 41 MB header stalled every other
+        # request for a second. Larger tensors go in the binary part.
+        raise TooLarge(f"the JSON part is {len(head)} bytes; at most {max_json_bytes} "
+                       "(DBSTEREO_MAX_OIP_JSON_BYTES): send the tensors as binary data")
     try:
         doc = json.loads(head, parse_int=_bounded(int), parse_float=_bounded(float))
     except (UnicodeDecodeError, json.JSONDecodeError) as e:
@@ -145,10 +157,10 @@ def _shape(spec: dict, max_pixels: int, max_side: int) -> tuple[int, ...]:
 
 
 def parse_request(body: bytes, header_length: str | None, available_outputs: list[str], *, max_pixels: int,
-                  max_side: int, max_json_values: int = 1 << 62) -> InferRequest:
+                  max_side: int, max_json_values: int = 1 << 62, max_json_bytes: int = 1 << 62) -> InferRequest:
     """Validate shapes and sizes from the JSON first (limits before any array is built), then read
     the tensors from the JSON ``data`` or the binary part."""
-    doc, rest = _json(body, header_length)
+    doc, rest = _json(body, header_length, max_json_bytes)
     inputs = doc.get("inputs")
     if not isinstance(inputs, list) or not all(isinstance(i, dict) for i in inputs):
         raise ProtocolError("'inputs' must be a list of tensor objects")
@@ -219,10 +231,23 @@ def parse_request(body: bytes, header_length: str | None, available_outputs: lis
     return InferRequest(rid, arrays["left"], arrays["right"], outputs, binary, calibration)
 
 
+_PLACEHOLDER = "\x00data-%d\x00"  # cannot occur in a model name, a version or an id
+
+
+def _json_numbers(flat: np.ndarray) -> str:
+    """A JSON array of the values (non-finite ones as null), written in chunks of JSON_CHUNK so
+    that no single call holds the GIL for long."""
+    parts = []
+    for i in range(0, flat.size, JSON_CHUNK):
+        values = flat[i : i + JSON_CHUNK].tolist()
+        parts.append(json.dumps([v if math.isfinite(v) else None for v in values], separators=(",", ":"))[1:-1])
+    return "[" + ",".join(p for p in parts if p) + "]"
+
+
 def write_response(req: InferRequest, model: str, version: str, tensors: dict[str, np.ndarray]
                    ) -> tuple[bytes, dict[str, str], str]:
     """(body, headers, media type) of the answer: FP32 tensors, binary where asked."""
-    outs, blobs = [], []
+    outs, blobs, texts = [], [], []
     for name in req.outputs:
         arr = np.ascontiguousarray(tensors[name], dtype="<f4")
         entry: dict = {"name": name, "datatype": "FP32", "shape": list(arr.shape)}
@@ -231,12 +256,16 @@ def write_response(req: InferRequest, model: str, version: str, tensors: dict[st
             entry["parameters"] = {"binary_data_size": len(raw)}
             blobs.append(raw)
         else:
-            entry["data"] = [None if not math.isfinite(v) else v for v in arr.reshape(-1).tolist()]
+            entry["data"] = _PLACEHOLDER % len(texts)
+            texts.append(_json_numbers(arr.reshape(-1)))
         outs.append(entry)
     doc: dict = {"model_name": model, "model_version": version, "outputs": outs}
     if req.id is not None:
         doc["id"] = req.id
-    head = json.dumps(doc, separators=(",", ":")).encode()
+    text = json.dumps(doc, separators=(",", ":"))
+    for k, numbers in enumerate(texts):
+        text = text.replace(json.dumps(_PLACEHOLDER % k), numbers, 1)
+    head = text.encode()
     if not blobs:
         return head, {}, "application/json"
     return head + b"".join(blobs), {"Inference-Header-Content-Length": str(len(head))}, "application/octet-stream"

@@ -53,6 +53,9 @@ class Settings(BaseSettings):
     max_connections: int = Field(
         256, ge=1, description="Open HTTP connections at once; beyond it new ones get 503 and are closed")
 
+    max_oip_json_bytes: int = Field(
+        4 * 1024 * 1024, gt=0, description="Largest JSON part of an Open Inference Protocol request (parsing it holds "
+        "the interpreter: kept small enough to be instant); larger tensors go in the binary part")
     max_json_output_values: int = Field(
         4 * 1024 * 1024, gt=0, description="Most output values an Open Inference Protocol answer may carry as JSON "
         "text (about 10 bytes each); larger answers must ask for binary_data_output")

@@ -297,3 +297,28 @@ def test_a_406_does_not_echo_a_huge_accept_header(client):
     r = client.post("/v1/disparity", files=_png_files(), headers={"Accept": "text/html;" + "x" * 4000})
     assert_problem(r, 406, "not-acceptable")
     assert len(r.json()["detail"]) < 300
+
+
+def test_a_large_json_part_is_refused_before_it_is_parsed():
+    from service.oip import TooLarge
+
+    body = json.dumps(_doc()).encode()
+    with pytest.raises(TooLarge, match="DBSTEREO_MAX_OIP_JSON_BYTES"):
+        parse_request(body, None, OUTPUTS, max_pixels=1 << 20, max_side=4096, max_json_bytes=len(body) - 1)
+    assert parse_request(body, None, OUTPUTS, max_pixels=1 << 20, max_side=4096, max_json_bytes=len(body)).id is None
+
+
+def test_a_json_answer_written_in_chunks_reads_back_exactly(monkeypatch):
+    from service import oip
+
+    monkeypatch.setattr(oip, "JSON_CHUNK", 7)  # many chunks, and a ragged last one
+    req = _parse(_doc(id="x"))
+    disp = np.arange(50, dtype=np.float32).reshape(5, 10) / 3
+    disp[1, 2] = np.nan
+    body, headers, media = oip.write_response(req, "m", "1", {"disparity": disp, "confidence": np.ones((5, 10), np.float32)})
+    doc = json.loads(body)
+    assert media == "application/json" and headers == {} and doc["id"] == "x"
+    data = doc["outputs"][0]["data"]
+    assert data[12] is None and len(data) == 50
+    np.testing.assert_array_equal(np.array([np.nan if v is None else v for v in data], np.float32).reshape(5, 10), disp)
+    assert doc["outputs"][1]["data"] == [1.0] * 50

@@ -13,7 +13,7 @@ from fastapi.responses import JSONResponse, Response
 
 from ..deps import EngineDep, SettingsDep
 from ..inference import infer_arrays, resolve_model
-from ..oip import HEADER_LENGTH, ProtocolError, parse_request, write_response
+from ..oip import HEADER_LENGTH, ProtocolError, TooLarge, parse_request, write_response
 from ..problems import Problem
 from .inference import response_headers
 
@@ -74,10 +74,13 @@ async def oip_infer(name: str, request: Request, engine: EngineDep, settings: Se
         req = await loop.run_in_executor(engine.codec_pool, lambda: parse_request(
             body, request.headers.get(HEADER_LENGTH), model.manifest.output_names,
             max_pixels=settings.max_pixels, max_side=settings.max_side_limit,
-            max_json_values=settings.max_json_output_values))
+            max_json_values=settings.max_json_output_values, max_json_bytes=settings.max_oip_json_bytes))
         found = engine.rigs.resolve(None, req.calibration)
         cal, cal_headers = found if found is not None else (None, {})
         result = await infer_arrays(request, req.left, req.right, model, engine, settings, timeout_ms, calibration=cal)
+    except TooLarge as e:
+        request.state.problem = "payload-too-large"
+        return error(413, str(e))
     except ProtocolError as e:
         request.state.problem = "invalid-parameter"
         return error(400, str(e))
