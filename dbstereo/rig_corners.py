@@ -27,10 +27,11 @@ Predictor = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | No
 
 
 def rig_pairs(folder: Path) -> list[tuple[str, Path, Path]]:
-    """(id, left, right) for each ``left<id>.<ext>`` with a ``right<id>.<ext>`` beside it."""
+    """(id, left, right) for each ``leftNN.<ext>`` (NN: digits) with a ``rightNN.<ext>`` beside it;
+    other images in the folder (OpenCV's sample data holds a ``left.jpg`` of another size) are not pairs."""
     out = []
     for left in sorted(folder.iterdir()):
-        m = re.fullmatch(r"left(\w*)\.(png|jpe?g|bmp|tiff?)", left.name, re.IGNORECASE)
+        m = re.fullmatch(r"left(\d+)\.(png|jpe?g|bmp|tiff?)", left.name, re.IGNORECASE)
         if m and (right := folder / f"right{m.group(1)}.{m.group(2)}").exists():
             out.append((m.group(1), left, right))
     if not out:

@@ -12,7 +12,7 @@ import numpy as np
 from conftest import ROOT
 
 from dbstereo.calibration import StereoCalibration, read_calibration, rectification
-from dbstereo.rig_corners import corner_summary, evaluate_rig_corners
+from dbstereo.rig_corners import corner_summary, evaluate_rig_corners, rig_pairs
 
 F, W, H, BASELINE = 500.0, 640, 480, 0.08
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])
@@ -108,3 +108,12 @@ def test_evaluate_cli_reports_corners_next_to_sgbm(tmp_path, model_store):
     s = json.loads(out.read_text())["summary"]
     assert s["model_corners"]["corners"] == s["sgbm_corners"]["corners"] == 4 * 54
     assert len(s["model_corners"]["over3_by_confidence"]["over3_percent"]) == 5
+
+
+def test_only_numbered_pairs_are_pairs(tmp_path):
+    """OpenCV's sample folder holds left.jpg/right.jpg (612x459, another scene) beside
+    left01.jpg ... : they are not one of the rig's pairs."""
+    img = np.zeros((8, 8), np.uint8)
+    for name in ("left.jpg", "right.jpg", "left01.jpg", "right01.jpg", "left02.jpg", "leftxx.jpg", "rightxx.jpg"):
+        cv2.imwrite(str(tmp_path / name), img)
+    assert [pid for pid, _, _ in rig_pairs(tmp_path)] == ["01"]
