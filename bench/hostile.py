@@ -165,7 +165,7 @@ def round_two(srv: Server, rows: dict[str, dict], ok_files: dict) -> None:
             code, took, _ = timed_post(url, {"left": ("f.jpg", blob, "image/jpeg"), "right": ("f.jpg", blob, "image/jpeg")})
         rows[f"12 JPEG with {label}"] = {"status": code, "seconds": round(took, 2), "healthz_worst_s": round(probe.worst, 2)}
     oip = srv.url("/v2/models/dbstereo-tiny/infer")
-    for label, body in (("41 MB JSON request (2048x1536x3 gray data)", oip_json([1536, 2048, 3])),
+    for label, body in (("57 MB JSON request (2048x1536x3 data)", oip_json([1536, 2048, 3])),
                         ("JSON answer of 2048x1536 x 2 outputs", oip_json([1536, 2048]))):
         with HealthProbe(health) as probe:
             t0 = time.monotonic()
@@ -173,6 +173,23 @@ def round_two(srv: Server, rows: dict[str, dict], ok_files: dict) -> None:
         rows[f"13 OIP {label}"] = {"status": r.status_code, "seconds": round(time.monotonic() - t0, 2),
                                    "bytes": len(body), "answer_bytes": len(r.content),
                                    "healthz_worst_s": round(probe.worst, 2)}
+    # Binary inputs, the answer in JSON: 1280x960 x 2 outputs = 2.46M values (under
+    # DBSTEREO_MAX_JSON_OUTPUT_VALUES), written on the codec pool in chunks.
+    import json
+
+    h, w = 960, 1280
+    gray = cv2.cvtColor(textured_pair(h, w)[0], cv2.COLOR_RGB2GRAY)
+    head = json.dumps({"inputs": [{"name": k, "shape": [h, w], "datatype": "UINT8",
+                                   "parameters": {"binary_data_size": h * w}} for k in ("left", "right")]}).encode()
+    with HealthProbe(health) as probe:
+        t0 = time.monotonic()
+        r = httpx.post(oip, content=head + gray.tobytes() + gray.tobytes(), timeout=120,
+                       headers={"Inference-Header-Content-Length": str(len(head)),
+                                "Content-Type": "application/octet-stream"})
+    rows["13 OIP binary 1280x960 inputs, JSON answer"] = {"status": r.status_code,
+                                                         "seconds": round(time.monotonic() - t0, 2),
+                                                         "answer_bytes": len(r.content),
+                                                         "healthz_worst_s": round(probe.worst, 2)}
     for label, body in (("5000-digit integer", b'{"inputs": [], "id": ' + b"9" * 5000 + b"}"),
                         ("3000-deep nesting", b"[" * 3000 + b"]" * 3000),
                         ("parameters: [1]", oip_json([2, 2], parameters=[1])),
