@@ -211,10 +211,16 @@ class MicroBatcher:
             self._running.add(task)
             self._batches[task] = batch
             task.add_done_callback(self._forget)
+            del batch, job  # this loop waits for the next batch: it must not hold the last one
 
     def _forget(self, task: asyncio.Task) -> None:
         self._running.discard(task)
-        self._batches.pop(task, None)
+        # job.batch is a cycle (job -> batch -> job) that holds every job's padded inputs and its
+        # future's result: left to the cyclic collector, whose full passes are rare in a process
+        # this size, they piled up (bench.soak: RSS doubled in 30 minutes). Broken here, they go
+        # as soon as the request is answered.
+        for job in self._batches.pop(task, ()):
+            job.batch = None
 
     async def _execute(self, batch: list[Job]) -> None:
         assert self._slot_sem is not None

@@ -116,3 +116,28 @@ async def test_the_queue_bound_and_shutdown_settle_every_future():
     assert running.future.done() and not running.future.exception()
     assert isinstance(queued1.future.exception(), ShuttingDown)
     assert isinstance(queued2.future.exception(), ShuttingDown)
+
+
+@pytest.mark.anyio
+async def test_a_finished_batch_leaves_no_reference_cycle_holding_its_arrays():
+    """Jobs must be freed by reference counting when their request is done, not left in a
+    job -> batch -> job cycle for the cyclic collector (bench.soak saw RSS double)."""
+    import gc
+    import weakref
+
+    loop = asyncio.get_running_loop()
+    gc.disable()
+    try:
+        with ThreadPoolExecutor(1) as ex:
+            b = MicroBatcher("m", FakeRun(), ex, max_batch=4, max_batch_pixels=10**6, max_wait_ms=0, queue_size=8)
+            b.start()
+            j = job(loop, 8, 8, 1.0)
+            inputs = weakref.ref(j.left)
+            b.submit(j)
+            await j.future
+            await asyncio.sleep(0.05)  # the batch task's done callback runs
+            del j
+            assert inputs() is None
+            await b.stop()
+    finally:
+        gc.enable()
