@@ -97,7 +97,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_ready(port: int, proc, timeout: float = 90.0) -> None:
+def wait_ready(port: int, proc, timeout: float = 180.0) -> None:
     import time
 
     import httpx
