@@ -1,8 +1,11 @@
 """Image size from the first bytes of a file, for every format the service accepts.
 
 The pixel cap must be enforced before anything is decoded, so the size has to come from the
-header alone. Each reader below walks only the few fields its format stores the size in; none
-allocates more than the header. (This replaced Pillow, a 22 MB dependency used for nothing else.)
+header alone. Each size reader below walks only the few fields its format stores the size in;
+none allocates more than the header. ``jpeg_markers`` past a start-of-scan (the scan counter's
+walk, not the size reader's) finds the markers in the entropy-coded data with one vectorised
+pass, which allocates a few temporary arrays the size of the file. (This replaced Pillow, a 22 MB
+dependency used for nothing else.)
 """
 
 from __future__ import annotations
