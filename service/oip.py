@@ -247,7 +247,9 @@ def _json_numbers(flat: np.ndarray) -> str:
 def write_response(req: InferRequest, model: str, version: str, tensors: dict[str, np.ndarray]
                    ) -> tuple[bytes, dict[str, str], str]:
     """(body, headers, media type) of the answer: FP32 tensors, binary where asked."""
-    outs, blobs, texts = [], [], []
+    outs: list[dict] = []
+    blobs: list[bytes] = []
+    texts: list[str] = []
     for name in req.outputs:
         arr = np.ascontiguousarray(tensors[name], dtype="<f4")
         entry: dict = {"name": name, "datatype": "FP32", "shape": list(arr.shape)}
