@@ -186,22 +186,36 @@ class StereoRuntime:
 
     def run(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool | None = None) -> list[np.ndarray]:
         """(B, 3, H, W) float32 padded views -> the manifest's outputs, each (B, H, W) float32:
-        the network and its stage, then, where the manifest has one, the wide-range pass merged in."""
+        the network and its stage, then, where the manifest has one, the wide-range pass merged in.
+
+        With the native stage, the full-resolution network answer is merged with the refined
+        half-resolution one first and the stage then runs once on the merged map: where the half
+        pass took over (near surfaces) the answer is refined at full resolution, not left at half
+        resolution's precision (on the rig's corners, > 3 px 3.1 -> 1.0 % for tiny, at no extra
+        cost). With the stage inside the graph (GPU providers), each pass is refined on its own
+        and the refined answers are merged."""
         split = batch_splits(self.session.get_providers()) if split is None else split
-        outs = self._pass(left, right, run_options, split)
         if self.wide_range is None:
-            return outs
+            return self._pass(left, right, run_options, split)
+        outs = run_batch(self.session, self.manifest, left, right, run_options, split=split)
         h, w = left.shape[2] // 2, left.shape[3] // 2
         ph, pw = padded_size(h, w, self.manifest.divisor)
         small = [np.stack([pad_to(v, ph, pw) for v in downsample_views(views)]) for views in (left, right)]
         half = [o[:, :h, :w] for o in self._pass(small[0], small[1], run_options, split)]
-        return merge(outs, half, self.wide_range)
+        merged = merge(outs, half, self.wide_range)
+        if self.stage is not None:
+            merged[0] = self._refine(merged[0], left, right)
+        return merged
 
     def _pass(self, left: np.ndarray, right: np.ndarray, run_options, split: bool) -> list[np.ndarray]:
         outs = run_batch(self.session, self.manifest, left, right, run_options, split=split)
         if self.stage is not None:
-            outs[0] = np.stack([self.stage(outs[0][i], left[i], right[i]) for i in range(left.shape[0])])
+            outs[0] = self._refine(outs[0], left, right)
         return outs
+
+    def _refine(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        assert self.stage is not None
+        return np.stack([self.stage(disp[i], left[i], right[i]) for i in range(left.shape[0])])
 
 
 class OnnxStereo(StereoRuntime):

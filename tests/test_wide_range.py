@@ -68,3 +68,20 @@ def test_it_reaches_past_the_networks_range_and_leaves_far_scenes_alone():
     a, b = one.predict_all(left, right), wide.predict_all(left, right)
     assert np.mean(a[0] == b[0]) > 0.999
     assert np.all(b[1] <= a[1] + 1e-6)  # the product of two confidences in [0, 1]
+
+
+def test_where_the_half_pass_takes_over_the_answer_is_refined_at_full_resolution():
+    """A near surface (140 px, fine texture): the half pass finds it but only to its own
+    precision; the native stage, run on the merged map, brings it to the full resolution's."""
+    from dbstereo.onnx_runner import prepare_views
+
+    wide = OnnxStereo(TINY, intra_threads=2)
+    assert wide.implementation == "native"
+    left, right = stereo_pair(192, 480, shift=140, seed=2)
+    inner = (slice(16, -16), slice(200, -16))
+    merged = np.abs(wide.predict(left, right)[inner] - 140)
+    lt, rt, _ = prepare_views(left, right, wide.manifest.divisor)
+    half = wide._pass(downsample_views(lt[None]), downsample_views(rt[None]), None, True)[0][0] * 2
+    half_only = np.abs(np.repeat(np.repeat(half, 2, 0), 2, 1)[inner] - 140)
+    assert np.median(merged) < 0.8
+    assert np.median(merged) < 0.6 * np.median(half_only)

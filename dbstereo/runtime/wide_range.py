@@ -18,6 +18,12 @@ half-resolution answer replaces it. The confidence is the product of both passes
 (a pixel is sure only where both scales are), cut to ``disagreement_weight`` of that where the
 passes disagree and the full answer stands: two scales that see different surfaces there are a
 sign of ambiguity (on the validation sets this ranked errors better than the product alone).
+
+With the native stage (CPU), the full pass's side of the merge is the network's answer before
+the stage, and the stage runs once, on the merged map (``StereoRuntime.run``): where the half
+pass took over, the full-resolution stage refines its answer (on the rig's corners, tiny's
+median error 0.475 -> 0.320 px, > 3 px 3.1 -> 1.0 %, for the same work). Where the stage is
+inside the graph (GPU providers), both passes come refined and the merge is the last step.
 Plain numpy and OpenCV: no torch.
 """
 
