@@ -8,6 +8,8 @@ First SIGTERM/SIGINT: readiness turns 503 at once (requests are still served), a
 from __future__ import annotations
 
 import logging
+import os
+import sys
 import threading
 from typing import Any
 
@@ -53,4 +55,22 @@ def serve(host: str | None = None, port: int | None = None, model_store: str | N
     )
     server = DrainingServer(config, app.state.engine.start_draining, settings.drain_delay_s)
     server.run()
-    return 0
+    code = 0 if server.started else 3  # 3: uvicorn's own code for a failed start (port taken, ...)
+    exit_now(code)
+    return code
+
+
+def exit_now(code: int) -> None:
+    """End the process once uvicorn has returned, skipping the interpreter's teardown.
+
+    By then the lifespan has stopped the engine (batches stopped, pools joined) and every
+    connection is closed; what is left is freeing the models' sessions, arrays and kernel
+    threads, about a second on two cores, which only delays the end of a drain that the
+    orchestrator is timing (terminationGracePeriodSeconds). Logs and streams are flushed first."""
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
