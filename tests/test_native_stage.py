@@ -74,3 +74,33 @@ def test_kernel_cache_goes_to_the_writable_directory_even_if_numba_was_imported_
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == str(tmp_path / "dbstereo-numba")
+
+
+def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
+    """numba caches a kernel under its module and name; the kernels used to be closures, which
+    it looked up by per-process objects, so every process (each replica, each test server)
+    compiled them all again, about 45 s on 2 cores. Here this process has run the stage (so
+    the cache holds it), and a fresh interpreter on the same cache must compile nothing."""
+    import os
+    import subprocess
+    import sys
+
+    from dbstereo.runtime.guided_stage import GuidedStage, StageSettings
+
+    man = Manifest.read(SHIPPED[0] / "model.json")
+    left, right = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in stereo_pair(32, 48, shift=4))
+    GuidedStage(StageSettings.from_config(man.config))(np.full((32, 48), 4.0, np.float32), left, right)
+    code = ("import numpy as np\n"
+            "from dbstereo.manifest import Manifest\n"
+            "from dbstereo.runtime.guided_stage import GuidedStage, StageSettings, kernels\n"
+            f"man = Manifest.read({str(SHIPPED[0] / 'model.json')!r})\n"
+            "v = np.random.default_rng(0).random((3, 32, 48), dtype=np.float32)\n"
+            "GuidedStage(StageSettings.from_config(man.config))(np.full((32, 48), 4.0, np.float32), v, v)\n"
+            "k = kernels()\n"
+            "print(sum(len(k[n].stats.cache_misses) for n in ('propagate', 'search', 'box_mean', 'contrast_normalize')),\n"
+            "      sum(sum(k[n].stats.cache_hits.values()) for n in ('propagate', 'search')))\n")
+    out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ), capture_output=True, text=True,
+                         timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    misses, hits = (int(x) for x in out.stdout.split())
+    assert misses == 0 and hits >= 2, out.stdout
