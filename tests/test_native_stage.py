@@ -97,8 +97,8 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
             "v = np.random.default_rng(0).random((3, 32, 48), dtype=np.float32)\n"
             "GuidedStage(StageSettings.from_config(man.config))(np.full((32, 48), 4.0, np.float32), v, v)\n"
             "k = kernels()\n"
-            "print(sum(len(k[n].stats.cache_misses) for n in ('propagate', 'search', 'box_mean', 'contrast_normalize')),\n"
-            "      sum(sum(k[n].stats.cache_hits.values()) for n in ('propagate', 'search')))\n")
+            "fs = [k.propagate, k.search, k.box_mean, k.contrast_normalize]\n"
+            "print(sum(len(f.stats.cache_misses) for f in fs), sum(sum(f.stats.cache_hits.values()) for f in fs[:2]))\n")
     out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ), capture_output=True, text=True,
                          timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]

@@ -20,6 +20,7 @@ from __future__ import annotations
 import os
 import threading
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
 
@@ -77,7 +78,6 @@ def available() -> bool:
     return True
 
 
-_KERNELS: dict = {}
 # numba's default threading layer (workqueue) must not run parallel kernels from two threads at
 # once (it aborts the process): the service's models each have their own inference thread.
 _RUN_LOCK = threading.Lock()
@@ -90,16 +90,13 @@ def set_threads(n: int) -> None:
         nb.set_num_threads(min(n, nb.config.NUMBA_NUM_THREADS))
 
 
-def kernels() -> dict:
-    """The compiled kernels (numba compiles on first use and caches to NUMBA_CACHE_DIR)."""
-    if _KERNELS:
-        return _KERNELS
+def kernels() -> ModuleType:
+    """The kernels' module (numba compiles each kernel on first use and caches it to
+    NUMBA_CACHE_DIR), imported once the cache directory is set."""
     _numba()  # the cache directory first: see _numba
-    from . import guided_kernels as gk
+    from . import guided_kernels
 
-    _KERNELS.update(box_mean=gk.box_mean, contrast_normalize=gk.contrast_normalize, propagate=gk.propagate,
-                    search=gk.search)
-    return _KERNELS
+    return guided_kernels
 
 
 class GuidedStage:
@@ -125,15 +122,15 @@ class GuidedStage:
         gl = (left.sum(axis=0, dtype=np.float32) / np.float32(3.0)).astype(np.float32)
         gr = (right.sum(axis=0, dtype=np.float32) / np.float32(3.0)).astype(np.float32)
         scale = np.float32(1.0 - GRADIENT_WEIGHT)
-        nl = k["contrast_normalize"](gl, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale)
-        nr = k["contrast_normalize"](gr, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale)
+        nl = k.contrast_normalize(gl, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale)
+        nr = k.contrast_normalize(gr, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale)
         h, w = gl.shape
         small = (gl.reshape(h // 2, 2, w // 2, 2)[:, 0, :, 0] + gl.reshape(h // 2, 2, w // 2, 2)[:, 0, :, 1]
                  + gl.reshape(h // 2, 2, w // 2, 2)[:, 1, :, 0] + gl.reshape(h // 2, 2, w // 2, 2)[:, 1, :, 1])
         small = np.ascontiguousarray(small / np.float32(4.0), dtype=np.float32)
         n = 2 * (FILTER_RADIUS // 2) + 1
-        mean_i = k["box_mean"](small, n)
-        var = np.maximum(k["box_mean"](small * small, n) - mean_i * mean_i, np.float32(0.0))
+        mean_i = k.box_mean(small, n)
+        var = np.maximum(k.box_mean(small * small, n) - mean_i * mean_i, np.float32(0.0))
         inv_var = (np.float32(1.0) / (var + np.float32(FILTER_EPS))).astype(np.float32)
         disp = np.ascontiguousarray(disp, dtype=np.float32)
         nrp = np.zeros((h, w + 4), np.float32)  # zero columns stand for "outside the image"
@@ -141,9 +138,9 @@ class GuidedStage:
         prior = disp
         cap = -1.0 if s.prior_cap is None else s.prior_cap
         for _ in range(s.rounds if len(self.dx) > 1 else 0):
-            disp = k["propagate"](disp, prior, nl, nrp, small, mean_i, inv_var, n, self.dx, self.dy,
+            disp = k.propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, self.dx, self.dy,
                                   s.prior_weight, cap)
-        mean7 = k["box_mean"](gl, TEXTURE_WINDOW)
-        var7 = np.maximum(k["box_mean"](gl * gl, TEXTURE_WINDOW) - mean7 * mean7, np.float32(0.0))
+        mean7 = k.box_mean(gl, TEXTURE_WINDOW)
+        var7 = np.maximum(k.box_mean(gl * gl, TEXTURE_WINDOW) - mean7 * mean7, np.float32(0.0))
         usable = np.sqrt(var7 + np.float32(1e-12)) > np.float32(MIN_TEXTURE)
-        return k["search"](disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable)
+        return k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable)
