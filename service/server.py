@@ -11,7 +11,7 @@ import logging
 import os
 import sys
 import threading
-from typing import Any
+from typing import Any, NoReturn
 
 import uvicorn
 
@@ -41,7 +41,7 @@ class DrainingServer(uvicorn.Server):
         timer.start()
 
 
-def serve(host: str | None = None, port: int | None = None, model_store: str | None = None) -> int:
+def serve(host: str | None = None, port: int | None = None, model_store: str | None = None) -> NoReturn:
     overrides: dict[str, Any] = {k: v for k, v in {"host": host, "port": port, "model_store": model_store}.items()
                                  if v is not None}
     settings = Settings(**overrides)
@@ -55,12 +55,10 @@ def serve(host: str | None = None, port: int | None = None, model_store: str | N
     )
     server = DrainingServer(config, app.state.engine.start_draining, settings.drain_delay_s)
     server.run()
-    code = 0 if server.started else 3  # 3: uvicorn's own code for a failed start (port taken, ...)
-    exit_now(code)
-    return code
+    exit_now(0 if server.started else 3)  # 3: uvicorn's own code for a failed start (port taken, ...)
 
 
-def exit_now(code: int) -> None:
+def exit_now(code: int) -> NoReturn:
     """End the process once uvicorn has returned, skipping the interpreter's teardown.
 
     By then the lifespan has stopped the engine (batches stopped, pools joined) and every
