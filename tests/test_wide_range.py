@@ -10,7 +10,7 @@ from conftest import ROOT, stereo_pair
 
 from dbstereo.manifest import Manifest
 from dbstereo.onnx_runner import OnnxStereo
-from dbstereo.runtime.wide_range import WideRange, downsample_views, merge
+from dbstereo.runtime.wide_range import WideRange, downsample_views, merge, upsample
 
 TINY = ROOT / "model_store" / "dbstereo-tiny"
 
@@ -82,6 +82,6 @@ def test_where_the_half_pass_takes_over_the_answer_is_refined_at_full_resolution
     merged = np.abs(wide.predict(left, right)[inner] - 140)
     lt, rt, _ = prepare_views(left, right, wide.manifest.divisor)
     half = wide._pass(downsample_views(lt[None]), downsample_views(rt[None]), None, True)[0][0] * 2
-    half_only = np.abs(np.repeat(np.repeat(half, 2, 0), 2, 1)[inner] - 140)
+    half_only = np.abs(upsample(half[None], *left.shape[:2])[0][inner] - 140)  # as merge enlarges it
     assert np.median(merged) < 0.8
     assert np.median(merged) < 0.6 * np.median(half_only)
