@@ -188,12 +188,9 @@ class StereoRuntime:
         """(B, 3, H, W) float32 padded views -> the manifest's outputs, each (B, H, W) float32:
         the network and its stage, then, where the manifest has one, the wide-range pass merged in.
 
-        With the native stage, the full-resolution network answer is merged with the refined
-        half-resolution one first and the stage then runs once on the merged map: where the half
-        pass took over (near surfaces) the answer is refined at full resolution, not left at half
-        resolution's precision (on the rig's corners, > 3 px 3.1 -> 1.0 % for tiny, at no extra
-        cost). With the stage inside the graph (GPU providers), each pass is refined on its own
-        and the refined answers are merged."""
+        With the native stage, the full pass's network answer is merged with the refined half
+        pass and the stage runs once, on the merged map; with the stage inside the graph (GPU
+        providers), each pass comes refined and the merge is last (why: runtime/wide_range.py)."""
         split = batch_splits(self.session.get_providers()) if split is None else split
         if self.wide_range is None:
             return self._pass(left, right, run_options, split)
