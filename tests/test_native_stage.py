@@ -97,10 +97,10 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
             "v = np.random.default_rng(0).random((3, 32, 48), dtype=np.float32)\n"
             "GuidedStage(StageSettings.from_config(man.config))(np.full((32, 48), 4.0, np.float32), v, v)\n"
             "k = kernels()\n"
-            "fs = [k.propagate, k.search, k.box_mean, k.contrast_normalize]\n"
-            "print(sum(len(f.stats.cache_misses) for f in fs), sum(sum(f.stats.cache_hits.values()) for f in fs[:2]))\n")
+            "fs = [k.prepare, k.propagate, k.search, k.box_mean]\n"
+            "print(sum(len(f.stats.cache_misses) for f in fs), sum(sum(f.stats.cache_hits.values()) for f in fs[:3]))\n")
     out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ), capture_output=True, text=True,
                          timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     misses, hits = (int(x) for x in out.stdout.split())
-    assert misses == 0 and hits >= 2, out.stdout
+    assert misses == 0 and hits >= 3, out.stdout

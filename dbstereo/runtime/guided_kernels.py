@@ -34,121 +34,159 @@ def scale_rows(out, acc, inv):
         out[c] = np.float32(acc[c] * inv)
 
 
+@fjit
+def hbox_row_direct(src, n, out, fives):
+    """One row's horizontal n-box mean over its in-image part, as direct float32 sums: first
+    every run of 5 (a loop of constant trip count: unrolled and vectorised), then n = 5q + e as
+    q runs and e single taps, pass by pass over the row. The r columns at each end divide by
+    their own count. ``fives`` is scratch of the row's length. (Indices count from 0 up: one
+    that numba cannot prove >= 0 gets a wrap-around branch, which stops the vectorising.)"""
+    w = src.shape[0]
+    r = n // 2
+    inner = max(w - n + 1, 0)
+    for i in range(max(w - 4, 0)):
+        fives[i] = src[i] + src[i + 1] + src[i + 2] + src[i + 3] + src[i + 4]
+    mid = out[r : r + inner]
+    for i in range(inner):
+        mid[i] = np.float32(0.0)
+    q, e = n // 5, n % 5
+    for j in range(q):
+        run = fives[5 * j : 5 * j + inner]
+        for i in range(inner):
+            mid[i] += run[i]
+    for t in range(e):
+        tap = src[5 * q + t : 5 * q + t + inner]
+        for i in range(inner):
+            mid[i] += tap[i]
+    inv = np.float32(1.0) / np.float32(n)
+    for i in range(inner):
+        mid[i] = mid[i] * inv
+    for c in range(w):
+        if r <= c < w - r:
+            continue
+        lo, hi = max(0, c - r), min(w - 1, c + r)
+        acc = np.float32(0.0)
+        for k in range(lo, hi + 1):
+            acc += src[k]
+        out[c] = acc / np.float32(hi - lo + 1)
+
+
 @njit
 def box_mean(x, n):
-    """Mean over the in-image part of an n x n box, separably ((1 x n) then (n x 1)) with
-    running sums: two adds per pixel and pass, whatever n."""
+    """Mean over the in-image part of an n x n box, separably: (1 x n) as direct sums per row,
+    then (n x 1) with float64 running sums down the columns (two adds per pixel, vectorised
+    across the row)."""
     h, w = x.shape
     r = n // 2
     tmp = np.empty((h, w), np.float32)
+    fives = np.empty(w, np.float32)
     for y in range(h):
-        s = 0.0  # float64 running sums: no drift along a row
-        for k in range(min(r, w)):
-            s += x[y, k]
-        for c in range(w):
-            if c + r < w:
-                s += x[y, c + r]
-            if c - r - 1 >= 0:
-                s -= x[y, c - r - 1]
-            tmp[y, c] = np.float32(s / (min(w, c + r + 1) - max(0, c - r)))
+        hbox_row_direct(x[y], n, tmp[y], fives)
     out = np.empty((h, w), np.float32)
     acc = np.zeros(w, np.float64)
     for k in range(min(r, h)):
-        for c in range(w):
-            acc[c] += tmp[k, c]
-    for y in range(h):
-        cnt = min(h, y + r + 1) - max(0, y - r)
-        add, sub = y + r, y - r - 1
-        for c in range(w):
-            v = acc[c]
-            if add < h:
-                v += tmp[add, c]
-            if sub >= 0:
-                v -= tmp[sub, c]
-            acc[c] = v
-            out[y, c] = np.float32(v / cnt)
-    return out
-
-
-@njit
-def contrast_normalize(g, n, eps, scale):
-    mean = box_mean(g, n)
-    sq = box_mean(g * g, n)
-    h, w = g.shape
-    out = np.empty((h, w), np.float32)
-    for y in range(h):
-        for x in range(w):
-            var = max(sq[y, x] - mean[y, x] * mean[y, x], np.float32(0.0))
-            out[y, x] = scale * ((g[y, x] - mean[y, x]) / (np.sqrt(var) + eps))
-    return out
-
-
-@njit
-def box_mean2(x1, x2, n):
-    """box_mean of two planes in one sweep (the filter's pairs: p and I p, then a and b),
-    float64 running sums; the vertical pass runs along whole rows (vectorised)."""
-    h, w = x1.shape
-    r = n // 2
-    t1 = np.empty((h, w), np.float32)
-    t2 = np.empty((h, w), np.float32)
-    for y in range(h):
-        s1 = 0.0
-        s2 = 0.0
-        for k in range(min(r, w)):
-            s1 += x1[y, k]
-            s2 += x2[y, k]
-        for c in range(w):
-            if c + r < w:
-                s1 += x1[y, c + r]
-                s2 += x2[y, c + r]
-            if c - r - 1 >= 0:
-                s1 -= x1[y, c - r - 1]
-                s2 -= x2[y, c - r - 1]
-            inv = 1.0 / (min(w, c + r + 1) - max(0, c - r))
-            t1[y, c] = np.float32(s1 * inv)
-            t2[y, c] = np.float32(s2 * inv)
-    o1 = np.empty((h, w), np.float32)
-    o2 = np.empty((h, w), np.float32)
-    a1 = np.zeros(w, np.float64)
-    a2 = np.zeros(w, np.float64)
-    for k in range(min(r, h)):
-        add_rows(a1, t1[k], 1.0)
-        add_rows(a2, t2[k], 1.0)
+        add_rows(acc, tmp[k], 1.0)
     for y in range(h):
         if y + r < h:
-            add_rows(a1, t1[y + r], 1.0)
-            add_rows(a2, t2[y + r], 1.0)
+            add_rows(acc, tmp[y + r], 1.0)
         if y - r - 1 >= 0:
-            add_rows(a1, t1[y - r - 1], -1.0)
-            add_rows(a2, t2[y - r - 1], -1.0)
-        inv = 1.0 / (min(h, y + r + 1) - max(0, y - r))
-        scale_rows(o1[y], a1, inv)
-        scale_rows(o2[y], a2, inv)
-    return o1, o2
+            add_rows(acc, tmp[y - r - 1], -1.0)
+        scale_rows(out[y], acc, 1.0 / (min(h, y + r + 1) - max(0, y - r)))
+    return out
 
 
 @njit
-def guided_small(pixel_small, small, mean_i, inv_var, n):
-    """The guided filter's output on the pooled grid for one plane's pooled cost."""
-    mean_p, ip = box_mean2(pixel_small, small * pixel_small, n)
-    hh, ww = small.shape
-    a = np.empty((hh, ww), np.float32)
-    b = np.empty((hh, ww), np.float32)
-    for y in range(hh):
-        for x in range(ww):
-            av = (ip[y, x] - mean_i[y, x] * mean_p[y, x]) * inv_var[y, x]
-            a[y, x] = av
-            b[y, x] = mean_p[y, x] - av * mean_i[y, x]
-    ma, mb = box_mean2(a, b, n)
-    return ma * small + mb
+def local_stats(g, n, mode, eps, scale, out):
+    """Each pixel's mean and variance over the in-image part of its n x n box, streamed (the
+    boxes across as direct sums of g and g * g per row, the boxes down as float64 running sums
+    over a ring of 2r + 2 rows: no image-sized temporaries), and what the stage needs of them:
+    mode 0, the contrast-normalised image scale * (g - mean) / (std + eps) (written to ``out``,
+    float32); mode 1, the texture mask std > eps (``out`` boolean)."""
+    h, w = g.shape
+    r = n // 2
+    ring = 2 * r + 2
+    hm = np.empty((ring, w), np.float32)
+    hs = np.empty((ring, w), np.float32)
+    acc_m = np.zeros(w, np.float64)
+    acc_s = np.zeros(w, np.float64)
+    sq = np.empty(w, np.float32)
+    fives = np.empty(w, np.float32)
+    mean = np.empty(w, np.float32)
+    msq = np.empty(w, np.float32)
+    for t in range(h + r):
+        if t < h:
+            grow = g[t]
+            for x in range(w):
+                sq[x] = grow[x] * grow[x]
+            hbox_row_direct(grow, n, hm[t % ring], fives)
+            hbox_row_direct(sq, n, hs[t % ring], fives)
+            if t < r:
+                add_rows(acc_m, hm[t % ring], 1.0)
+                add_rows(acc_s, hs[t % ring], 1.0)
+        y = t - r
+        if y < 0:
+            continue
+        if y + r < h:
+            add_rows(acc_m, hm[(y + r) % ring], 1.0)
+            add_rows(acc_s, hs[(y + r) % ring], 1.0)
+        if y - r - 1 >= 0:
+            add_rows(acc_m, hm[(y - r - 1) % ring], -1.0)
+            add_rows(acc_s, hs[(y - r - 1) % ring], -1.0)
+        inv = 1.0 / (min(h, y + r + 1) - max(0, y - r))
+        scale_rows(mean, acc_m, inv)
+        scale_rows(msq, acc_s, inv)
+        grow, orow = g[y], out[y]
+        for x in range(w):
+            var = max(msq[x] - mean[x] * mean[x], np.float32(0.0))
+            if mode == 0:
+                orow[x] = scale * ((grow[x] - mean[x]) / (np.sqrt(var) + eps))
+            else:
+                orow[x] = np.sqrt(var + np.float32(1e-12)) > eps
+
+
+@pjit
+def prepare(left, right, norm_window, norm_eps, scale, texture_window, min_texture):
+    """Everything the planes share, from the (3, H, W) views: the grey left view, the
+    contrast-normalised grey views (the right one between two zero columns on each side,
+    which stand for "outside the image"), and the left view's texture mask; the three maps in
+    parallel."""
+    _, h, w = left.shape
+    gl = np.empty((h, w), np.float32)
+    gr = np.empty((h, w), np.float32)
+    third = np.float32(3.0)
+    for y in prange(h):
+        for x in range(w):
+            gl[y, x] = (left[0, y, x] + left[1, y, x] + left[2, y, x]) / third
+            gr[y, x] = (right[0, y, x] + right[1, y, x] + right[2, y, x]) / third
+    nl = np.empty((h, w), np.float32)
+    nrp = np.zeros((h, w + 4), np.float32)
+    usable = np.empty((h, w), np.bool_)
+    for task in prange(3):
+        if task == 0:
+            local_stats(gl, norm_window, 0, norm_eps, scale, nl)
+        elif task == 1:
+            local_stats(gr, norm_window, 0, norm_eps, scale, nrp[:, 2 : w + 2])
+        else:
+            local_stats(gl, texture_window, 1, min_texture, scale, usable)
+    return gl, nl, nrp, usable
 
 
 @fjit
 def shifted_row(drow, dx, out):
-    """out[x] = drow[x + dx], edge-replicated."""
+    """out[x] = drow[x + dx], edge-replicated (every index counted from 0 up: see hbox5_rows)."""
     w = drow.shape[0]
-    for x in range(w):
-        out[x] = drow[min(max(x + dx, 0), w - 1)]
+    if dx >= 0:
+        m = max(w - dx, 0)
+        for i in range(m):
+            out[i] = drow[i + dx]
+        for i in range(m, w):
+            out[i] = drow[w - 1]
+    else:
+        m = min(-dx, w)
+        for i in range(m):
+            out[i] = drow[0]
+        for i in range(w - m):
+            out[i + m] = drow[i]
 
 
 @fjit
@@ -167,27 +205,14 @@ def pool_residual_row(res, w, pixrow, pooled_row):
 
 
 @fjit
-def filter_pooled(pooled, small, mean_i, inv_var, n):
-    """The pooled sums made means (2x2), then the guided filter's output on that grid."""
-    hh, ww = pooled.shape
-    for y in range(hh):
-        for x in range(ww):
-            pooled[y, x] = pooled[y, x] * np.float32(0.25)
-    return guided_small(pooled, small, mean_i, inv_var, n)
-
-
-@fjit
-def plane_cost_prop(nl, nrp, disp, dx, dy, small, mean_i, inv_var, n):
-    """The aggregated cost, on the pooled grid, of the plane whose hypothesis at (y, x) is
-    the disparity at (y + dy, x + dx) (edge-replicated): right row sampled at x - d,
-    linearly, zero outside (the graph's two-tap gather into a zero-bordered row)."""
+def prop_pooled_row(nl, nrp, disp, dx, dy, j, res, pixrow, hyp, prow):
+    """Row j of the 2x2-pooled mean per-pixel cost of the plane whose hypothesis at (y, x) is
+    the disparity at (y + dy, x + dx)."""
     h, w = nl.shape
-    pooled = np.zeros((h // 2, w // 2), np.float32)
-    res = np.zeros(w + 1, np.float32)
-    pixrow = np.empty(w, np.float32)
-    hyp = np.empty(w, np.float32)
-    for y in range(h):
-        row, lrow = nrp[y], nl[y]  # row: the right row with two zero columns on each side
+    for i in range(w // 2):
+        prow[i] = np.float32(0.0)
+    for y in range(2 * j, 2 * j + 2):
+        row, lrow = nrp[y], nl[y]
         shifted_row(disp[min(max(y + dy, 0), h - 1)], dx, hyp)
         for x in range(w):
             pos = np.float32(x + 2) - hyp[x]
@@ -196,28 +221,129 @@ def plane_cost_prop(nl, nrp, disp, dx, dy, small, mean_i, inv_var, n):
             i = min(max(np.int64(fb), 0), w + 2)
             v0 = row[i]
             res[x] = lrow[x] - (v0 + frac * (row[i + 1] - v0))
-        pool_residual_row(res, w, pixrow, pooled[y // 2])
-    return filter_pooled(pooled, small, mean_i, inv_var, n)
+        pool_residual_row(res, w, pixrow, prow)
+    for i in range(w // 2):
+        prow[i] = prow[i] * np.float32(0.25)
 
 
 @fjit
-def plane_cost_offset(nl, nrp, disp, o, small, mean_i, inv_var, n):
-    """The same for the search's plane d + o: every offset shares the fraction of x - d."""
+def offset_pooled_row(nl, nrp, disp, o, j, res, pixrow, prow):
+    """The same row for the search's plane d + o."""
     h, w = nl.shape
-    pooled = np.zeros((h // 2, w // 2), np.float32)
-    res = np.zeros(w + 1, np.float32)
-    pixrow = np.empty(w, np.float32)
     one = np.float32(1.0)
-    for y in range(h):
+    for i in range(w // 2):
+        prow[i] = np.float32(0.0)
+    for y in range(2 * j, 2 * j + 2):
         row, lrow, drow = nrp[y], nl[y], disp[y]
         for x in range(w):
             pos = np.float32(x) - drow[x]
             fb = np.floor(pos)
             frac = pos - fb
-            c0 = min(max(np.int64(fb) - o + 2, 0), w + 2)  # a clamped index lands on a zero column
+            c0 = min(max(np.int64(fb) - o + 2, 0), w + 2)
             res[x] = lrow[x] - (row[c0] * (one - frac) + row[c0 + 1] * frac)
-        pool_residual_row(res, w, pixrow, pooled[y // 2])
-    return filter_pooled(pooled, small, mean_i, inv_var, n)
+        pool_residual_row(res, w, pixrow, prow)
+    for i in range(w // 2):
+        prow[i] = prow[i] * np.float32(0.25)
+
+
+@njit
+def filtered_plane(mode, nl, nrp, disp, dx, dy, o, small, mean_i, inv_var, n, out):
+    """One plane's guided-filtered cost on the pooled grid, written to ``out``, streamed row by
+    row: each pooled row is made, box-filtered across, and summed down through rings of 2r + 2
+    rows; the filter's second pair of boxes lags the first by r rows. Only a few rows are live
+    at a time (they stay in L1/L2), where the whole-plane version wrote and read back about ten
+    plane-sized arrays per plane. The boxes across are direct float32 sums (hbox5_rows), the
+    boxes down float64 running sums."""
+    assert n == 5  # the filter's window on the pooled grid (FILTER_RADIUS 4, halved): hbox5_rows
+    h, w = nl.shape
+    hh, ww = h // 2, w // 2
+    r = n // 2
+    ring = 2 * r + 2
+    hp = np.empty((ring, ww), np.float32)
+    hip = np.empty((ring, ww), np.float32)
+    ha = np.empty((ring, ww), np.float32)
+    hb = np.empty((ring, ww), np.float32)
+    acc_p = np.zeros(ww, np.float64)
+    acc_ip = np.zeros(ww, np.float64)
+    acc_a = np.zeros(ww, np.float64)
+    acc_b = np.zeros(ww, np.float64)
+    prow = np.empty(ww, np.float32)
+    iprow = np.empty(ww, np.float32)
+    m1 = np.empty(ww, np.float32)
+    m2 = np.empty(ww, np.float32)
+    res = np.zeros(w + 1, np.float32)
+    pixrow = np.empty(w, np.float32)
+    hyp = np.empty(w, np.float32)
+    for t in range(hh + 2 * r):
+        if t < hh:
+            if mode == 0:
+                prop_pooled_row(nl, nrp, disp, dx, dy, t, res, pixrow, hyp, prow)
+            else:
+                offset_pooled_row(nl, nrp, disp, o, t, res, pixrow, prow)
+            srow = small[t]
+            for i in range(ww):
+                iprow[i] = srow[i] * prow[i]
+            hbox5_rows(prow, iprow, hp[t % ring], hip[t % ring])
+            if t < r:
+                add_rows(acc_p, hp[t % ring], 1.0)
+                add_rows(acc_ip, hip[t % ring], 1.0)
+        y = t - r
+        if 0 <= y < hh:
+            if y + r < hh:
+                add_rows(acc_p, hp[(y + r) % ring], 1.0)
+                add_rows(acc_ip, hip[(y + r) % ring], 1.0)
+            if y - r - 1 >= 0:
+                add_rows(acc_p, hp[(y - r - 1) % ring], -1.0)
+                add_rows(acc_ip, hip[(y - r - 1) % ring], -1.0)
+            inv = 1.0 / (min(hh, y + r + 1) - max(0, y - r))
+            scale_rows(m1, acc_p, inv)
+            scale_rows(m2, acc_ip, inv)
+            mi, iv = mean_i[y], inv_var[y]
+            for i in range(ww):  # a into prow, b into iprow (both free until the next row)
+                av = (m2[i] - mi[i] * m1[i]) * iv[i]
+                prow[i] = av
+                iprow[i] = m1[i] - av * mi[i]
+            hbox5_rows(prow, iprow, ha[y % ring], hb[y % ring])
+            if y < r:
+                add_rows(acc_a, ha[y % ring], 1.0)
+                add_rows(acc_b, hb[y % ring], 1.0)
+        y2 = t - 2 * r
+        if 0 <= y2 < hh:
+            if y2 + r < hh:
+                add_rows(acc_a, ha[(y2 + r) % ring], 1.0)
+                add_rows(acc_b, hb[(y2 + r) % ring], 1.0)
+            if y2 - r - 1 >= 0:
+                add_rows(acc_a, ha[(y2 - r - 1) % ring], -1.0)
+                add_rows(acc_b, hb[(y2 - r - 1) % ring], -1.0)
+            inv = 1.0 / (min(hh, y2 + r + 1) - max(0, y2 - r))
+            scale_rows(m1, acc_a, inv)
+            scale_rows(m2, acc_b, inv)
+            srow, orow = small[y2], out[y2]
+            for i in range(ww):
+                orow[i] = m1[i] * srow[i] + m2[i]
+
+
+@fjit
+def hbox5_rows(a, b, oa, ob):
+    """The horizontal 5-box mean (in-image part) of two rows, as direct float32 sums: the
+    interior vectorises (no running sum's chain of dependent adds), the two columns at each
+    end divide by their own count."""
+    w = a.shape[0]
+    fifth = np.float32(0.2)
+    for i in range(w - 4):  # indices from 0 up: an index numba cannot prove >= 0 gets a
+        # wrap-around branch (negative = from the end), which stops the loop vectorising (10x)
+        oa[i + 2] = (a[i] + a[i + 1] + a[i + 2] + a[i + 3] + a[i + 4]) * fifth
+        ob[i + 2] = (b[i] + b[i + 1] + b[i + 2] + b[i + 3] + b[i + 4]) * fifth
+    for c in (0, 1, w - 2, w - 1):
+        lo, hi = max(0, c - 2), min(w - 1, c + 2)
+        sa = np.float32(0.0)
+        sb = np.float32(0.0)
+        for k in range(lo, hi + 1):
+            sa += a[k]
+            sb += b[k]
+        inv = np.float32(1.0) / np.float32(hi - lo + 1)
+        oa[c] = sa * inv
+        ob[c] = sb * inv
 
 
 @njit
@@ -246,16 +372,36 @@ def upsample_row(q, y0, y1, ly, vrow, out):
         vrow[i] = r0[i] * (one - ly) + r1[i] * ly
     a, b = np.float32(0.25), np.float32(0.75)
     out[0] = vrow[0]
-    for i in range(1, ww):
-        out[2 * i] = vrow[i - 1] * a + vrow[i] * b
-    for i in range(ww - 1):
+    for i in range(ww - 1):  # indices from 0 up (see hbox5_rows)
         out[2 * i + 1] = vrow[i] * b + vrow[i + 1] * a
+        out[2 * i + 2] = vrow[i] * a + vrow[i + 1] * b
     out[2 * ww - 1] = vrow[ww - 1]
 
 
 @fjit
-def capped(jump, cap, prior_cap):
-    return min(jump, cap) if prior_cap >= 0 else jump
+def add_prior(c, hyp, prow, pw, cap):
+    """c += pw * |hypothesis - prior| (capped at cap where cap >= 0)."""
+    if cap >= 0:
+        for x in range(c.shape[0]):
+            c[x] += pw * min(abs(hyp[x] - prow[x]), cap)
+    else:
+        for x in range(c.shape[0]):
+            c[x] += pw * abs(hyp[x] - prow[x])
+
+
+@fjit
+def take_lower(c, hyp, best_c, best_d, mask):
+    """best_c, best_d = c, hyp wherever c < best_c (so the first minimum wins, as ArgMin): a
+    mask first, then bitwise blends of the floats' bits. Exact, and vectorised, where a select
+    per element is not (numba's LLVM leaves ``a if c < b else b`` scalar: 3-4x slower here)."""
+    w = c.shape[0]
+    for x in range(w):
+        mask[x] = -np.int32(c[x] < best_c[x])
+    ci, hi, bci, bdi = c.view(np.int32), hyp.view(np.int32), best_c.view(np.int32), best_d.view(np.int32)
+    for x in range(w):
+        m = mask[x]
+        bci[x] = (ci[x] & m) | (bci[x] & ~m)
+        bdi[x] = (hi[x] & m) | (bdi[x] & ~m)
 
 
 @pjit
@@ -266,32 +412,27 @@ def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_wei
     hh, ww = h // 2, w // 2
     costs = np.empty((k, hh, ww), np.float32)
     for p in prange(k):
-        costs[p] = plane_cost_prop(nl, nrp, disp, dx[p], dy[p], small, mean_i, inv_var, n)
+        filtered_plane(0, nl, nrp, disp, dx[p], dy[p], 0, small, mean_i, inv_var, n, costs[p])
     out = np.empty((h, w), np.float32)
     ty0, ty1, tly = upsample_table(h, hh)
     pw = np.float32(prior_weight)
     cap = np.float32(prior_cap)
     for y in prange(h):
         best_c = np.empty(w, np.float32)
-        best_d = np.empty(w, np.float32)
         c = np.empty(w, np.float32)
         vrow = np.empty(ww, np.float32)
         hyp = np.empty(w, np.float32)
-        prow = prior[y]
+        mask = np.empty(w, np.int32)
+        prow, orow = prior[y], out[y]
         for p in range(k):
             upsample_row(costs[p], ty0[y], ty1[y], tly[y], vrow, c)
             shifted_row(disp[min(max(y + dy[p], 0), h - 1)], dx[p], hyp)
+            add_prior(c, hyp, prow, pw, cap)
             if p == 0:
-                for x in range(w):
-                    best_c[x] = c[x] + pw * capped(abs(hyp[x] - prow[x]), cap, prior_cap)
-                    best_d[x] = hyp[x]
-                continue
-            for x in range(w):  # the first minimum wins, as ArgMin
-                cc = c[x] + pw * capped(abs(hyp[x] - prow[x]), cap, prior_cap)
-                take = cc < best_c[x]
-                best_c[x] = cc if take else best_c[x]
-                best_d[x] = hyp[x] if take else best_d[x]
-        out[y] = best_d
+                best_c[:] = c
+                orow[:] = hyp
+            else:
+                take_lower(c, hyp, best_c, orow, mask)
     return out
 
 
@@ -303,7 +444,7 @@ def search(disp, nl, nrp, small, mean_i, inv_var, n, radius, usable):
     hh, ww = h // 2, w // 2
     costs = np.empty((k, hh, ww), np.float32)
     for i in prange(k):
-        costs[i] = plane_cost_offset(nl, nrp, disp, i - radius, small, mean_i, inv_var, n)
+        filtered_plane(1, nl, nrp, disp, 0, 0, i - radius, small, mean_i, inv_var, n, costs[i])
     out = np.empty((h, w), np.float32)
     ty0, ty1, tly = upsample_table(h, hh)
     for y in prange(h):

@@ -2,11 +2,16 @@
 
 Why: in the exported graph the stage scores 49 hypothesis planes at full resolution with 25-30
 elementwise ops each, and onnxruntime's CPU provider fuses none of them: every op streams the
-whole plane through memory. Here each plane's cost is made in one pass (warp, intensity and
-gradient residual, the guided filter's 2x2 pooling) straight into the half-resolution grid the
-filter works on, the filter's boxes run there, and one last pass upsamples every plane's
-aggregated cost, adds the prior and keeps the best hypothesis per pixel. Planes run in
-parallel over the cores; a pair moves a few MB, not a few GB.
+whole plane through memory. Here each plane's cost is made row by row (warp, intensity and
+gradient residual, the guided filter's 2x2 pooling) and filtered on the half-resolution grid
+as its rows arrive (the filter's boxes through rings of a few rows), so a plane never leaves
+the cache; one last pass upsamples every plane's aggregated cost, adds the prior and keeps the
+best hypothesis per pixel. Planes run in parallel over the cores.
+
+Two things decide the kernels' speed more than their arithmetic (measured in guided_kernels.py's
+docstrings): an array index numba cannot prove non-negative gets a wrap-around branch that stops
+a loop vectorising, and a select per element (``a if c < b else b``) is left scalar; the
+kernels count indices from 0 up and blend with bit masks.
 
 Same numbers as the graph up to float rounding (sums in another order): its argmin and margins
 may flip at near-tie pixels (tests/test_native_stage.py counts them). Only the shipped settings
@@ -119,11 +124,11 @@ class GuidedStage:
 
     def _run(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         k, s = self.k, self.s
-        gl = (left.sum(axis=0, dtype=np.float32) / np.float32(3.0)).astype(np.float32)
-        gr = (right.sum(axis=0, dtype=np.float32) / np.float32(3.0)).astype(np.float32)
+        left = np.ascontiguousarray(left, dtype=np.float32)  # one compiled signature
+        right = np.ascontiguousarray(right, dtype=np.float32)
         scale = np.float32(1.0 - GRADIENT_WEIGHT)
-        nl = k.contrast_normalize(gl, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale)
-        nr = k.contrast_normalize(gr, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale)
+        gl, nl, nrp, usable = k.prepare(left, right, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale,
+                                        TEXTURE_WINDOW, np.float32(MIN_TEXTURE))
         h, w = gl.shape
         small = (gl.reshape(h // 2, 2, w // 2, 2)[:, 0, :, 0] + gl.reshape(h // 2, 2, w // 2, 2)[:, 0, :, 1]
                  + gl.reshape(h // 2, 2, w // 2, 2)[:, 1, :, 0] + gl.reshape(h // 2, 2, w // 2, 2)[:, 1, :, 1])
@@ -133,14 +138,9 @@ class GuidedStage:
         var = np.maximum(k.box_mean(small * small, n) - mean_i * mean_i, np.float32(0.0))
         inv_var = (np.float32(1.0) / (var + np.float32(FILTER_EPS))).astype(np.float32)
         disp = np.ascontiguousarray(disp, dtype=np.float32)
-        nrp = np.zeros((h, w + 4), np.float32)  # zero columns stand for "outside the image"
-        nrp[:, 2 : w + 2] = nr
         prior = disp
         cap = -1.0 if s.prior_cap is None else s.prior_cap
         for _ in range(s.rounds if len(self.dx) > 1 else 0):
             disp = k.propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, self.dx, self.dy,
                                   s.prior_weight, cap)
-        mean7 = k.box_mean(gl, TEXTURE_WINDOW)
-        var7 = np.maximum(k.box_mean(gl * gl, TEXTURE_WINDOW) - mean7 * mean7, np.float32(0.0))
-        usable = np.sqrt(var7 + np.float32(1e-12)) > np.float32(MIN_TEXTURE)
         return k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable)
