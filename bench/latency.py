@@ -124,9 +124,18 @@ def main() -> None:
         lt, rt, _ = prepare_views(left, right, man.divisor, man.value_range)
         return lambda: run_batch(sess, man, lt[None], rt[None])
 
+    def stage_alone(man_sess, one):
+        # The native stage by itself, on the network's answer for this pair: its cost measured
+        # directly, beside the difference of two medians (one pass - network alone), which
+        # carries both timings' noise.
+        man, sess = man_sess
+        lt, rt, _ = prepare_views(left, right, man.divisor, man.value_range)
+        disp = run_batch(sess, man, lt[None], rt[None])[0][0]
+        return lambda: one.stage(disp, lt, rt)
+
     fns = [lambda: sgbm_disparity(left, right, 192)] + [predict(r) for r in shipped.values()] + \
         [predict(r) for r in staged.values()] + [predict(r) for _, r in others] + \
-        [f for full, b, one in native.values() for f in (predict(full), bare(b), predict(one))]
+        [f for full, b, one in native.values() for f in (predict(full), bare(b), predict(one), stage_alone(b, one))]
     times = iter(interleaved(fns, args.repeats))
     stat = lambda t: {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000)}  # noqa: E731
     rows = {"opencv-sgbm-3way": {"median_ms": float(np.median(next(times)) * 1000)}}
@@ -142,11 +151,12 @@ def main() -> None:
             "median_ms": theirs, "shipped_median_ms": mine, "shipped_over_other": mine / theirs}
     runtime = {}
     for name in native:
-        graph_ms, bare_ms, one_ms = (float(np.median(next(times)) * 1000) for _ in range(3))
+        graph_ms, bare_ms, one_ms, alone_ms = (float(np.median(next(times)) * 1000) for _ in range(4))
         shipped_ms = rows[name]["median_ms"]
         runtime[name] = {"native_ms": one_ms, "graph_ms": graph_ms, "bare_network_ms": bare_ms,
                          "native_stage_ms": one_ms - bare_ms, "graph_stage_ms": graph_ms - bare_ms,
                          "native_stage_over_bare": (one_ms - bare_ms) / bare_ms,
+                         "stage_alone_ms": alone_ms, "stage_alone_over_bare": alone_ms / bare_ms,
                          "shipped_ms": shipped_ms, "wide_range_ms": shipped_ms - one_ms}
     del shipped, staged, others, native
     for name in rows:
@@ -165,7 +175,8 @@ def main() -> None:
         print(f"{name:<22}{r['median_ms']:>9.1f}{r['median_ms'] / base:>9.2f}  (stage ablation {r['config']})")
     for name, r in runtime.items():
         print(f"{name}: network alone {r['bare_network_ms']:.1f} ms; stage native {r['native_stage_ms']:.1f} ms "
-              f"({r['native_stage_over_bare']:.2f}x the network), in the graph {r['graph_stage_ms']:.1f} ms; "
+              f"({r['native_stage_over_bare']:.2f}x the network; timed alone {r['stage_alone_ms']:.1f} ms, "
+              f"{r['stage_alone_over_bare']:.2f}x), in the graph {r['graph_stage_ms']:.1f} ms; "
               f"one pass {r['native_ms']:.1f} ms, the wide-range pass {r['wide_range_ms']:.1f} ms more")
     for name, r in compare.items():
         print(f"{name}: {r['median_ms']:.1f} ms against the shipped {r['shipped_version']}'s "

@@ -171,13 +171,17 @@ def latency_section() -> list[str]:
     if runtime:
         out += ["", "The full-resolution stage, native (numba, after the stage-free graph: what runs on CPU) and "
                     "inside the full graph (onnxruntime: what runs on GPU providers), in the same run:", "",
-                "| model | network alone ms | + native stage ms | stage native ms | x the network | "
-                "full graph ms | stage in the graph ms | + wide-range pass ms (shipped) |",
-                "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+                "| model | network alone ms | + native stage ms | stage native ms (difference) | x the network | "
+                "stage timed alone ms | x the network | full graph ms | stage in the graph ms | "
+                "+ wide-range pass ms (shipped) |",
+                "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for name, r in runtime.items():
             wide = f"{up(r['shipped_ms'], 1)} (+{up(r['wide_range_ms'], 1)})" if "wide_range_ms" in r else "-"
+            alone = (f"{up(r['stage_alone_ms'], 1)} | {up(r['stage_alone_over_bare'], 2)}"
+                     if "stage_alone_ms" in r else "- | -")
             out.append(f"| {name} | {down(r['bare_network_ms'], 1)} | {up(r['native_ms'], 1)} | "
                        f"{up(r['native_stage_ms'], 1)} | {up(r['native_stage_over_bare'], 2)} | "
+                       f"{alone} | "
                        f"{up(r['graph_ms'], 1)} | {up(r['graph_stage_ms'], 1)} | {wide} |")
     compare = d.get("compare") or {}
     if compare:

@@ -11,7 +11,7 @@ import io
 import cv2
 import numpy as np
 
-from dbstereo.formats import encode_kitti_png
+from dbstereo.formats import FAST_16BIT_PNG, encode_kitti_png
 
 from .image_header import HeaderError, image_size, jpeg_markers, sniff_format
 from .problems import Problem
@@ -105,7 +105,7 @@ def encode_depth_png(depth_m: np.ndarray) -> bytes:
     """uint16 millimetres (ROS REP 118); 0 = invalid, and so is anything beyond 65.535 m."""
     mm = np.rint(depth_m * 1000.0)
     mm = np.where((mm >= 1) & (mm <= 65535), mm, 0).astype(np.uint16)
-    ok, buf = cv2.imencode(".png", mm, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+    ok, buf = cv2.imencode(".png", mm, FAST_16BIT_PNG)
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return buf.tobytes()

@@ -104,3 +104,32 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
     assert out.returncode == 0, out.stderr[-2000:]
     misses, hits = (int(x) for x in out.stdout.split())
     assert misses == 0 and hits >= 3, out.stdout
+
+
+def test_the_stage_threads_sleep_when_idle():
+    """numba's OpenMP layer (libgomp) spins idle threads after each parallel kernel by default,
+    taking the cores the next network run needs; the stage makes them wait passively. In a
+    fresh interpreter: after a stage call, a 150 ms sleep costs (almost) no CPU time."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import time, numpy as np, numba\n"
+            "from dbstereo.manifest import Manifest\n"
+            "from dbstereo.runtime.guided_stage import GuidedStage, StageSettings\n"
+            f"man = Manifest.read({str(SHIPPED[0] / 'model.json')!r})\n"
+            "v = np.random.default_rng(0).random((3, 480, 640), dtype=np.float32)\n"
+            "st = GuidedStage(StageSettings.from_config(man.config))\n"
+            "d = np.full((480, 640), 4.0, np.float32)\n"
+            "st(d, v, v)\n"
+            "cpu = []\n"
+            "for _ in range(3):\n"
+            "    st(d, v, v); c0 = time.process_time(); time.sleep(0.15); cpu.append(time.process_time() - c0)\n"
+            "print(numba.threading_layer(), min(cpu))\n")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    layer, cpu = out.stdout.split()
+    if layer != "omp":
+        pytest.skip(f"numba's threading layer here is {layer}, not OpenMP")
+    assert float(cpu) < 0.001, f"{float(cpu) * 1000:.1f} ms of CPU while the process slept"

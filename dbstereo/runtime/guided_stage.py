@@ -67,6 +67,12 @@ def _numba():
     """
     cache = os.environ.setdefault("NUMBA_CACHE_DIR",
                                   os.path.join(os.environ.get("TMPDIR", "/tmp"), "dbstereo-numba"))
+    # numba's OpenMP threading layer (libgomp) spins its idle threads after every parallel
+    # kernel; right after the stage comes the next network run (or a codec), and the spinning
+    # threads took its cores: one pass (network + stage) 44 ms longer than the two timed apart
+    # (640x480, 2 threads, AMD EPYC), no gap with passive waiting. libgomp reads this when it
+    # starts, at numba's first parallel kernel; a value set by the user wins.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import numba
 
     if numba.config.CACHE_DIR != cache:
