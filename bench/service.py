@@ -21,28 +21,43 @@ from .common import add_record_flag, machine, percentiles, png, served, textured
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def raw_baseline(model_dir: Path, left: np.ndarray, right: np.ndarray, threads: int, n: int) -> dict:
+class RawBaseline:
     """The model run bare, through the same runtime the service uses (StereoRuntime: on CPU the
-    stage-free graph and the native stage), no HTTP, no codec, one pair after the other."""
-    runtime = StereoRuntime(model_dir, intra_threads=threads)
-    man = runtime.manifest
-    lt, rt, (h, w) = prepare_views(left, right, man.divisor, man.value_range)
-    runtime.run(lt[None], rt[None])
-    infer = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        out = runtime.run(lt[None], rt[None])[0][0, :h, :w]
-        infer.append(time.perf_counter() - t0)
-    lb, rb = png(left), png(right)
-    codec = []
-    for _ in range(n):
-        t0 = time.perf_counter()
-        decode_image(lb, "left", 1 << 30, 1 << 16)
-        decode_image(rb, "right", 1 << 30, 1 << 16)
-        encode_disparity_png(out)
-        codec.append(time.perf_counter() - t0)
-    return {"infer": percentiles(infer), "codec": percentiles(codec),
-            "throughput_rps": 1.0 / float(np.median(infer))}
+    stage-free graph and the native stage), no HTTP, no codec, one pair after the other; timed
+    in rounds, before the service starts and between its load levels (it idles then), so that
+    this machine's drift over the minutes of a run reaches the baseline as it reaches the
+    service. The codec (two PNG decodes and the disparity's encode) timed once."""
+
+    def __init__(self, model_dir: Path, left: np.ndarray, right: np.ndarray, threads: int, n: int) -> None:
+        self.runtime = StereoRuntime(model_dir, intra_threads=threads)
+        man = self.runtime.manifest
+        self.views = prepare_views(left, right, man.divisor, man.value_range)
+        lt, rt, (h, w) = self.views
+        out = self.runtime.run(lt[None], rt[None])[0][0, :h, :w]
+        self.infer: list[float] = []
+        self.rounds: list[float] = []
+        lb, rb = png(left), png(right)
+        self.codec = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            decode_image(lb, "left", 1 << 30, 1 << 16)
+            decode_image(rb, "right", 1 << 30, 1 << 16)
+            encode_disparity_png(out)
+            self.codec.append(time.perf_counter() - t0)
+
+    def time(self, n: int) -> None:
+        lt, rt, _ = self.views
+        times = []
+        for _ in range(n):
+            t0 = time.perf_counter()
+            self.runtime.run(lt[None], rt[None])
+            times.append(time.perf_counter() - t0)
+        self.infer += times
+        self.rounds.append(float(np.median(times) * 1000))
+
+    def result(self) -> dict:
+        return {"infer": percentiles(self.infer), "codec": percentiles(self.codec),
+                "round_p50_ms": self.rounds, "throughput_rps": 1.0 / float(np.median(self.infer))}
 
 
 async def load(port: int, files: dict, concurrency: int, requests: int, path: str = "/v1/disparity") -> dict:
@@ -82,17 +97,25 @@ def main() -> None:
     args = ap.parse_args()
     threads = available_cpus()
     left, right = textured_pair()
-    raw = raw_baseline(Path(args.store) / args.model, left, right, threads, args.raw_repeats)
+    baseline = RawBaseline(Path(args.store) / args.model, left, right, threads, args.raw_repeats)
+    per_round = max(3, args.raw_repeats // 5)
+    baseline.time(per_round)
     with served({"DBSTEREO_MODEL_STORE": args.store, "DBSTEREO_DEFAULT_MODEL": args.model}, timeout_s=120) as (_, port):
         files = {"left": ("l.png", png(left), "image/png"), "right": ("r.png", png(right), "image/png")}
         asyncio.run(load(port, files, 1, 3))  # warm connections and caches
-        levels = [asyncio.run(load(port, files, c, max(args.requests, 2 * c))) for c in (1, 4, 8, 16)]
+        levels = []
+        for c in (1, 4, 8, 16):
+            baseline.time(per_round)
+            levels.append(asyncio.run(load(port, files, c, max(args.requests, 2 * c))))
+        baseline.time(per_round)
+    raw = baseline.result()
 
     raw_ms = raw["infer"]["p50_ms"]
     codec_ms = raw["codec"]["p50_ms"]
     print(f"model {args.model}, 640x480, {threads} intra-op threads; raw run p50 {raw_ms:.1f} ms, "
           f"codec (2 PNG decodes + 16-bit PNG encode) p50 {codec_ms:.1f} ms, raw throughput "
-          f"{raw['throughput_rps']:.2f} pairs/s")
+          f"{raw['throughput_rps']:.2f} pairs/s (medians of its rounds: "
+          f"{', '.join(f'{m:.1f}' for m in raw['round_p50_ms'])} ms)")
     print(f"{'conc':>5}{'ok':>5}{'err':>5}{'p50 ms':>9}{'p95 ms':>9}{'p99 ms':>9}{'pairs/s':>9}"
           f"{'p50/(raw+codec)':>17}{'thr/raw':>9}{'p99/p50':>9}")
     for lv in levels:
