@@ -9,7 +9,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from dbstereo.onnx_runner import padded_size
+from dbstereo.onnx_runner import batch_splits, padded_size
 from dbstereo.shapes import parse_hw
 
 from .admission import PixelBudget
@@ -21,6 +21,8 @@ from .rigs import Rigs
 from .settings import Settings
 
 log = logging.getLogger("dbstereo.service")
+
+GPU_MAX_BATCH = 4
 
 
 class Engine:
@@ -38,6 +40,13 @@ class Engine:
         self.draining = False
         self.started = False
 
+    def max_batch(self, model: LoadedModel) -> int:
+        """The setting, or where it is unset: 1 where the provider runs each pair of a batch alone
+        (CPU: ``onnx_runner.batch_splits``), 4 where it runs the batch whole (GPU)."""
+        if self.settings.max_batch is not None:
+            return self.settings.max_batch
+        return 1 if batch_splits(model.providers_active) else GPU_MAX_BATCH
+
     async def start(self) -> None:
         s = self.settings
         self.models, self.failures = await asyncio.to_thread(
@@ -47,7 +56,7 @@ class Engine:
             ex = ThreadPoolExecutor(s.engine_slots, thread_name_prefix=f"infer-{name}")
             self._executors[name] = ex
             b = MicroBatcher(
-                name, model.run, ex, max_batch=s.max_batch, max_batch_pixels=s.max_batch_pixels,
+                name, model.run, ex, max_batch=self.max_batch(model), max_batch_pixels=s.max_batch_pixels,
                 max_wait_ms=s.max_wait_ms, queue_size=s.queue_size, slots=s.engine_slots,
                 on_batch=self._observer(name), on_depth=self.metrics.queue_depth.labels(name).set,
                 new_control=model.new_run_options,

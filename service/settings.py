@@ -59,7 +59,10 @@ class Settings(BaseSettings):
     max_json_output_values: int = Field(
         4 * 1024 * 1024, gt=0, description="Most output values an Open Inference Protocol answer may carry as JSON "
         "text (about 10 bytes each); larger answers must ask for binary_data_output")
-    max_batch: int = Field(4, ge=1, description="Most pairs in one inference batch")
+    max_batch: int | None = Field(
+        None, ge=1, description="Most pairs in one inference batch; unset: 1 on the CPU provider (it runs each pair "
+        "of a batch alone, so batching there only makes pairs wait for each other and costs throughput), 4 on GPU "
+        "providers")
     max_batch_pixels: int = Field(4 * 640 * 480, gt=0, description="Most padded pixels in one batch")
     max_wait_ms: float = Field(
         2.0, ge=0, description="Longest a batch waits to fill while another batch is in flight (engine_slots > 1)")

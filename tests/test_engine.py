@@ -57,6 +57,19 @@ async def test_concurrent_mixed_shapes_each_get_their_own_answer(settings_factor
     assert batches < len(pairs), "concurrent same-shape requests should have shared batches"
 
 
+@pytest.mark.anyio
+async def test_on_cpu_a_batch_holds_one_pair_unless_max_batch_is_set(settings_factory):
+    """The CPU provider runs each pair of a batch alone, so a batch of several only makes its
+    pairs wait for each other (and their decodes and encodes bunch up): unset, MAX_BATCH is 1
+    there; a value set is kept."""
+    async def sizes(app, client):
+        return {name: b.max_batch for name, b in app.state.engine.batchers.items()}
+
+    unset = await _with_app(settings_factory(), sizes)
+    assert unset and set(unset.values()) == {1}, unset
+    assert set((await _with_app(settings_factory(max_batch=3), sizes)).values()) == {3}
+
+
 def test_answer_does_not_depend_on_batch_mates_or_thread_count(model_store):
     """Straight through the runtime contract: a pair batched with three others, and alone on 1, 2
     and 3 intra-op threads, gets the same disparity (issue bound: <= 0.1 % of pixels > 0.01 px)."""
