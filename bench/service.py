@@ -15,6 +15,7 @@ import numpy as np
 from dbstereo.onnx_runner import StereoRuntime, prepare_views
 from service.codecs import decode_image, encode_disparity_png
 from service.cpu import available_cpus
+from service.heap import limit_heap_growth
 
 from .common import add_record_flag, machine, percentiles, png, served, textured_pair, write
 
@@ -95,6 +96,10 @@ def main() -> None:
     ap.add_argument("--requests", type=int, default=24, help="per concurrency level (bounded)")
     ap.add_argument("--raw-repeats", type=int, default=15)
     args = ap.parse_args()
+    # The raw baseline in a process with the service's own heap settings (dbstereo serve sets
+    # them first thing): glibc's defaults fault the runtime's arrays in again pair after pair
+    # (service/heap.py), and a baseline slowed by that would flatter the service.
+    limit_heap_growth()
     threads = available_cpus()
     left, right = textured_pair()
     baseline = RawBaseline(Path(args.store) / args.model, left, right, threads, args.raw_repeats)
