@@ -18,6 +18,7 @@ import numpy as np
 
 from dbstereo.onnx_runner import OnnxStereo, open_verified, prepare_views, run_batch
 from dbstereo.sgbm import sgbm_disparity
+from service.heap import limit_heap_growth
 
 from .common import add_record_flag, machine, png, textured_pair, write
 
@@ -96,6 +97,7 @@ def main() -> None:
                     help="other graphs of a shipped model (its manifest name), timed raw beside the shipped one, "
                          "e.g. an earlier release's model.onnx + model.json taken out of git")
     args = ap.parse_args()
+    limit_heap_growth()  # the service's heap settings (dbstereo serve sets them first): service/heap.py
     left, right = textured_pair(args.height, args.width)
     # Every raw timing in one interleaved loop (SGBM, the shipped models, the stage ablations and
     # the compared graphs, in turns of a few runs each): this shared machine's speed drifts by

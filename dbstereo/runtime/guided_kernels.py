@@ -96,12 +96,13 @@ def box_mean(x, n):
 
 
 @njit
-def local_stats(g, n, mode, eps, scale, out):
-    """Each pixel's mean and variance over the in-image part of its n x n box, streamed (the
-    boxes across as direct sums of g and g * g per row, the boxes down as float64 running sums
-    over a ring of 2r + 2 rows: no image-sized temporaries), and what the stage needs of them:
-    mode 0, the contrast-normalised image scale * (g - mean) / (std + eps) (written to ``out``,
-    float32); mode 1, the texture mask std > eps (``out`` boolean)."""
+def local_stats(g, n, mode, eps, scale, out, y0, y1):
+    """Rows y0 to y1 of: each pixel's mean and variance over the in-image part of its n x n
+    box, streamed (the boxes across as direct sums of g and g * g per row, the boxes down as
+    float64 running sums over a ring of 2r + 2 rows: no image-sized temporaries), and what the
+    stage needs of them: mode 0, the contrast-normalised image scale * (g - mean) / (std + eps)
+    (written to ``out``, float32); mode 1, the texture mask std > eps (``out`` boolean). A band
+    starts its running sums r + 1 rows above itself, so bands run independently."""
     h, w = g.shape
     r = n // 2
     ring = 2 * r + 2
@@ -113,22 +114,18 @@ def local_stats(g, n, mode, eps, scale, out):
     fives = np.empty(w, np.float32)
     mean = np.empty(w, np.float32)
     msq = np.empty(w, np.float32)
-    for t in range(h + r):
-        if t < h:
-            grow = g[t]
+    for t in range(max(0, y0 - r - 1), y1 + r):
+        if t < h:  # bring row t into the ring and into the sums
+            grow, slot = g[t], t % ring
             for x in range(w):
                 sq[x] = grow[x] * grow[x]
-            hbox_row_direct(grow, n, hm[t % ring], fives)
-            hbox_row_direct(sq, n, hs[t % ring], fives)
-            if t < r:
-                add_rows(acc_m, hm[t % ring], 1.0)
-                add_rows(acc_s, hs[t % ring], 1.0)
+            hbox_row_direct(grow, n, hm[slot], fives)
+            hbox_row_direct(sq, n, hs[slot], fives)
+            add_rows(acc_m, hm[slot], 1.0)
+            add_rows(acc_s, hs[slot], 1.0)
         y = t - r
-        if y < 0:
+        if y < y0:
             continue
-        if y + r < h:
-            add_rows(acc_m, hm[(y + r) % ring], 1.0)
-            add_rows(acc_s, hs[(y + r) % ring], 1.0)
         if y - r - 1 >= 0:
             add_rows(acc_m, hm[(y - r - 1) % ring], -1.0)
             add_rows(acc_s, hs[(y - r - 1) % ring], -1.0)
@@ -149,7 +146,7 @@ def prepare(left, right, norm_window, norm_eps, scale, texture_window, min_textu
     """Everything the planes share, from the (3, H, W) views: the grey left view, the
     contrast-normalised grey views (the right one between two zero columns on each side,
     which stand for "outside the image"), and the left view's texture mask; the three maps in
-    parallel."""
+    bands of rows, in parallel."""
     _, h, w = left.shape
     gl = np.empty((h, w), np.float32)
     gr = np.empty((h, w), np.float32)
@@ -161,13 +158,16 @@ def prepare(left, right, norm_window, norm_eps, scale, texture_window, min_textu
     nl = np.empty((h, w), np.float32)
     nrp = np.zeros((h, w + 4), np.float32)
     usable = np.empty((h, w), np.bool_)
-    for task in prange(3):
-        if task == 0:
-            local_stats(gl, norm_window, 0, norm_eps, scale, nl)
-        elif task == 1:
-            local_stats(gr, norm_window, 0, norm_eps, scale, nrp[:, 2 : w + 2])
+    bands = 4
+    for task in prange(3 * bands):
+        which, band = task // bands, task % bands
+        y0, y1 = band * h // bands, (band + 1) * h // bands
+        if which == 0:
+            local_stats(gl, norm_window, 0, norm_eps, scale, nl, y0, y1)
+        elif which == 1:
+            local_stats(gr, norm_window, 0, norm_eps, scale, nrp[:, 2 : w + 2], y0, y1)
         else:
-            local_stats(gl, texture_window, 1, min_texture, scale, usable)
+            local_stats(gl, texture_window, 1, min_texture, scale, usable, y0, y1)
     return gl, nl, nrp, usable
 
 
@@ -394,14 +394,31 @@ def take_lower(c, hyp, best_c, best_d, mask):
     """best_c, best_d = c, hyp wherever c < best_c (so the first minimum wins, as ArgMin): a
     mask first, then bitwise blends of the floats' bits. Exact, and vectorised, where a select
     per element is not (numba's LLVM leaves ``a if c < b else b`` scalar: 3-4x slower here)."""
-    w = c.shape[0]
-    for x in range(w):
+    for x in range(c.shape[0]):
         mask[x] = -np.int32(c[x] < best_c[x])
-    ci, hi, bci, bdi = c.view(np.int32), hyp.view(np.int32), best_c.view(np.int32), best_d.view(np.int32)
-    for x in range(w):
+    blend(best_c, c, mask)
+    blend(best_d, hyp, mask)
+
+
+@fjit
+def blend(dst, src, mask):
+    """dst = src where mask (all bits set), bitwise (see take_lower)."""
+    di, si = dst.view(np.int32), src.view(np.int32)
+    for x in range(dst.shape[0]):
         m = mask[x]
-        bci[x] = (ci[x] & m) | (bci[x] & ~m)
-        bdi[x] = (hi[x] & m) | (bdi[x] & ~m)
+        di[x] = (si[x] & m) | (di[x] & ~m)
+
+
+@fjit
+def blend_value(dst, value, mask):
+    """dst = value where mask, bitwise."""
+    di = dst.view(np.int32)
+    vi = np.empty(1, np.float32)
+    vi[0] = value
+    v = vi.view(np.int32)[0]
+    for x in range(dst.shape[0]):
+        m = mask[x]
+        di[x] = (v & m) | (di[x] & ~m)
 
 
 @pjit
@@ -448,23 +465,33 @@ def search(disp, nl, nrp, small, mean_i, inv_var, n, radius, usable):
     out = np.empty((h, w), np.float32)
     ty0, ty1, tly = upsample_table(h, hh)
     for y in prange(h):
-        c = np.empty((k, w), np.float32)
+        c = np.empty((k + 2, w), np.float32)  # rows 1..k: the planes; 0 and k + 1: the 1e4 walls
         vrow = np.empty(ww, np.float32)
+        c[0, :] = np.float32(1e4)
+        c[k + 1, :] = np.float32(1e4)
         for i in range(k):
-            upsample_row(costs[i], ty0[y], ty1[y], tly[y], vrow, c[i])
+            upsample_row(costs[i], ty0[y], ty1[y], tly[y], vrow, c[i + 1])
+        # The running best (its cost and its two neighbours' costs, its offset) as bitwise blends
+        # over the planes (take_lower's reason): the first minimum wins, as ArgMin.
+        c0, cm, cp = c[1].copy(), c[0].copy(), c[2].copy()
+        best = np.zeros(w, np.float32)
+        mask = np.empty(w, np.int32)
+        for i in range(1, k):
+            row = c[i + 1]
+            for x in range(w):
+                mask[x] = -np.int32(row[x] < c0[x])
+            blend(c0, row, mask)
+            blend(cm, c[i], mask)
+            blend(cp, c[i + 2], mask)
+            blend_value(best, np.float32(i), mask)
+        drow, urow, orow, centre = disp[y], usable[y], out[y], c[radius + 1]
         for x in range(w):
-            best = 0
-            for i in range(1, k):
-                if c[i, x] < c[best, x]:
-                    best = i
-            c0 = c[best, x]
-            cm = c[best - 1, x] if best > 0 else np.float32(1e4)
-            cp = c[best + 1, x] if best < k - 1 else np.float32(1e4)
-            curv = cm - np.float32(2.0) * c0 + cp
-            interior = (0 < best < k - 1) and curv > 1e-6 and usable[y, x] and c0 < c[radius, x]
+            b = best[x]
+            curv = cm[x] - np.float32(2.0) * c0[x] + cp[x]
+            interior = (0 < b < k - 1) and curv > 1e-6 and urow[x] and c0[x] < centre[x]
             if interior:
-                delta = min(max(np.float32(0.5) * (cm - cp) / curv, np.float32(-0.5)), np.float32(0.5))
-                out[y, x] = max(disp[y, x] + (np.float32(best - radius) + delta), np.float32(0.0))
+                delta = min(max(np.float32(0.5) * (cm[x] - cp[x]) / curv, np.float32(-0.5)), np.float32(0.5))
+                orow[x] = max(drow[x] + (b - np.float32(radius) + delta), np.float32(0.0))
             else:
-                out[y, x] = disp[y, x]
+                orow[x] = drow[x]
     return out
