@@ -247,6 +247,23 @@ def offset_pooled_row(nl, nrp, disp, o, j, res, pixrow, prow):
 
 
 @njit
+def box_down(acc1, acc2, ring1, ring2, y, r, h, out1, out2):
+    """The boxes down of two planes at output row y: row y + r into the running column sums
+    (rings of 2r + 2 rows, indexed by row modulo their length), row y - r - 1 out, then the
+    means over the in-image rows."""
+    n = ring1.shape[0]
+    if y + r < h:
+        add_rows(acc1, ring1[(y + r) % n], 1.0)
+        add_rows(acc2, ring2[(y + r) % n], 1.0)
+    if y - r - 1 >= 0:
+        add_rows(acc1, ring1[(y - r - 1) % n], -1.0)
+        add_rows(acc2, ring2[(y - r - 1) % n], -1.0)
+    inv = 1.0 / (min(h, y + r + 1) - max(0, y - r))
+    scale_rows(out1, acc1, inv)
+    scale_rows(out2, acc2, inv)
+
+
+@njit
 def filtered_plane(mode, nl, nrp, disp, dx, dy, o, small, mean_i, inv_var, n, out):
     """One plane's guided-filtered cost on the pooled grid, written to ``out``, streamed row by
     row: each pooled row is made, box-filtered across, and summed down through rings of 2r + 2
@@ -289,15 +306,7 @@ def filtered_plane(mode, nl, nrp, disp, dx, dy, o, small, mean_i, inv_var, n, ou
                 add_rows(acc_ip, hip[t % ring], 1.0)
         y = t - r
         if 0 <= y < hh:
-            if y + r < hh:
-                add_rows(acc_p, hp[(y + r) % ring], 1.0)
-                add_rows(acc_ip, hip[(y + r) % ring], 1.0)
-            if y - r - 1 >= 0:
-                add_rows(acc_p, hp[(y - r - 1) % ring], -1.0)
-                add_rows(acc_ip, hip[(y - r - 1) % ring], -1.0)
-            inv = 1.0 / (min(hh, y + r + 1) - max(0, y - r))
-            scale_rows(m1, acc_p, inv)
-            scale_rows(m2, acc_ip, inv)
+            box_down(acc_p, acc_ip, hp, hip, y, r, hh, m1, m2)
             mi, iv = mean_i[y], inv_var[y]
             for i in range(ww):  # a into prow, b into iprow (both free until the next row)
                 av = (m2[i] - mi[i] * m1[i]) * iv[i]
@@ -309,15 +318,7 @@ def filtered_plane(mode, nl, nrp, disp, dx, dy, o, small, mean_i, inv_var, n, ou
                 add_rows(acc_b, hb[y % ring], 1.0)
         y2 = t - 2 * r
         if 0 <= y2 < hh:
-            if y2 + r < hh:
-                add_rows(acc_a, ha[(y2 + r) % ring], 1.0)
-                add_rows(acc_b, hb[(y2 + r) % ring], 1.0)
-            if y2 - r - 1 >= 0:
-                add_rows(acc_a, ha[(y2 - r - 1) % ring], -1.0)
-                add_rows(acc_b, hb[(y2 - r - 1) % ring], -1.0)
-            inv = 1.0 / (min(hh, y2 + r + 1) - max(0, y2 - r))
-            scale_rows(m1, acc_a, inv)
-            scale_rows(m2, acc_b, inv)
+            box_down(acc_a, acc_b, ha, hb, y2, r, hh, m1, m2)
             srow, orow = small[y2], out[y2]
             for i in range(ww):
                 orow[i] = m1[i] * srow[i] + m2[i]
