@@ -27,7 +27,9 @@ def test_merge_replaces_only_near_disagreeing_pixels():
     np.testing.assert_array_equal(disp[0, :, :3], 40.0)      # agreement: the full pass stands
     np.testing.assert_allclose(disp[0, :, 6:], 120.0)        # near disagreement: the half pass
     np.testing.assert_allclose(conf[0, :, :3], 0.4)          # both passes must be sure
-    np.testing.assert_allclose(conf[0, :, 6:], 0.4)
+    # Where the half pass's answer replaces the full one, its own confidence is the pixel's: the
+    # full pass's is about the answer that was thrown away.
+    np.testing.assert_allclose(conf[0, :, 6:], 0.5)
 
     # A far surface on which the passes disagree keeps the full-resolution answer (it is sharper
     # there), with a confidence cut to disagreement_weight of the product.
