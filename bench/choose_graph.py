@@ -8,7 +8,8 @@ exactly as ``dbstereo evaluate`` does.
 
     python -m bench.choose_graph CHECKPOINT [--threads 2] [--stages NAME ...] [--sets NAME ...]
         (adds to CHECKPOINT.choose.json)
-    python -m bench.choose_graph --average A.pt B.pt [C.pt ...] --output SOUP.pt   (uniform weight average)
+    python -m bench.choose_graph --average A.pt B.pt [C.pt ...] [--weights 0.3 0.7 ...] --output SOUP.pt
+        (weight average: uniform, or with those weights)
 """
 
 from __future__ import annotations
@@ -30,13 +31,17 @@ from dbstereo.training.checkpoints import load_model_from_checkpoint
 REALVAL = "middlebury:../shared/realval/middlebury"
 
 
-def average(inputs: list[Path], out: Path) -> None:
-    """The uniform mean of every floating-point tensor of the checkpoints' models (BatchNorm
-    statistics included); the rest, and the config, from the last. No optimizer state."""
+def average(inputs: list[Path], out: Path, weights: list[float] | None = None) -> None:
+    """The mean of every floating-point tensor of the checkpoints' models (BatchNorm statistics
+    included), uniform or with ``weights`` (normalised to sum 1: a point on the line between two
+    fine-tuning ends, say); the rest, and the config, from the last. No optimizer state."""
     states = [torch.load(p, map_location="cpu", weights_only=False) for p in inputs]
+    if weights is not None and len(weights) != len(states):
+        raise SystemExit(f"--weights: {len(weights)} weights for {len(states)} checkpoints")
+    share = [w / sum(weights) for w in weights] if weights else [1.0 / len(states)] * len(states)
     last = states[-1]
-    soup = {k: (sum(s["model"][k].float() for s in states) / len(states)).to(v.dtype) if v.is_floating_point() else v
-            for k, v in last["model"].items()}
+    soup = {k: sum(a * s["model"][k].float() for a, s in zip(share, states, strict=True)).to(v.dtype)
+            if v.is_floating_point() else v for k, v in last["model"].items()}
     torch.save({k: v for k, v in last.items() if k not in ("optimizer", "scheduler", "scaler")} | {"model": soup}, out)
 
 
@@ -103,10 +108,11 @@ def main() -> None:
     ap.add_argument("--sets", nargs="+", choices=tuple(SETS), default=("val40", "aloe"),
                     help="validation sets to score on")
     ap.add_argument("--average", nargs="+", type=Path, metavar="CHECKPOINT")
+    ap.add_argument("--weights", nargs="+", type=float, help="--average's weights, one per checkpoint (default: uniform)")
     ap.add_argument("--output", type=Path)
     args = ap.parse_args()
     if args.average:
-        average(args.average, args.output)
+        average(args.average, args.output, args.weights)
         return
     result = choose(args.checkpoint, args.threads, (False,) if args.without_refinement else (True, False),
                     tuple(args.stages), tuple(args.sets))

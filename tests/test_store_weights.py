@@ -78,3 +78,22 @@ def test_export_from_store_rebuilds_the_shipped_graph(tmp_path):
         (da, ca), (db, cb) = a.predict_all(left, right), b.predict_all(left, right)
         assert (np.abs(da - db) > 0.01).mean() <= 0.001
         assert np.abs(ca - cb).max() < 1e-4
+
+
+def test_a_weighted_average_of_two_checkpoints_lies_between_them(tmp_path):
+    """``python -m bench.choose_graph --average A B --weights 0.3 0.7``: the soups shipped since
+    s 2.7.0 are points on the line between two fine-tuning ends; integer buffers come from the last."""
+    from bench.choose_graph import average
+
+    torch.manual_seed(0)
+    a = {"model": {"w": torch.randn(3, 4), "n": torch.tensor(5)}, "config": {"name": "a"}}
+    b = {"model": {"w": torch.randn(3, 4), "n": torch.tensor(9)}, "config": {"name": "b"},
+         "optimizer": {"state": 1}}
+    torch.save(a, tmp_path / "a.pt")
+    torch.save(b, tmp_path / "b.pt")
+    average([tmp_path / "a.pt", tmp_path / "b.pt"], tmp_path / "soup.pt", [3.0, 7.0])
+    soup = torch.load(tmp_path / "soup.pt", weights_only=False)
+    torch.testing.assert_close(soup["model"]["w"], 0.3 * a["model"]["w"] + 0.7 * b["model"]["w"])
+    assert int(soup["model"]["n"]) == 9 and soup["config"] == {"name": "b"} and "optimizer" not in soup
+    with pytest.raises(SystemExit):
+        average([tmp_path / "a.pt", tmp_path / "b.pt"], tmp_path / "bad.pt", [1.0])
