@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dbstereo.onnx_runner import OnnxStereo, open_verified, prepare_views, run_batch
+from dbstereo.onnx_runner import OnnxStereo, prepare_views, run_batch
 from dbstereo.sgbm import sgbm_disparity
 from service.heap import limit_heap_growth
 
@@ -111,33 +111,47 @@ def main() -> None:
     for _, other in others:
         if other.manifest.name not in shipped:
             raise SystemExit(f"--compare: no shipped model named {other.manifest.name!r} in {store}")
-    # Where a shipped model runs its stage natively: its stage-free graph alone (the network), its
-    # full graph (the stage inside onnxruntime) and one pass with the native stage (no wide-range
-    # pass) in the same loop, so the stage's cost each way and the wide-range pass's cost are
-    # differences of medians from one run.
+    # Where a shipped model runs its stage natively: its full graph (the stage inside
+    # onnxruntime), the network alone (the stage-free graph and, where that graph ends before it,
+    # the context upsampler's native part), each of those two parts alone, one pass with the
+    # native stage (no wide-range pass) and the native stage alone, in the same loop, so the
+    # stage's cost each way and the wide-range pass's cost come from one run.
     native = {name: (OnnxStereo(store / name, intra_threads=args.threads, native=False, wide_range=False),
-                     open_verified(store / name, intra_threads=args.threads, bare=True),
                      OnnxStereo(store / name, intra_threads=args.threads, wide_range=False))
               for name, r in shipped.items() if r.implementation == "native"}
     predict = lambda r: (lambda: r.predict(left, right))  # noqa: E731
 
-    def bare(man_sess):
-        man, sess = man_sess
-        lt, rt, _ = prepare_views(left, right, man.divisor, man.value_range)
-        return lambda: run_batch(sess, man, lt[None], rt[None])
+    def views(one):
+        lt, rt, _ = prepare_views(left, right, one.manifest.divisor, one.manifest.value_range)
+        return lt[None], rt[None]
 
-    def stage_alone(man_sess, one):
+    def network(one):
+        lt, rt = views(one)
+        return lambda: one.network(lt, rt)
+
+    def graph_alone(one):
+        lt, rt = views(one)
+        return lambda: run_batch(one.session, one.manifest, lt, rt, outputs=one.outputs)
+
+    def upsampler_alone(one):
+        # The context upsampler's native part on the graph's outputs for this pair (0 where the
+        # stage-free graph has the upsampler inside).
+        lt, rt = views(one)
+        outs = run_batch(one.session, one.manifest, lt, rt, outputs=one.outputs)
+        return (lambda: one.upsampler(*outs)) if one.upsampler is not None else (lambda: None)
+
+    def stage_alone(one):
         # The native stage by itself, on the network's answer for this pair: its cost measured
         # directly, beside the difference of two medians (one pass - network alone), which
         # carries both timings' noise.
-        man, sess = man_sess
-        lt, rt, _ = prepare_views(left, right, man.divisor, man.value_range)
-        disp = run_batch(sess, man, lt[None], rt[None])[0][0]
-        return lambda: one.stage(disp, lt, rt)
+        lt, rt = views(one)
+        disp = one.network(lt, rt)[0][0]
+        return lambda: one.stage(disp, lt[0], rt[0])
 
     fns = [lambda: sgbm_disparity(left, right, 192)] + [predict(r) for r in shipped.values()] + \
         [predict(r) for r in staged.values()] + [predict(r) for _, r in others] + \
-        [f for full, b, one in native.values() for f in (predict(full), bare(b), predict(one), stage_alone(b, one))]
+        [f for full, one in native.values()
+         for f in (predict(full), network(one), graph_alone(one), upsampler_alone(one), predict(one), stage_alone(one))]
     times = iter(interleaved(fns, args.repeats))
     stat = lambda t: {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000)}  # noqa: E731
     rows = {"opencv-sgbm-3way": {"median_ms": float(np.median(next(times)) * 1000)}}
@@ -153,9 +167,11 @@ def main() -> None:
             "median_ms": theirs, "shipped_median_ms": mine, "shipped_over_other": mine / theirs}
     runtime = {}
     for name in native:
-        graph_ms, bare_ms, one_ms, alone_ms = (float(np.median(next(times)) * 1000) for _ in range(4))
+        graph_ms, bare_ms, graph_part_ms, up_ms, one_ms, alone_ms = (float(np.median(next(times)) * 1000)
+                                                                    for _ in range(6))
         shipped_ms = rows[name]["median_ms"]
         runtime[name] = {"native_ms": one_ms, "graph_ms": graph_ms, "bare_network_ms": bare_ms,
+                         "stage_free_graph_ms": graph_part_ms, "native_upsampler_ms": up_ms,
                          "native_stage_ms": one_ms - bare_ms, "graph_stage_ms": graph_ms - bare_ms,
                          "native_stage_over_bare": (one_ms - bare_ms) / bare_ms,
                          "stage_alone_ms": alone_ms, "stage_alone_over_bare": alone_ms / bare_ms,
@@ -176,7 +192,8 @@ def main() -> None:
     for name, r in stages.items():
         print(f"{name:<22}{r['median_ms']:>9.1f}{r['median_ms'] / base:>9.2f}  (stage ablation {r['config']})")
     for name, r in runtime.items():
-        print(f"{name}: network alone {r['bare_network_ms']:.1f} ms; stage native {r['native_stage_ms']:.1f} ms "
+        print(f"{name}: network alone {r['bare_network_ms']:.1f} ms (its graph {r['stage_free_graph_ms']:.1f}, "
+              f"native upsampler {r['native_upsampler_ms']:.1f}); stage native {r['native_stage_ms']:.1f} ms "
               f"({r['native_stage_over_bare']:.2f}x the network; timed alone {r['stage_alone_ms']:.1f} ms, "
               f"{r['stage_alone_over_bare']:.2f}x), in the graph {r['graph_stage_ms']:.1f} ms; "
               f"one pass {r['native_ms']:.1f} ms, the wide-range pass {r['wide_range_ms']:.1f} ms more")

@@ -171,7 +171,8 @@ def latency_section() -> list[str]:
     if runtime:
         out += ["", "The full-resolution stage, native (numba, after the stage-free graph: what runs on CPU) and "
                     "inside the full graph (onnxruntime: what runs on GPU providers), in the same run:", "",
-                "| model | network alone ms | + native stage ms | stage native ms (difference) | x the network | "
+                "| model | network alone ms (its graph + native upsampler) | + native stage ms | "
+                "stage native ms (difference) | x the network | "
                 "stage timed alone ms | x the network | full graph ms | stage in the graph ms | "
                 "+ wide-range pass ms (shipped) |",
                 "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
@@ -179,7 +180,9 @@ def latency_section() -> list[str]:
             wide = f"{up(r['shipped_ms'], 1)} (+{up(r['wide_range_ms'], 1)})" if "wide_range_ms" in r else "-"
             alone = (f"{up(r['stage_alone_ms'], 1)} | {up(r['stage_alone_over_bare'], 2)}"
                      if "stage_alone_ms" in r else "- | -")
-            out.append(f"| {name} | {down(r['bare_network_ms'], 1)} | {up(r['native_ms'], 1)} | "
+            parts = (f" ({down(r['stage_free_graph_ms'], 1)} + {down(r['native_upsampler_ms'], 1)})"
+                     if "native_upsampler_ms" in r else "")
+            out.append(f"| {name} | {down(r['bare_network_ms'], 1)}{parts} | {up(r['native_ms'], 1)} | "
                        f"{up(r['native_stage_ms'], 1)} | {up(r['native_stage_over_bare'], 2)} | "
                        f"{alone} | "
                        f"{up(r['graph_ms'], 1)} | {up(r['graph_stage_ms'], 1)} | {wide} |")

@@ -20,16 +20,17 @@ def to_float_rgb(img: np.ndarray) -> np.ndarray:
         img = img[..., None]
     if img.ndim != 3 or img.shape[2] not in (1, 3, 4):
         raise ValueError(f"unsupported image shape {img.shape}")
-    if img.dtype == np.uint8:
-        scale = 1.0 / 255.0
-    elif img.dtype == np.uint16:
-        scale = 1.0 / 65535.0
-    elif np.issubdtype(img.dtype, np.floating):
-        scale = 1.0
-    else:
+    if img.dtype not in (np.uint8, np.uint16) and not np.issubdtype(img.dtype, np.floating):
         raise ValueError(f"unsupported image dtype {img.dtype}")
     img = img[..., :3] if img.shape[2] == 4 else img
-    chw = np.transpose(img, (2, 0, 1)).astype(np.float32) * np.float32(scale)
+    chw = np.transpose(img, (2, 0, 1)).astype(np.float32)
+    if img.dtype == np.uint16:
+        # 65535 = 257 * 255: divided by 257 first (exact for an 8-bit value scaled by 257), a
+        # 16-bit image gives the very floats of the 8-bit image it was made from, and so the
+        # same answer (one ulp of difference can flip a near tie in the full-resolution stage).
+        chw /= np.float32(257.0)
+    if not np.issubdtype(img.dtype, np.floating):
+        chw *= np.float32(1.0 / 255.0)
     if chw.shape[0] == 1:
         chw = np.repeat(chw, 3, axis=0)
     return np.ascontiguousarray(chw)
@@ -92,7 +93,7 @@ def open_verified(model_dir: str | Path, providers: list | None = None, intra_th
     if names != manifest.input_names:
         raise ValueError(f"graph inputs {names} differ from the manifest's {manifest.input_names}")
     outs = [o.name for o in session.get_outputs()]
-    for name in manifest.output_names:
+    for name in graph_outputs(manifest, bare):
         if name not in outs:
             raise ValueError(f"graph has no output {name!r} (has {outs})")
     return manifest, session
@@ -110,13 +111,23 @@ def batch_splits(providers_active: list[str]) -> bool:
     return not providers_active or providers_active[0] == "CPUExecutionProvider"
 
 
+def graph_outputs(manifest: Manifest, bare: bool) -> list[str]:
+    """The outputs a folder's graph is run for: the manifest's (disparity first), or, for a
+    stage-free graph that ends before the context upsampler's parameter-free part, the ones its
+    ``stage_graph`` entry lists (runtime/context_upsampler.py)."""
+    if bare and manifest.stage_graph is not None and "outputs" in manifest.stage_graph:
+        return list(manifest.stage_graph["outputs"])
+    return manifest.output_names
+
+
 def run_batch(session, manifest: Manifest, left: np.ndarray, right: np.ndarray, run_options=None,
-              split: bool = True) -> list[np.ndarray]:
-    """(B, 3, H, W) float32 pairs -> the manifest's outputs, each (B, H, W) float32.
+              split: bool = True, outputs: list[str] | None = None) -> list[np.ndarray]:
+    """(B, 3, H, W) float32 pairs -> the graph's ``outputs`` (by default the manifest's, each
+    (B, H, W) float32).
 
     ``split``: one pair per ``session.run`` (see ``batch_splits``). ``run_options`` is shared by
     every run, so setting its ``terminate`` from another thread stops the rest of the batch too."""
-    names, outputs = manifest.input_names, manifest.output_names
+    names, outputs = manifest.input_names, outputs or manifest.output_names
     if not split or left.shape[0] == 1:
         return list(session.run(outputs, {names[0]: left, names[1]: right}, run_options))
     per_pair = [session.run(outputs, {names[0]: left[i : i + 1], names[1]: right[i : i + 1]}, run_options)
@@ -149,7 +160,8 @@ def native_stage_for(manifest: Manifest, providers: list | None):
     first = first[0] if isinstance(first, tuple) else first
     if manifest.stage_graph is None or first != "CPUExecutionProvider":
         return None
-    from .runtime.guided_stage import GuidedStage, StageSettings, available, supports
+    from .runtime.guided_stage import GuidedStage, StageSettings, supports
+    from .runtime.native import available
 
     if manifest.stage_graph.get("stage") != "guided" or not supports(manifest.config) or not available():
         return None
@@ -174,10 +186,18 @@ class StereoRuntime:
         # The manifest's wide-range pass (runtime/wide_range.py), unless the caller turns it off.
         self.wide_range = (WideRange.from_manifest(manifest.wide_range)
                            if wide_range and manifest.wide_range is not None else None)
+        # The stage-free graph may end before the context upsampler's parameter-free part,
+        # which then runs natively too (runtime/context_upsampler.py).
+        self.outputs = graph_outputs(self.manifest, bare=self.stage is not None)
+        self.upsampler = None
         if self.stage is not None:
-            from .runtime.guided_stage import set_threads
+            from .runtime.native import set_threads
 
             set_threads(intra_threads)
+            if self.outputs != self.manifest.output_names:
+                from .runtime.context_upsampler import ContextUpsampler
+
+                self.upsampler = ContextUpsampler()
 
     @property
     def implementation(self) -> str:
@@ -194,7 +214,7 @@ class StereoRuntime:
         split = batch_splits(self.session.get_providers()) if split is None else split
         if self.wide_range is None:
             return self._pass(left, right, run_options, split)
-        outs = run_batch(self.session, self.manifest, left, right, run_options, split=split)
+        outs = self.network(left, right, run_options, split)
         h, w = left.shape[2] // 2, left.shape[3] // 2
         ph, pw = padded_size(h, w, self.manifest.divisor)
         small = [np.stack([pad_to(v, ph, pw) for v in downsample_views(views)]) for views in (left, right)]
@@ -204,8 +224,14 @@ class StereoRuntime:
             merged[0] = self._refine(merged[0], left, right)
         return merged
 
+    def network(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool = True) -> list[np.ndarray]:
+        """The network's [disparity, confidence?] before the full-resolution stage (with the
+        native stage) or after it (the full graph), each (B, H, W) float32."""
+        outs = run_batch(self.session, self.manifest, left, right, run_options, split=split, outputs=self.outputs)
+        return self.upsampler(*outs) if self.upsampler is not None else outs
+
     def _pass(self, left: np.ndarray, right: np.ndarray, run_options, split: bool) -> list[np.ndarray]:
-        outs = run_batch(self.session, self.manifest, left, right, run_options, split=split)
+        outs = self.network(left, right, run_options, split)
         if self.stage is not None:
             outs[0] = self._refine(outs[0], left, right)
         return outs

@@ -73,7 +73,7 @@ async def test_on_cpu_a_batch_holds_one_pair_unless_max_batch_is_set(settings_fa
 def test_answer_does_not_depend_on_batch_mates_or_thread_count(model_store):
     """Straight through the runtime contract: a pair batched with three others, and alone on 1, 2
     and 3 intra-op threads, gets the same disparity (issue bound: <= 0.1 % of pixels > 0.01 px)."""
-    from dbstereo.onnx_runner import batch_splits, prepare_views, run_batch
+    from dbstereo.onnx_runner import batch_splits, prepare_views
 
     pairs = [stereo_pair(96, 128, shift=2 + i, seed=i) for i in range(4)]
     views = [prepare_views(left, right, 32) for left, right in pairs]
@@ -90,7 +90,7 @@ def test_answer_does_not_depend_on_batch_mates_or_thread_count(model_store):
     # still the same pair's answer, a stage's near-tie pixel aside.
     whole = base.run(left, right, split=False)[0]
     assert np.median(np.abs(whole - batched)) < 1e-4
-    assert run_batch(base.session, base.manifest, left[:1], right[:1])[0].shape == (1, 96, 128)
+    assert base.network(left[:1], right[:1])[0].shape == (1, 96, 128)
 
 
 @pytest.mark.anyio

@@ -42,6 +42,33 @@ def test_native_stage_reproduces_the_graphs_stage(folder):
     assert flips / total <= 0.005, f"{flips} of {total} pixels differ by more than 0.01 px"
 
 
+@pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_the_native_upsampler_reproduces_the_networks_context_upsampling(folder):
+    """The shipped stage-free graph ends before the context upsampler's parameter-free part
+    (runtime/context_upsampler.py runs it): the runtime's network answer, disparity and
+    confidence, is the PyTorch network's (the folder's weights.pt, no full-resolution stage)."""
+    import torch
+
+    from dbstereo.net.export import with_stage_settings
+    from dbstereo.runtime.context_upsampler import GRAPH_OUTPUTS
+    from dbstereo.training.checkpoints import load_model_from_checkpoint
+
+    man = Manifest.read(folder / "model.json")
+    assert man.stage_graph is not None and man.stage_graph.get("outputs") == list(GRAPH_OUTPUTS)
+    runtime = StereoRuntime(folder, intra_threads=2)
+    assert runtime.upsampler is not None
+    model = with_stage_settings(load_model_from_checkpoint(str(folder / "weights.pt")), search_radius=0,
+                                propagation_steps=()).eval()
+    for left, right in _pairs():
+        lt, rt, (h, w) = prepare_views(left, right, man.divisor)
+        disp, conf = runtime.network(lt[None], rt[None])
+        with torch.no_grad():
+            ref = model(torch.from_numpy(lt[None]), torch.from_numpy(rt[None]))
+        for ours, theirs in ((disp, ref["disp_final"]), (conf, ref["confidence"])):
+            diff = np.abs(ours[0, :h, :w] - theirs.numpy()[0, :h, :w])
+            assert np.median(diff) < 1e-4 and diff.max() < 0.05, (float(np.median(diff)), float(diff.max()))
+
+
 def test_the_runtime_chooses_native_on_cpu_and_the_graph_on_gpu_providers():
     folder = ROOT / "model_store" / "dbstereo-tiny"
     man = Manifest.read(folder / "model.json")
@@ -79,8 +106,9 @@ def test_kernel_cache_goes_to_the_writable_directory_even_if_numba_was_imported_
 def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
     """numba caches a kernel under its module and name; the kernels used to be closures, which
     it looked up by per-process objects, so every process (each replica, each test server)
-    compiled them all again, about 45 s on 2 cores. Here this process has run the stage (so
-    the cache holds it), and a fresh interpreter on the same cache must compile nothing."""
+    compiled them all again, about 45 s on 2 cores. Here this process has run the stage and the
+    context upsampler (so the cache holds them), and a fresh interpreter on the same cache must
+    compile nothing."""
     import os
     import subprocess
     import sys
@@ -90,20 +118,28 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
     man = Manifest.read(SHIPPED[0] / "model.json")
     left, right = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in stereo_pair(32, 48, shift=4))
     GuidedStage(StageSettings.from_config(man.config))(np.full((32, 48), 4.0, np.float32), left, right)
+    from dbstereo.runtime.context_upsampler import ContextUpsampler
+
+    ContextUpsampler()(np.full((1, 8, 12), 1.0, np.float32), np.full((1, 8, 12), 0.5, np.float32),
+                       np.zeros((1, 144, 8, 12), np.float32), np.zeros((1, 9, 32, 48), np.float32))
+    upsample = ("ContextUpsampler()(np.full((1, 8, 12), 1.0, np.float32), np.full((1, 8, 12), 0.5, np.float32), "
+                "np.zeros((1, 144, 8, 12), np.float32), np.zeros((1, 9, 32, 48), np.float32))\n")
     code = ("import numpy as np\n"
             "from dbstereo.manifest import Manifest\n"
             "from dbstereo.runtime.guided_stage import GuidedStage, StageSettings, kernels\n"
+            "from dbstereo.runtime.context_upsampler import ContextUpsampler, kernels as up_kernels\n"
             f"man = Manifest.read({str(SHIPPED[0] / 'model.json')!r})\n"
             "v = np.random.default_rng(0).random((3, 32, 48), dtype=np.float32)\n"
             "GuidedStage(StageSettings.from_config(man.config))(np.full((32, 48), 4.0, np.float32), v, v)\n"
+            + upsample +
             "k = kernels()\n"
-            "fs = [k.prepare, k.propagate, k.search, k.box_mean]\n"
-            "print(sum(len(f.stats.cache_misses) for f in fs), sum(sum(f.stats.cache_hits.values()) for f in fs[:3]))\n")
+            "fs = [k.prepare, k.propagate, k.search, up_kernels().convex_upsample, k.box_mean]\n"
+            "print(sum(len(f.stats.cache_misses) for f in fs), sum(sum(f.stats.cache_hits.values()) for f in fs[:4]))\n")
     out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ), capture_output=True, text=True,
                          timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     misses, hits = (int(x) for x in out.stdout.split())
-    assert misses == 0 and hits >= 3, out.stdout
+    assert misses == 0 and hits >= 4, out.stdout
 
 
 def test_the_stage_threads_sleep_when_idle():

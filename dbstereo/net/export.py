@@ -35,12 +35,33 @@ class PlainOutputs(nn.Module):
         return out["disp_final"]
 
 
-def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 512)) -> float:
-    """Write ``path``; returns the export wall time in seconds."""
+class UpsamplerInputs(nn.Module):
+    """The stage-free graph for the native CPU runtime: the network up to the context
+    upsampler's parameter-free part (``DBStereo.upsampler_inputs``), whose outputs
+    runtime/context_upsampler.py turns into the full-resolution disparity and confidence."""
+
+    def __init__(self, model: DBStereo) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, left: torch.Tensor, right: torch.Tensor):
+        return self.model.upsampler_inputs(left, right)
+
+
+def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 512),
+                upsampler_inputs: bool = False) -> float:
+    """Write ``path``; returns the export wall time in seconds. ``upsampler_inputs``: the graph
+    ends before the context upsampler's parameter-free part (``UpsamplerInputs``)."""
     from torch.export import Dim
 
+    from ..runtime.context_upsampler import GRAPH_OUTPUTS
+
     model = model.eval()
-    wrapper = PlainOutputs(model).eval()
+    wrapper = (UpsamplerInputs(model) if upsampler_inputs else PlainOutputs(model)).eval()
+    if upsampler_inputs:
+        names = list(GRAPH_OUTPUTS)
+    else:
+        names = ["disparity", "confidence"] if has_confidence(model) else ["disparity"]
     h, w = sample_hw
     x = torch.rand(2, 3, h, w)
     batch = Dim("batch", min=1, max=64)
@@ -55,7 +76,7 @@ def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 
             (x, x.clone()),
             str(path),
             input_names=["left", "right"],
-            output_names=["disparity", "confidence"] if has_confidence(model) else ["disparity"],
+            output_names=names,
             dynamic_shapes={"left": spec, "right": spec},
             opset_version=OPSET,
             dynamo=True,
@@ -141,9 +162,17 @@ def has_native_stage(model: DBStereo) -> bool:
 
 def export_stage_graph(model: DBStereo, folder: Path) -> dict:
     """Write the network without its full-resolution stage beside the full graph; returns the
-    manifest's ``stage_graph`` entry."""
+    manifest's ``stage_graph`` entry. Where the variant has a confidence, the graph also ends
+    before the context upsampler's parameter-free part, which the native runtime does too
+    (runtime/context_upsampler.py): its outputs are listed in the entry."""
+    from ..runtime.context_upsampler import GRAPH_OUTPUTS
+
     bare = with_stage_settings(model, search_radius=0, propagation_steps=())
     path = folder / STAGE_GRAPH_FILE
-    export_onnx(bare, path)
-    return {"file": path.name, "sha256": sha256_of(path), "stage": model.cfg.full_res_matching,
-            "implementation": "dbstereo.runtime.guided_stage"}
+    native_upsampler = has_confidence(model)
+    export_onnx(bare, path, upsampler_inputs=native_upsampler)
+    entry = {"file": path.name, "sha256": sha256_of(path), "stage": model.cfg.full_res_matching,
+             "implementation": "dbstereo.runtime.guided_stage"}
+    if native_upsampler:
+        entry.update(outputs=list(GRAPH_OUTPUTS), upsampler="dbstereo.runtime.context_upsampler")
+    return entry

@@ -75,23 +75,11 @@ class DBStereo(nn.Module):
         ``confidence`` (B, H, W) in [0, 1]: the window's probability mass, upsampled by the
         context weights.
         """
-        if not torch.compiler.is_exporting():
-            check_input_shapes(left, right)
         b = left.shape[0]
-        images = (torch.cat([left, right], dim=0) - self.mean) / self.std
-        f4, f8, f16 = self.features(images)
-        g = normalize_groups(f4, self.cfg.groups) if self.cfg.normalize_features else f4
-        volume = groupwise_correlation(g[:b], g[b:], self.cfg.groups, self.cfg.num_candidates)
-        logits = self.aggregation(channel2disp(volume), f4[:b], f8[:b], f16[:b])
-        radius = self.cfg.inference_radius
-        conf4 = None
-        if self.training or radius <= 0:
-            disp4 = soft_argmin(logits)
-        else:
-            disp4, conf4 = windowed_regression(logits, radius)
+        logits, disp4, conf4, f4, images = self._quarter(left, right)
         size = (left.shape[-2], left.shape[-1])
         init = bilinear_upsample(disp4, size)
-        up, confidence = self.upsampler(disp4, f4[:b], images[:b], conf4)
+        up, confidence = self.upsampler(disp4, f4, images[:b], conf4)
         final = self.refinement(up, images[:b], images[b:]) if self.refinement is not None else up
         if self.propagation is not None and not self.training:
             final = self.propagation(final, left, right)
@@ -108,6 +96,36 @@ class DBStereo(nn.Module):
         if confidence is not None:
             out["confidence"] = confidence.squeeze(1)
         return out
+
+    def _quarter(self, left: torch.Tensor, right: torch.Tensor):
+        """Everything at 1/4 resolution: (logits (B, D, h, w), disparity (B, 1, h, w) in 1/4
+        pixels, its window mass (B, 1, h, w) or None, the left features f4, and both normalised
+        views (2B, 3, H, W), left first)."""
+        if not torch.compiler.is_exporting():
+            check_input_shapes(left, right)
+        b = left.shape[0]
+        images = (torch.cat([left, right], dim=0) - self.mean) / self.std
+        f4, f8, f16 = self.features(images)
+        g = normalize_groups(f4, self.cfg.groups) if self.cfg.normalize_features else f4
+        volume = groupwise_correlation(g[:b], g[b:], self.cfg.groups, self.cfg.num_candidates)
+        logits = self.aggregation(channel2disp(volume), f4[:b], f8[:b], f16[:b])
+        radius = self.cfg.inference_radius
+        conf4 = None
+        if self.training or radius <= 0:
+            disp4 = soft_argmin(logits)
+        else:
+            disp4, conf4 = windowed_regression(logits, radius)
+        return logits, disp4, conf4, f4[:b], images
+
+    def upsampler_inputs(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """What the stage-free graph returns for the native runtime (eval mode, a confidence
+        window): the 1/4 disparity (B, h, w) in 1/4 pixels, its confidence (B, h, w), and the
+        context upsampler's two logit parts (``ContextUpsampler.logit_parts``)."""
+        _, disp4, conf4, f4, images = self._quarter(left, right)
+        if conf4 is None:
+            raise ValueError("upsampler_inputs needs eval mode and a regression window (inference_radius > 0)")
+        from_features, from_image = self.upsampler.logit_parts(f4, images[: left.shape[0]])
+        return disp4.squeeze(1), conf4.squeeze(1), from_features, from_image
 
     def loss(
         self,

@@ -42,13 +42,20 @@ class ContextUpsampler(nn.Module):
             nn.Conv2d(8, 9, 3, padding=1),
         )
 
+    def logit_parts(self, f4: torch.Tensor, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The two learned parts of the weights' logits: (B, 9 * 16, h, w) from the features (before
+        the pixel shuffle) and (B, 9, H, W) from the image. The rest (shuffle, sum, softmax,
+        convex combination) has no parameters: runtime/context_upsampler.py does it natively on
+        CPU, after the stage-free graph that ends here."""
+        return self.from_features(f4), self.from_image(image)
+
     def forward(self, disp4: torch.Tensor, f4: torch.Tensor, image: torch.Tensor,
                 extra4: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
         """(disparity (B, 1, H, W) in full-resolution pixels, ``extra4`` carried to full
         resolution by the same convex weights (the confidence), or None)."""
         size = image.shape[-2:]
-        logits = F.pixel_shuffle(self.from_features(f4), 4) + self.from_image(image)
-        weights = channel_softmax(logits)
+        from_features, from_image = self.logit_parts(f4, image)
+        weights = channel_softmax(F.pixel_shuffle(from_features, 4) + from_image)
 
         def carry(x4: torch.Tensor) -> torch.Tensor:
             neighbours = F.interpolate(_neighbourhood3x3(x4), size=size, mode="nearest")

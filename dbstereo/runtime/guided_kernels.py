@@ -5,7 +5,7 @@ Why a module of its own: numba caches a compiled function under its module and q
 plus the types it was called with; functions defined inside another function (closures, as
 these were) are looked up by objects that differ in every process, so each process compiled
 every kernel again (about 45 s on 2 cores before a replica turned ready, every test server
-too). Imported only once ``guided_stage._numba()`` has pointed numba's cache directory at a
+too). Imported only once ``native.numba_module()`` has pointed numba's cache directory at a
 writable place: numba is optional, and this module needs it.
 """
 

@@ -22,12 +22,14 @@ level, where numba's cache finds them again in the next process); this module se
 
 from __future__ import annotations
 
-import os
-import threading
 from dataclasses import dataclass
 from types import ModuleType
 
 import numpy as np
+
+from .native import RUN_LOCK, available, numba_module, set_threads
+
+__all__ = ["GuidedStage", "StageSettings", "available", "kernels", "set_threads", "supports"]
 
 # The guided stage's fixed constants (GuidedMatching's defaults, which every export uses).
 FILTER_RADIUS, FILTER_EPS = 4, 1e-4
@@ -57,54 +59,10 @@ def supports(cfg: dict) -> bool:
             and int(cfg.get("guided_filter_subsample", 1)) == 2 and cfg.get("guided_filter_upsample") == "output")
 
 
-def _numba():
-    """numba, its kernel cache pointed at NUMBA_CACHE_DIR (default $TMPDIR/dbstereo-numba).
-
-    The cache directory must be set here, not only in the environment: numba reads the variable
-    once, when it is first imported, and whoever imported it first (a probe, a test) would leave
-    it unset. Unset, numba caches next to the source or under $HOME, and in the read-only
-    container neither is writable: every kernel then fails to compile ("no locator available").
-    """
-    cache = os.environ.setdefault("NUMBA_CACHE_DIR",
-                                  os.path.join(os.environ.get("TMPDIR", "/tmp"), "dbstereo-numba"))
-    # numba's OpenMP threading layer (libgomp) spins its idle threads after every parallel
-    # kernel; right after the stage comes the next network run (or a codec), and the spinning
-    # threads took its cores: one pass (network + stage) 44 ms longer than the two timed apart
-    # (640x480, 2 threads, AMD EPYC), no gap with passive waiting. libgomp reads this when it
-    # starts, at numba's first parallel kernel; a value set by the user wins.
-    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-    import numba
-
-    if numba.config.CACHE_DIR != cache:
-        numba.config.CACHE_DIR = cache
-    return numba
-
-
-def available() -> bool:
-    """Whether numba is installed (the native stage can run)."""
-    try:
-        _numba()
-    except ImportError:
-        return False
-    return True
-
-
-# numba's default threading layer (workqueue) must not run parallel kernels from two threads at
-# once (it aborts the process): the service's models each have their own inference thread.
-_RUN_LOCK = threading.Lock()
-
-
-def set_threads(n: int) -> None:
-    """The stage's threads (numba's pool): the runtime's intra-op count, 0 = numba's default."""
-    nb = _numba()
-    if n > 0:
-        nb.set_num_threads(min(n, nb.config.NUMBA_NUM_THREADS))
-
-
 def kernels() -> ModuleType:
     """The kernels' module (numba compiles each kernel on first use and caches it to
     NUMBA_CACHE_DIR), imported once the cache directory is set."""
-    _numba()  # the cache directory first: see _numba
+    numba_module()  # the cache directory first: see native.numba_module
     from . import guided_kernels
 
     return guided_kernels
@@ -125,7 +83,7 @@ class GuidedStage:
         self.dx, self.dy = np.array(dx, np.int64), np.array(dy, np.int64)
 
     def __call__(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
-        with _RUN_LOCK:
+        with RUN_LOCK:
             return self._run(disp, left, right)
 
     def _run(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray) -> np.ndarray:
