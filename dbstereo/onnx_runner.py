@@ -218,7 +218,8 @@ class StereoRuntime:
         h, w = left.shape[2] // 2, left.shape[3] // 2
         ph, pw = padded_size(h, w, self.manifest.divisor)
         small = [np.stack([pad_to(v, ph, pw) for v in downsample_views(views)]) for views in (left, right)]
-        half = [o[:, :h, :w] for o in self._pass(small[0], small[1], run_options, split)]
+        half_pass = self._pass if self.wide_range.refine_half else self.network
+        half = [o[:, :h, :w] for o in half_pass(small[0], small[1], run_options, split)]
         merged = merge(outs, half, self.wide_range)
         if self.stage is not None:
             merged[0] = self._refine(merged[0], left, right)

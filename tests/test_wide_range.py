@@ -87,3 +87,19 @@ def test_where_the_half_pass_takes_over_the_answer_is_refined_at_full_resolution
     half_only = np.abs(upsample(half[None], *left.shape[:2])[0][inner] - 140)  # as merge enlarges it
     assert np.median(merged) < 0.8
     assert np.median(merged) < 0.6 * np.median(half_only)
+
+
+def test_without_the_half_pass_refinement_the_full_resolution_stage_still_refines_the_merge():
+    """``refine_half: false`` in a card's wide_range (measured, not shipped: docs/models.md): the
+    half pass's network answer goes into the merge unrefined; the stage's one run at full
+    resolution still finds the near surface, but less of it than the shipped setting does."""
+    from dataclasses import replace
+
+    shipped, unrefined = OnnxStereo(TINY, intra_threads=2), OnnxStereo(TINY, intra_threads=2)
+    assert shipped.wide_range is not None and shipped.wide_range.refine_half
+    unrefined.wide_range = replace(shipped.wide_range, refine_half=False)
+    left, right = stereo_pair(192, 480, shift=140, seed=2)
+    inner = (slice(16, -16), slice(200, -16))
+    err = [np.abs(r.predict(left, right)[inner] - 140) for r in (shipped, unrefined)]
+    assert np.median(err[1]) < 2.0
+    assert (err[0] < 1).mean() > (err[1] < 1).mean()

@@ -51,6 +51,9 @@ class WideRange:
     tolerance_px: float = 3.0
     disagreement_weight: float = 0.25
     scale: int = SCALE
+    # With the native stage: whether the half pass's answer is refined by the stage at half
+    # resolution before the merge (the merged map is refined at full resolution either way).
+    refine_half: bool = True
 
     @classmethod
     def for_max_disparity(cls, max_disparity: float) -> WideRange:
