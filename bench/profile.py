@@ -1,7 +1,9 @@
 """Where a model's CPU time goes: onnxruntime's own profiler on one pair, kernel time summed by
-op type (and the share of the largest single nodes). ``python -m bench.profile [MODEL_DIR ...]``
-(default: every model in model_store); prints a table per model, writes runs/bench/profile.json
-(``--record``: bench/results)."""
+op type, by the resolution a node's output has (full, 1/2, 1/4, ...), and the share of the
+largest single nodes. ``python -m bench.profile [MODEL_DIR ...] [--bare]`` (default: every model
+in model_store; ``--bare``: the stage-free graph, the network the CPU runtime runs before its
+native parts); prints a table per model, writes runs/bench/profile.json (``--record``:
+bench/results)."""
 
 from __future__ import annotations
 
@@ -18,17 +20,18 @@ from .common import add_record_flag, textured_pair, write
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def profile(model_dir: Path, threads: int, runs: int, height: int, width: int) -> dict:
+def profile(model_dir: Path, threads: int, runs: int, height: int, width: int, bare: bool = False) -> dict:
     import onnxruntime as ort
 
-    man, _ = open_verified(model_dir)
+    man, _ = open_verified(model_dir, bare=bare)
+    graph = man.stage_graph["file"] if bare and man.stage_graph else man.file
     opts = ort.SessionOptions()
     opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.enable_profiling = True
     opts.profile_file_prefix = str(Path(tempfile.mkdtemp()) / "ort")
-    sess = ort.InferenceSession(str(model_dir / man.file), opts, providers=["CPUExecutionProvider"])
+    sess = ort.InferenceSession(str(model_dir / graph), opts, providers=["CPUExecutionProvider"])
     left, right = textured_pair(height, width)
     lt, rt, _ = prepare_views(left, right, man.divisor, man.value_range)
     feed = dict(zip(man.input_names, (lt[None], rt[None]), strict=True))
@@ -39,6 +42,7 @@ def profile(model_dir: Path, threads: int, runs: int, height: int, width: int) -
                     key=lambda e: e["ts"])
     by_op: dict[str, float] = defaultdict(float)
     by_node: dict[str, float] = defaultdict(float)
+    by_scale: dict[str, float] = defaultdict(float)
     seen: dict[str, int] = defaultdict(int)
     for e in kernel:  # each node runs once per run: its first occurrence is the warm-up run
         node = e["name"].removesuffix("_kernel_time")
@@ -47,13 +51,27 @@ def profile(model_dir: Path, threads: int, runs: int, height: int, width: int) -
             continue
         by_op[e["args"].get("op_name", "?")] += e["dur"]
         by_node[node] += e["dur"]
+        by_scale[_scale(e, height)] += e["dur"]
     runs_seen = max(1, max(seen.values(), default=1) - 1)
     total = sum(by_op.values()) or 1.0
     ops = sorted(by_op.items(), key=lambda kv: -kv[1])
-    return {"model": model_dir.name, "version": man.version, "size": [height, width], "threads": threads,
-            "kernel_ms_per_run": total / runs_seen / 1000,
+    return {"model": model_dir.name, "version": man.version, "graph": graph, "size": [height, width],
+            "threads": threads, "kernel_ms_per_run": total / runs_seen / 1000,
+            "by_resolution": {k: {"ms": v / runs_seen / 1000, "share": v / total}
+                              for k, v in sorted(by_scale.items(), key=lambda kv: -kv[1])},
             "by_op": {k: {"ms": v / runs_seen / 1000, "share": v / total} for k, v in ops},
             "top_nodes": {k: v / total for k, v in sorted(by_node.items(), key=lambda kv: -kv[1])[:8]}}
+
+
+def _scale(event: dict, height: int) -> str:
+    """The resolution of a node's first output, as a fraction of the input's ("1/4"), from the
+    profiler's shape record; "other" for outputs without an image layout."""
+    shapes = event["args"].get("output_type_shape") or [{}]
+    dims = next(iter(shapes[0].values()), []) if shapes and shapes[0] else []
+    rows = dims[2] if len(dims) == 4 else dims[1] if len(dims) == 3 else 0
+    if rows <= 0 or height % rows and rows % height:
+        return "other"
+    return "full" if rows == height else f"1/{height // rows}" if rows < height else "other"
 
 
 def main() -> None:
@@ -64,16 +82,18 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--height", type=int, default=480)
     ap.add_argument("--width", type=int, default=640)
+    ap.add_argument("--bare", action="store_true", help="the stage-free graph (model.bare.onnx) instead of the full one")
     args = ap.parse_args()
     dirs = [Path(m) for m in args.models] or sorted(p.parent for p in (ROOT / "model_store").glob("*/model.json"))
     results = []
     for d in dirs:
-        r = profile(d, args.threads, args.runs, args.height, args.width)
+        r = profile(d, args.threads, args.runs, args.height, args.width, args.bare)
         results.append(r)
-        print(f"{r['model']} {r['version']}: {r['kernel_ms_per_run']:.1f} ms of kernels per run "
+        print(f"{r['model']} {r['version']} ({r['graph']}): {r['kernel_ms_per_run']:.1f} ms of kernels per run "
               f"({args.width}x{args.height}, {args.threads} threads)")
         for op, v in list(r["by_op"].items())[:10]:
             print(f"  {op:<22}{v['ms']:>8.1f} ms {100 * v['share']:>6.1f} %")
+        print("  by output resolution: " + ", ".join(f"{k} {v['ms']:.1f} ms" for k, v in r["by_resolution"].items()))
     print(f"wrote {write('profile', {'results': results}, args.record)}")
 
 
