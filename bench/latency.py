@@ -16,7 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
-from dbstereo.onnx_runner import OnnxStereo, prepare_views, run_batch
+from dbstereo.onnx_runner import OnnxStereo, prepare_views
 from dbstereo.sgbm import sgbm_disparity
 from service.heap import limit_heap_growth
 
@@ -130,14 +130,15 @@ def main() -> None:
         return lambda: one.network(lt, rt)
 
     def graph_alone(one):
+        # The stage-free graphs (and, between two of them, the native cost volume).
         lt, rt = views(one)
-        return lambda: run_batch(one.session, one.manifest, lt, rt, outputs=one.outputs)
+        return lambda: one.graphs(lt, rt)
 
     def upsampler_alone(one):
-        # The context upsampler's native part on the graph's outputs for this pair (0 where the
+        # The context upsampler's native part on the graphs' outputs for this pair (0 where the
         # stage-free graph has the upsampler inside).
         lt, rt = views(one)
-        outs = run_batch(one.session, one.manifest, lt, rt, outputs=one.outputs)
+        outs = one.graphs(lt, rt)
         return (lambda: one.upsampler(*outs)) if one.upsampler is not None else (lambda: None)
 
     def stage_alone(one):

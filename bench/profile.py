@@ -2,8 +2,9 @@
 op type, by the resolution a node's output has (full, 1/2, 1/4, ...), and the share of the
 largest single nodes. ``python -m bench.profile [MODEL_DIR ...] [--bare]`` (default: every model
 in model_store; ``--bare``: the stage-free graph, the network the CPU runtime runs before its
-native parts); prints a table per model, writes runs/bench/profile.json (``--record``:
-bench/results)."""
+native parts; where that network is two graphs, the first, up to the cost volume's inputs:
+bench/results/profile.json was recorded with the single graph, before the split); prints a
+table per model, writes runs/bench/profile.json (``--record``: bench/results)."""
 
 from __future__ import annotations
 

@@ -317,8 +317,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--pairs", type=int, default=8, help="synthetic train pairs for the BatchNorm statistics")
     q.set_defaults(func=_cmd_recover_weights)
 
-    q = sub.add_parser("add-stage-graph", help="write a model folder's stage-free graph (model.bare.onnx) from its "
-                                               "weights.pt, for the native CPU stage")
+    q = sub.add_parser("add-stage-graph", help="write a model folder's stage-free graphs (model.bare.onnx, "
+                                               "model.aggregation.onnx) from its weights.pt, for the native CPU runtime")
     q.add_argument("--model", required=True, help="model folder (model.onnx + model.json + weights.pt)")
     q.set_defaults(func=_cmd_add_stage_graph)
 

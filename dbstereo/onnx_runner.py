@@ -82,6 +82,9 @@ def open_verified(model_dir: str | Path, providers: list | None = None, intra_th
     files = {manifest.file: manifest.sha256}
     if manifest.stage_graph is not None:
         files[manifest.stage_graph["file"]] = manifest.stage_graph["sha256"]
+        second = manifest.stage_graph.get("aggregation")
+        if second is not None:
+            files[second["file"]] = second["sha256"]
     for name, expected in files.items():
         digest = sha256_of(model_dir / name)
         if digest != expected:
@@ -113,8 +116,8 @@ def batch_splits(providers_active: list[str]) -> bool:
 
 def graph_outputs(manifest: Manifest, bare: bool) -> list[str]:
     """The outputs a folder's graph is run for: the manifest's (disparity first), or, for a
-    stage-free graph that ends before the context upsampler's parameter-free part, the ones its
-    ``stage_graph`` entry lists (runtime/context_upsampler.py)."""
+    stage-free graph that ends early (before the cost volume, or before the context upsampler's
+    parameter-free part), the ones its ``stage_graph`` entry lists."""
     if bare and manifest.stage_graph is not None and "outputs" in manifest.stage_graph:
         return list(manifest.stage_graph["outputs"])
     return manifest.output_names
@@ -189,7 +192,7 @@ class StereoRuntime:
         # The stage-free graph may end before the context upsampler's parameter-free part,
         # which then runs natively too (runtime/context_upsampler.py).
         self.outputs = graph_outputs(self.manifest, bare=self.stage is not None)
-        self.upsampler = None
+        self.upsampler = self.volume = self.aggregation = None
         if self.stage is not None:
             from .runtime.native import set_threads
 
@@ -198,6 +201,18 @@ class StereoRuntime:
                 from .runtime.context_upsampler import ContextUpsampler
 
                 self.upsampler = ContextUpsampler()
+            second = self.manifest.stage_graph.get("aggregation") if self.manifest.stage_graph else None
+            if second is not None:
+                # The stage-free network in two graphs with the cost volume natively between
+                # them (runtime/cost_volume.py); the folder's files were verified above.
+                from .runtime.cost_volume import CostVolume
+
+                cv = self.manifest.stage_graph["cost_volume"]
+                self.volume = CostVolume(int(cv["groups"]), int(cv["candidates"]))
+                self.aggregation = make_session(model_dir / second["file"], providers, intra_threads)
+                have = ([i.name for i in self.aggregation.get_inputs()], [o.name for o in self.aggregation.get_outputs()])
+                if have != (list(second["inputs"]), list(second["outputs"])):
+                    raise ValueError(f"{second['file']}: inputs/outputs {have} differ from the manifest's")
 
     @property
     def implementation(self) -> str:
@@ -228,8 +243,26 @@ class StereoRuntime:
     def network(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool = True) -> list[np.ndarray]:
         """The network's [disparity, confidence?] before the full-resolution stage (with the
         native stage) or after it (the full graph), each (B, H, W) float32."""
-        outs = run_batch(self.session, self.manifest, left, right, run_options, split=split, outputs=self.outputs)
+        outs = self.graphs(left, right, run_options, split)
         return self.upsampler(*outs) if self.upsampler is not None else outs
+
+    def graphs(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool = True) -> list[np.ndarray]:
+        """What the graphs give before the native context upsampler (where the folder has one):
+        the stage-free graph's outputs, or, where the network is two graphs, the cost volume
+        built natively from the first's outputs and the second run on it."""
+        outs = run_batch(self.session, self.manifest, left, right, run_options, split=split, outputs=self.outputs)
+        if self.aggregation is None:
+            return outs
+        assert self.volume is not None
+        g_left, g_right, *guides = outs
+        second = self.manifest.stage_graph["aggregation"]  # type: ignore[index]
+        feeds = [self.volume(g_left, g_right), *guides, left]
+        names, wanted = list(second["inputs"]), list(second["outputs"])
+        if not split or left.shape[0] == 1:
+            return list(self.aggregation.run(wanted, dict(zip(names, feeds, strict=True)), run_options))
+        per_pair = [self.aggregation.run(wanted, {n: f[i : i + 1] for n, f in zip(names, feeds, strict=True)},
+                                         run_options) for i in range(left.shape[0])]
+        return [np.concatenate([p[k] for p in per_pair]) for k in range(len(wanted))]
 
     def _pass(self, left: np.ndarray, right: np.ndarray, run_options, split: bool) -> list[np.ndarray]:
         outs = self.network(left, right, run_options, split)

@@ -44,9 +44,10 @@ def test_native_stage_reproduces_the_graphs_stage(folder):
 
 @pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
 def test_the_native_upsampler_reproduces_the_networks_context_upsampling(folder):
-    """The shipped stage-free graph ends before the context upsampler's parameter-free part
-    (runtime/context_upsampler.py runs it): the runtime's network answer, disparity and
-    confidence, is the PyTorch network's (the folder's weights.pt, no full-resolution stage)."""
+    """The shipped stage-free network is two graphs with the cost volume natively between them
+    (runtime/cost_volume.py), and ends before the context upsampler's parameter-free part
+    (runtime/context_upsampler.py): the runtime's network answer, disparity and confidence, is
+    the PyTorch network's (the folder's weights.pt, no full-resolution stage)."""
     import torch
 
     from dbstereo.net.export import with_stage_settings
@@ -54,9 +55,9 @@ def test_the_native_upsampler_reproduces_the_networks_context_upsampling(folder)
     from dbstereo.training.checkpoints import load_model_from_checkpoint
 
     man = Manifest.read(folder / "model.json")
-    assert man.stage_graph is not None and man.stage_graph.get("outputs") == list(GRAPH_OUTPUTS)
+    assert man.stage_graph is not None and man.stage_graph["aggregation"]["outputs"] == list(GRAPH_OUTPUTS)
     runtime = StereoRuntime(folder, intra_threads=2)
-    assert runtime.upsampler is not None
+    assert runtime.upsampler is not None and runtime.volume is not None
     model = with_stage_settings(load_model_from_checkpoint(str(folder / "weights.pt")), search_radius=0,
                                 propagation_steps=()).eval()
     for left, right in _pairs():
@@ -67,6 +68,25 @@ def test_the_native_upsampler_reproduces_the_networks_context_upsampling(folder)
         for ours, theirs in ((disp, ref["disp_final"]), (conf, ref["confidence"])):
             diff = np.abs(ours[0, :h, :w] - theirs.numpy()[0, :h, :w])
             assert np.median(diff) < 1e-4 and diff.max() < 0.05, (float(np.median(diff)), float(diff.max()))
+
+
+@pytest.mark.parametrize(("channels", "groups", "candidates", "width"), [(32, 4, 48, 40), (48, 8, 48, 61), (8, 2, 12, 7)])
+def test_the_native_cost_volume_is_the_networks(channels, groups, candidates, width):
+    """runtime/cost_volume.py against net/cost_volume.py's group-wise correlation, zero padding
+    where x - d < 0 included (a width below the candidate count too)."""
+    import torch
+
+    from dbstereo.net.cost_volume import groupwise_correlation
+    from dbstereo.runtime.cost_volume import CostVolume
+
+    rng = np.random.default_rng(channels)
+    left, right = (rng.standard_normal((2, channels, 5, width)).astype(np.float32) for _ in range(2))
+    ours = CostVolume(groups, candidates)(left, right)
+    theirs = groupwise_correlation(torch.from_numpy(left), torch.from_numpy(right), groups, candidates).numpy()
+    assert ours.shape == theirs.shape == (2, groups, candidates, 5, width)
+    np.testing.assert_allclose(ours, theirs, atol=2e-6)
+    with pytest.raises(ValueError):
+        CostVolume(5, candidates)(left, right)  # 5 divides none of the channel counts
 
 
 def test_the_runtime_chooses_native_on_cpu_and_the_graph_on_gpu_providers():
@@ -106,9 +126,9 @@ def test_kernel_cache_goes_to_the_writable_directory_even_if_numba_was_imported_
 def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
     """numba caches a kernel under its module and name; the kernels used to be closures, which
     it looked up by per-process objects, so every process (each replica, each test server)
-    compiled them all again, about 45 s on 2 cores. Here this process has run the stage and the
-    context upsampler (so the cache holds them), and a fresh interpreter on the same cache must
-    compile nothing."""
+    compiled them all again, about 45 s on 2 cores. Here this process has run the stage, the
+    context upsampler and the cost volume (so the cache holds them), and a fresh interpreter on
+    the same cache must compile nothing."""
     import os
     import subprocess
     import sys
@@ -122,8 +142,13 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
 
     ContextUpsampler()(np.full((1, 8, 12), 1.0, np.float32), np.full((1, 8, 12), 0.5, np.float32),
                        np.zeros((1, 144, 8, 12), np.float32), np.zeros((1, 9, 32, 48), np.float32))
+    from dbstereo.runtime.cost_volume import CostVolume
+
+    CostVolume(2, 4)(np.ones((1, 4, 3, 6), np.float32), np.ones((1, 4, 3, 6), np.float32))
     upsample = ("ContextUpsampler()(np.full((1, 8, 12), 1.0, np.float32), np.full((1, 8, 12), 0.5, np.float32), "
-                "np.zeros((1, 144, 8, 12), np.float32), np.zeros((1, 9, 32, 48), np.float32))\n")
+                "np.zeros((1, 144, 8, 12), np.float32), np.zeros((1, 9, 32, 48), np.float32))\n"
+                "from dbstereo.runtime.cost_volume import CostVolume, kernels as cv_kernels\n"
+                "CostVolume(2, 4)(np.ones((1, 4, 3, 6), np.float32), np.ones((1, 4, 3, 6), np.float32))\n")
     code = ("import numpy as np\n"
             "from dbstereo.manifest import Manifest\n"
             "from dbstereo.runtime.guided_stage import GuidedStage, StageSettings, kernels\n"
@@ -133,13 +158,14 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
             "GuidedStage(StageSettings.from_config(man.config))(np.full((32, 48), 4.0, np.float32), v, v)\n"
             + upsample +
             "k = kernels()\n"
-            "fs = [k.prepare, k.propagate, k.search, up_kernels().convex_upsample, k.box_mean]\n"
-            "print(sum(len(f.stats.cache_misses) for f in fs), sum(sum(f.stats.cache_hits.values()) for f in fs[:4]))\n")
+            "fs = [k.prepare, k.propagate, k.search, up_kernels().convex_upsample,\n"
+            "      cv_kernels().groupwise_correlation, k.box_mean]\n"
+            "print(sum(len(f.stats.cache_misses) for f in fs), sum(sum(f.stats.cache_hits.values()) for f in fs[:5]))\n")
     out = subprocess.run([sys.executable, "-c", code], env=dict(os.environ), capture_output=True, text=True,
                          timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     misses, hits = (int(x) for x in out.stdout.split())
-    assert misses == 0 and hits >= 4, out.stdout
+    assert misses == 0 and hits >= 5, out.stdout
 
 
 def test_the_stage_threads_sleep_when_idle():

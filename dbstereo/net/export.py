@@ -35,49 +35,78 @@ class PlainOutputs(nn.Module):
         return out["disp_final"]
 
 
-class UpsamplerInputs(nn.Module):
-    """The stage-free graph for the native CPU runtime: the network up to the context
-    upsampler's parameter-free part (``DBStereo.upsampler_inputs``), whose outputs
-    runtime/context_upsampler.py turns into the full-resolution disparity and confidence."""
+class VolumeInputs(nn.Module):
+    """The first stage-free graph for the native CPU runtime: the features the cost volume
+    correlates and the aggregation's guides (``DBStereo.volume_inputs``); runtime/cost_volume.py
+    builds the volume from them."""
 
     def __init__(self, model: DBStereo) -> None:
         super().__init__()
         self.model = model
 
     def forward(self, left: torch.Tensor, right: torch.Tensor):
-        return self.model.upsampler_inputs(left, right)
+        return self.model.volume_inputs(left, right)
 
 
-def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 512),
-                upsampler_inputs: bool = False) -> float:
-    """Write ``path``; returns the export wall time in seconds. ``upsampler_inputs``: the graph
-    ends before the context upsampler's parameter-free part (``UpsamplerInputs``)."""
+class FromVolume(nn.Module):
+    """The second: from the cost volume to the context upsampler's parameter-free part
+    (``DBStereo.upsampler_inputs``), whose outputs runtime/context_upsampler.py turns into the
+    full-resolution disparity and confidence."""
+
+    def __init__(self, model: DBStereo) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, volume: torch.Tensor, f4: torch.Tensor, f8: torch.Tensor, f16: torch.Tensor,
+                left: torch.Tensor):
+        return self.model.upsampler_inputs(volume, f4, f8, f16, left)
+
+
+def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 512), part: str = "full") -> float:
+    """Write ``path``; returns the export wall time in seconds. ``part``: "full" (left, right ->
+    disparity[, confidence]), or the native runtime's two stage-free graphs, "volume-inputs"
+    (``VolumeInputs``) and "from-volume" (``FromVolume``)."""
     from torch.export import Dim
 
     from ..runtime.context_upsampler import GRAPH_OUTPUTS
+    from ..runtime.cost_volume import AGGREGATION_INPUTS, VOLUME_INPUTS
+    from .cost_volume import groupwise_correlation
 
     model = model.eval()
-    wrapper = (UpsamplerInputs(model) if upsampler_inputs else PlainOutputs(model)).eval()
-    if upsampler_inputs:
-        names = list(GRAPH_OUTPUTS)
-    else:
-        names = ["disparity", "confidence"] if has_confidence(model) else ["disparity"]
     h, w = sample_hw
     x = torch.rand(2, 3, h, w)
     batch = Dim("batch", min=1, max=64)
     hq = Dim("hq", min=2, max=256)
     wq = Dim("wq", min=2, max=256)
     spec = {0: batch, 2: DIVISOR * hq, 3: DIVISOR * wq}
+    args: tuple = (x, x.clone())
+    inputs, shapes = ["left", "right"], {"left": spec, "right": spec}
+    if part == "full":
+        wrapper: nn.Module = PlainOutputs(model)
+        names = ["disparity", "confidence"] if has_confidence(model) else ["disparity"]
+    elif part == "volume-inputs":
+        wrapper, names = VolumeInputs(model), list(VOLUME_INPUTS)
+    elif part == "from-volume":
+        wrapper, names = FromVolume(model), list(GRAPH_OUTPUTS)
+        with torch.no_grad():
+            g_left, g_right, f4, f8, f16 = model.volume_inputs(x, x.clone())
+            volume = groupwise_correlation(g_left, g_right, model.cfg.groups, model.cfg.num_candidates)
+        args, inputs = (volume, f4, f8, f16, x), list(AGGREGATION_INPUTS)
+        shapes = {"volume": {0: batch, 3: 8 * hq, 4: 8 * wq}, "f4": {0: batch, 2: 8 * hq, 3: 8 * wq},
+                  "f8": {0: batch, 2: 4 * hq, 3: 4 * wq}, "f16": {0: batch, 2: 2 * hq, 3: 2 * wq}, "left": spec}
+    else:
+        raise ValueError(f"part is full, volume-inputs or from-volume, not {part!r}")
+    wrapper = wrapper.eval()
     path.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with torch.no_grad():
         torch.onnx.export(
             wrapper,
-            (x, x.clone()),
+            args,
             str(path),
-            input_names=["left", "right"],
+            input_names=inputs,
             output_names=names,
-            dynamic_shapes={"left": spec, "right": spec},
+            dynamic_shapes=shapes,
             opset_version=OPSET,
             dynamo=True,
             external_data=False,
@@ -150,6 +179,8 @@ def with_stage_settings(model: DBStereo, **settings) -> DBStereo:
 
 
 STAGE_GRAPH_FILE = "model.bare.onnx"
+# The native runtime's second stage-free graph: from the cost volume on (export_stage_graph).
+AGGREGATION_GRAPH_FILE = "model.aggregation.onnx"
 
 
 def has_native_stage(model: DBStereo) -> bool:
@@ -166,13 +197,21 @@ def export_stage_graph(model: DBStereo, folder: Path) -> dict:
     before the context upsampler's parameter-free part, which the native runtime does too
     (runtime/context_upsampler.py): its outputs are listed in the entry."""
     from ..runtime.context_upsampler import GRAPH_OUTPUTS
+    from ..runtime.cost_volume import AGGREGATION_INPUTS, VOLUME_INPUTS
 
     bare = with_stage_settings(model, search_radius=0, propagation_steps=())
     path = folder / STAGE_GRAPH_FILE
-    native_upsampler = has_confidence(model)
-    export_onnx(bare, path, upsampler_inputs=native_upsampler)
-    entry = {"file": path.name, "sha256": sha256_of(path), "stage": model.cfg.full_res_matching,
-             "implementation": "dbstereo.runtime.guided_stage"}
-    if native_upsampler:
-        entry.update(outputs=list(GRAPH_OUTPUTS), upsampler="dbstereo.runtime.context_upsampler")
-    return entry
+    if not has_confidence(model):
+        export_onnx(bare, path)
+        return {"file": path.name, "sha256": sha256_of(path), "stage": model.cfg.full_res_matching,
+                "implementation": "dbstereo.runtime.guided_stage"}
+    second = folder / AGGREGATION_GRAPH_FILE
+    export_onnx(bare, path, part="volume-inputs")
+    export_onnx(bare, second, part="from-volume")
+    return {"file": path.name, "sha256": sha256_of(path), "stage": model.cfg.full_res_matching,
+            "implementation": "dbstereo.runtime.guided_stage", "outputs": list(VOLUME_INPUTS),
+            "cost_volume": {"implementation": "dbstereo.runtime.cost_volume", "groups": model.cfg.groups,
+                            "candidates": model.cfg.num_candidates},
+            "aggregation": {"file": second.name, "sha256": sha256_of(second), "inputs": list(AGGREGATION_INPUTS),
+                            "outputs": list(GRAPH_OUTPUTS)},
+            "upsampler": "dbstereo.runtime.context_upsampler"}

@@ -103,28 +103,44 @@ class DBStereo(nn.Module):
         views (2B, 3, H, W), left first)."""
         if not torch.compiler.is_exporting():
             check_input_shapes(left, right)
-        b = left.shape[0]
-        images = (torch.cat([left, right], dim=0) - self.mean) / self.std
+        images = self._normalised(left, right)
+        g_left, g_right, f4, f8, f16 = self._volume_inputs(images, left.shape[0])
+        volume = groupwise_correlation(g_left, g_right, self.cfg.groups, self.cfg.num_candidates)
+        logits, disp4, conf4 = self._from_volume(volume, f4, f8, f16)
+        return logits, disp4, conf4, f4, images
+
+    def _normalised(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+        return (torch.cat([left, right], dim=0) - self.mean) / self.std
+
+    def _volume_inputs(self, images: torch.Tensor, b: int) -> tuple[torch.Tensor, ...]:
         f4, f8, f16 = self.features(images)
         g = normalize_groups(f4, self.cfg.groups) if self.cfg.normalize_features else f4
-        volume = groupwise_correlation(g[:b], g[b:], self.cfg.groups, self.cfg.num_candidates)
-        logits = self.aggregation(channel2disp(volume), f4[:b], f8[:b], f16[:b])
-        radius = self.cfg.inference_radius
-        conf4 = None
-        if self.training or radius <= 0:
-            disp4 = soft_argmin(logits)
-        else:
-            disp4, conf4 = windowed_regression(logits, radius)
-        return logits, disp4, conf4, f4[:b], images
+        return g[:b], g[b:], f4[:b], f8[:b], f16[:b]
 
-    def upsampler_inputs(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """What the stage-free graph returns for the native runtime (eval mode, a confidence
-        window): the 1/4 disparity (B, h, w) in 1/4 pixels, its confidence (B, h, w), and the
-        context upsampler's two logit parts (``ContextUpsampler.logit_parts``)."""
-        _, disp4, conf4, f4, images = self._quarter(left, right)
+    def _from_volume(self, volume: torch.Tensor, f4: torch.Tensor, f8: torch.Tensor, f16: torch.Tensor):
+        logits = self.aggregation(channel2disp(volume), f4, f8, f16)
+        radius = self.cfg.inference_radius
+        if self.training or radius <= 0:
+            return logits, soft_argmin(logits), None
+        disp4, conf4 = windowed_regression(logits, radius)
+        return logits, disp4, conf4
+
+    def volume_inputs(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The first stage-free graph for the native runtime: what the cost volume correlates
+        (both views' group-normalised features (B, C, h, w)) and the aggregation's guides (the
+        left features at 1/4, 1/8, 1/16). runtime/cost_volume.py builds the volume natively."""
+        return self._volume_inputs(self._normalised(left, right), left.shape[0])
+
+    def upsampler_inputs(self, volume: torch.Tensor, f4: torch.Tensor, f8: torch.Tensor, f16: torch.Tensor,
+                         left: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """The second stage-free graph (eval mode, a confidence window): from the cost volume
+        (B, G, D, h, w) and ``volume_inputs``' guides to the 1/4 disparity (B, h, w) in 1/4
+        pixels, its confidence (B, h, w), and the context upsampler's two logit parts
+        (``ContextUpsampler.logit_parts``), which runtime/context_upsampler.py combines."""
+        _, disp4, conf4 = self._from_volume(volume, f4, f8, f16)
         if conf4 is None:
             raise ValueError("upsampler_inputs needs eval mode and a regression window (inference_radius > 0)")
-        from_features, from_image = self.upsampler.logit_parts(f4, images[: left.shape[0]])
+        from_features, from_image = self.upsampler.logit_parts(f4, (left - self.mean) / self.std)
         return disp4.squeeze(1), conf4.squeeze(1), from_features, from_image
 
     def loss(

@@ -7,8 +7,9 @@ onnxruntime's CPU provider writes and reads every intermediate plane: about 11 %
 network time at 640x480 on one thread (DepthToSpace alone 13 ms; python runs/net/profile.py-style
 ORT profiling, see the changelog). Here one pass per row keeps the nine planes in cache.
 
-The stage-free graph (``model.bare.onnx``, net/export.py's ``UpsamplerInputs``) ends before
-this step: it returns the 1/4 disparity and confidence and the two learned logit parts. The
+The stage-free network ends before this step (its second graph, ``model.aggregation.onnx``,
+net/export.py's ``FromVolume``): it returns the 1/4 disparity and confidence and the two
+learned logit parts. The
 same numbers as the graph to float rounding (a polynomial exp, the weights' normalisation after
 the sums): tests/test_native_stage.py compares them.
 """
@@ -21,7 +22,7 @@ import numpy as np
 
 from .native import RUN_LOCK, numba_module
 
-# The stage-free graph's outputs, in order (the manifest's stage_graph["outputs"]).
+# The stage-free network's outputs, in order (the manifest's stage_graph["aggregation"]["outputs"]).
 GRAPH_OUTPUTS = ("disparity_quarter", "confidence_quarter", "upsampler_features", "upsampler_image")
 # Parallel tasks per pair: whole 1/4 rows each, a few per core.
 BANDS = 24
