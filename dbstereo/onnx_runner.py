@@ -130,11 +130,18 @@ def run_batch(session, manifest: Manifest, left: np.ndarray, right: np.ndarray, 
 
     ``split``: one pair per ``session.run`` (see ``batch_splits``). ``run_options`` is shared by
     every run, so setting its ``terminate`` from another thread stops the rest of the batch too."""
-    names, outputs = manifest.input_names, outputs or manifest.output_names
-    if not split or left.shape[0] == 1:
-        return list(session.run(outputs, {names[0]: left, names[1]: right}, run_options))
-    per_pair = [session.run(outputs, {names[0]: left[i : i + 1], names[1]: right[i : i + 1]}, run_options)
-                for i in range(left.shape[0])]
+    names = manifest.input_names
+    return run_feeds(session, {names[0]: left, names[1]: right}, outputs or manifest.output_names, run_options, split)
+
+
+def run_feeds(session, feeds: dict[str, np.ndarray], outputs: list[str], run_options=None,
+              split: bool = True) -> list[np.ndarray]:
+    """Any graph's ``outputs`` for batched ``feeds`` (batch first): the whole batch in one
+    ``session.run``, or with ``split`` one pair per run, concatenated (``batch_splits``)."""
+    batch = next(iter(feeds.values())).shape[0]
+    if not split or batch == 1:
+        return list(session.run(outputs, feeds, run_options))
+    per_pair = [session.run(outputs, {n: f[i : i + 1] for n, f in feeds.items()}, run_options) for i in range(batch)]
     return [np.concatenate([p[k] for p in per_pair]) for k in range(len(outputs))]
 
 
@@ -189,30 +196,32 @@ class StereoRuntime:
         # The manifest's wide-range pass (runtime/wide_range.py), unless the caller turns it off.
         self.wide_range = (WideRange.from_manifest(manifest.wide_range)
                            if wide_range and manifest.wide_range is not None else None)
-        # The stage-free graph may end before the context upsampler's parameter-free part,
-        # which then runs natively too (runtime/context_upsampler.py).
+        # With the native stage the stage-free network may end early: in two graphs with the
+        # cost volume natively between them (runtime/cost_volume.py), and before the context
+        # upsampler's parameter-free part, which then runs natively too (runtime/context_upsampler.py).
         self.outputs = graph_outputs(self.manifest, bare=self.stage is not None)
         self.upsampler = self.volume = self.aggregation = None
+        self.aggregation_io: tuple[list[str], list[str]] = ([], [])
         if self.stage is not None:
             from .runtime.native import set_threads
 
             set_threads(intra_threads)
-            if self.outputs != self.manifest.output_names:
-                from .runtime.context_upsampler import ContextUpsampler
-
-                self.upsampler = ContextUpsampler()
             second = self.manifest.stage_graph.get("aggregation") if self.manifest.stage_graph else None
-            if second is not None:
-                # The stage-free network in two graphs with the cost volume natively between
-                # them (runtime/cost_volume.py); the folder's files were verified above.
+            if second is not None:  # the folder's files were verified above
                 from .runtime.cost_volume import CostVolume
 
                 cv = self.manifest.stage_graph["cost_volume"]
                 self.volume = CostVolume(int(cv["groups"]), int(cv["candidates"]))
                 self.aggregation = make_session(model_dir / second["file"], providers, intra_threads)
+                self.aggregation_io = (list(second["inputs"]), list(second["outputs"]))
                 have = ([i.name for i in self.aggregation.get_inputs()], [o.name for o in self.aggregation.get_outputs()])
-                if have != (list(second["inputs"]), list(second["outputs"])):
+                if have != self.aggregation_io:
                     raise ValueError(f"{second['file']}: inputs/outputs {have} differ from the manifest's")
+            network_outputs = self.aggregation_io[1] if second is not None else self.outputs
+            if network_outputs != self.manifest.output_names:
+                from .runtime.context_upsampler import ContextUpsampler
+
+                self.upsampler = ContextUpsampler()
 
     @property
     def implementation(self) -> str:
@@ -255,14 +264,9 @@ class StereoRuntime:
             return outs
         assert self.volume is not None
         g_left, g_right, *guides = outs
-        second = self.manifest.stage_graph["aggregation"]  # type: ignore[index]
-        feeds = [self.volume(g_left, g_right), *guides, left]
-        names, wanted = list(second["inputs"]), list(second["outputs"])
-        if not split or left.shape[0] == 1:
-            return list(self.aggregation.run(wanted, dict(zip(names, feeds, strict=True)), run_options))
-        per_pair = [self.aggregation.run(wanted, {n: f[i : i + 1] for n, f in zip(names, feeds, strict=True)},
-                                         run_options) for i in range(left.shape[0])]
-        return [np.concatenate([p[k] for p in per_pair]) for k in range(len(wanted))]
+        names, wanted = self.aggregation_io
+        feeds = dict(zip(names, [self.volume(g_left, g_right), *guides, left], strict=True))
+        return run_feeds(self.aggregation, feeds, wanted, run_options, split)
 
     def _pass(self, left: np.ndarray, right: np.ndarray, run_options, split: bool) -> list[np.ndarray]:
         outs = self.network(left, right, run_options, split)

@@ -193,9 +193,10 @@ def has_native_stage(model: DBStereo) -> bool:
 
 def export_stage_graph(model: DBStereo, folder: Path) -> dict:
     """Write the network without its full-resolution stage beside the full graph; returns the
-    manifest's ``stage_graph`` entry. Where the variant has a confidence, the graph also ends
-    before the context upsampler's parameter-free part, which the native runtime does too
-    (runtime/context_upsampler.py): its outputs are listed in the entry."""
+    manifest's ``stage_graph`` entry. Where the variant has a confidence, that network is two
+    graphs, up to the cost volume's inputs and from the volume to the context upsampler's
+    parameter-free part, both of which the native runtime does (runtime/cost_volume.py,
+    runtime/context_upsampler.py): the entry lists both graphs with their inputs and outputs."""
     from ..runtime.context_upsampler import GRAPH_OUTPUTS
     from ..runtime.cost_volume import AGGREGATION_INPUTS, VOLUME_INPUTS
 

@@ -4,14 +4,14 @@ Why: the network's last step at full resolution is arithmetic on nine planes (th
 logits' pixel shuffle, their sum with the image logits, a softmax, the convex combination of
 the 1/4 disparity's 3x3 neighbours, once for the disparity and once for the confidence), and
 onnxruntime's CPU provider writes and reads every intermediate plane: about 11 % of tiny's
-network time at 640x480 on one thread (DepthToSpace alone 13 ms; python runs/net/profile.py-style
-ORT profiling, see the changelog). Here one pass per row keeps the nine planes in cache.
+network time at 640x480 on one thread (DepthToSpace alone 13 ms; onnxruntime's profiler, as
+``python -m bench.profile`` runs it, on the graph with the upsampler inside). Here one pass per
+row keeps the nine planes in cache.
 
 The stage-free network ends before this step (its second graph, ``model.aggregation.onnx``,
 net/export.py's ``FromVolume``): it returns the 1/4 disparity and confidence and the two
-learned logit parts. The
-same numbers as the graph to float rounding (a polynomial exp, the weights' normalisation after
-the sums): tests/test_native_stage.py compares them.
+learned logit parts. The same numbers as the graph to float rounding (a polynomial exp, the
+weights' normalisation after the sums): tests/test_native_stage.py compares them.
 """
 
 from __future__ import annotations

@@ -115,23 +115,19 @@ def local_stats(g, n, mode, eps, scale, out, y0, y1):
     mean = np.empty(w, np.float32)
     msq = np.empty(w, np.float32)
     for t in range(max(0, y0 - r - 1), y1 + r):
-        if t < h:  # bring row t into the ring and into the sums
+        if t < h:  # bring row t into the ring
             grow, slot = g[t], t % ring
             for x in range(w):
                 sq[x] = grow[x] * grow[x]
             hbox_row_direct(grow, n, hm[slot], fives)
             hbox_row_direct(sq, n, hs[slot], fives)
-            add_rows(acc_m, hm[slot], 1.0)
-            add_rows(acc_s, hs[slot], 1.0)
         y = t - r
-        if y < y0:
+        if y < y0:  # the band's warm-up rows: into the sums, no output yet
+            if t < h:
+                add_rows(acc_m, hm[slot], 1.0)
+                add_rows(acc_s, hs[slot], 1.0)
             continue
-        if y - r - 1 >= 0:
-            add_rows(acc_m, hm[(y - r - 1) % ring], -1.0)
-            add_rows(acc_s, hs[(y - r - 1) % ring], -1.0)
-        inv = 1.0 / (min(h, y + r + 1) - max(0, y - r))
-        scale_rows(mean, acc_m, inv)
-        scale_rows(msq, acc_s, inv)
+        box_down(acc_m, acc_s, hm, hs, y, r, h, mean, msq)
         grow, orow = g[y], out[y]
         for x in range(w):
             var = max(msq[x] - mean[x] * mean[x], np.float32(0.0))

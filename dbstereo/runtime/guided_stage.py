@@ -27,9 +27,7 @@ from types import ModuleType
 
 import numpy as np
 
-from .native import RUN_LOCK, available, numba_module, set_threads
-
-__all__ = ["GuidedStage", "StageSettings", "available", "kernels", "set_threads", "supports"]
+from .native import RUN_LOCK, numba_module
 
 # The guided stage's fixed constants (GuidedMatching's defaults, which every export uses).
 FILTER_RADIUS, FILTER_EPS = 4, 1e-4
