@@ -175,6 +175,18 @@ def _cmd_recover_weights(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_distill_head(args: argparse.Namespace) -> int:
+    """Fit the cheaper head, resuming ``--out``'s checkpoint if there is one."""
+    from dataclasses import fields
+
+    from .training.config import DistillConfig
+    from .training.distill_head import distill
+
+    cfg = DistillConfig(**{f.name: getattr(args, f.name) for f in fields(DistillConfig)})
+    print(json.dumps(distill(cfg, resume=True, time_limit_s=args.time_limit_s)))
+    return 0
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from .training.config import TrainConfig
     from .training.trainer import train
@@ -310,6 +322,22 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--output", required=True)
             q.add_argument("--pairs", type=int, default=3)
         q.set_defaults(func=func)
+
+    from .training.config import DistillConfig
+
+    dd = DistillConfig()
+    q = sub.add_parser("distill-head", help="fit a cheaper (separable) feature head to a trained model's, trunk "
+                                            "frozen, every other weight kept; the checkpoint exports or trains on")
+    q.add_argument("--teacher", default=dd.teacher, help="model folder with weights.pt")
+    q.add_argument("--head", default=dd.head, choices=("separable",))
+    for flag, kind in (("data", str), ("hard", float), ("steps", int), ("batch", int), ("crop", str), ("lr", float),
+                       ("cosine-weight", float), ("out", str), ("seed", int), ("threads", int), ("workers", int),
+                       ("ckpt-every", int), ("log-every", int)):
+        key = flag.replace("-", "_")
+        q.add_argument(f"--{flag}", dest=key, type=kind, default=getattr(dd, key))
+    q.add_argument("--time-limit", dest="time_limit_s", type=float, default=0.0, help="stop (checkpointed) after "
+                                                                                        "this many seconds")
+    q.set_defaults(func=_cmd_distill_head)
 
     q = sub.add_parser("recover-weights", help="weights.pt for a shipped model folder, from its graph (BatchNorm "
                                                "unfolded and recalibrated), when the checkpoint is gone")

@@ -20,6 +20,9 @@ class VariantConfig:
     freeze_backbone_bn: bool = False
     # Channels of the upsampling path at 1/16, 1/8 and 1/4 (the 1/4 map feeds the cost volume).
     feature_channels: tuple[int, int, int] = (96, 64, 48)
+    # The upsampling path's fusion convs: "dense" 3x3 ConvBNAct, or "separable" (depthwise 3x3
+    # then pointwise; layers.SeparableConvBNAct), 5-7x fewer multiply-adds.
+    feature_head: str = "dense"
     # Group-wise correlation: number of groups G (feature_channels[2] must divide by it).
     groups: int = 8
     max_disparity: int = 192

@@ -12,7 +12,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .layers import ConvBNAct
+from .layers import ConvBNAct, fuse_conv
 
 # (expansion t, channels c, repeats n, stride s) of mobilenetv2_100 up to the 160-channel stage.
 _MBV2_SETTINGS = [(1, 16, 1, 1), (6, 24, 2, 2), (6, 32, 3, 2), (6, 64, 4, 2), (6, 96, 3, 1), (6, 160, 3, 2)]
@@ -104,9 +104,9 @@ class UpBlock(nn.Module):
     leaves the last conv without activation: signed features correlate far better than
     ReLU6-clipped ones, which are all positive."""
 
-    def __init__(self, cin: int, cskip: int, cout: int, linear: bool = False) -> None:
+    def __init__(self, cin: int, cskip: int, cout: int, linear: bool = False, head: str = "dense") -> None:
         super().__init__()
-        self.fuse = nn.Sequential(ConvBNAct(cin + cskip, cout), ConvBNAct(cout, cout, act=not linear))
+        self.fuse = nn.Sequential(fuse_conv(cin + cskip, cout, head), fuse_conv(cout, cout, head, act=not linear))
 
     def forward(self, coarse: torch.Tensor, skip: torch.Tensor) -> torch.Tensor:
         up = F.interpolate(coarse, size=skip.shape[-2:], mode="bilinear", align_corners=False)
@@ -120,7 +120,7 @@ class FeatureExtractor(nn.Module):
     efficientnet_lite.py) stops at 1/16, whose map is fused by a 3x3 conv instead."""
 
     def __init__(self, width: float, channels: tuple[int, int, int], trunk: str = "mobilenetv2",
-                 freeze_bn: bool = False) -> None:
+                 freeze_bn: bool = False, head: str = "dense") -> None:
         super().__init__()
         f16, f8, f4 = channels
         self.backbone: nn.Module
@@ -129,16 +129,16 @@ class FeatureExtractor(nn.Module):
 
             self.backbone = EfficientNetLite0()
             c4, c8, c16 = self.backbone.out_channels
-            self.up16 = ConvBNAct(c16, f16)
+            self.up16 = fuse_conv(c16, f16, head)
         elif trunk == "mobilenetv2":
             self.backbone = MobileNetV2(width)
             c4, c8, c16, c32 = self.backbone.out_channels
-            self.up16 = UpBlock(c32, c16, f16)
+            self.up16 = UpBlock(c32, c16, f16, head=head)
         else:
             raise ValueError(f"unknown backbone {trunk!r}")
         self.trunk, self.freeze_bn = trunk, freeze_bn
-        self.up8 = UpBlock(f16, c8, f8)
-        self.up4 = UpBlock(f8, c4, f4, linear=True)
+        self.up8 = UpBlock(f16, c8, f8, head=head)
+        self.up4 = UpBlock(f8, c4, f4, linear=True, head=head)
         self.out_channels = (f4, f8, f16)
 
     def train(self, mode: bool = True) -> FeatureExtractor:
@@ -150,11 +150,15 @@ class FeatureExtractor(nn.Module):
         return self
 
     def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        return self.head(self.backbone(x))
+
+    def head(self, maps: list[torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The upsampling path on the trunk's maps (1/4, 1/8, 1/16[, 1/32]) -> F4, F8, F16."""
         if self.trunk == "lite0":
-            x4, x8, x16 = self.backbone(x)
+            x4, x8, x16 = maps
             y16 = self.up16(x16)
         else:
-            x4, x8, x16, x32 = self.backbone(x)
+            x4, x8, x16, x32 = maps
             y16 = self.up16(x32, x16)
         y8 = self.up8(y16, x8)
         y4 = self.up4(y8, x4)

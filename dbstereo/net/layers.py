@@ -35,3 +35,30 @@ class ConvBNAct(nn.Sequential):
         if act:
             layers.append(nn.ReLU6(inplace=True))
         super().__init__(*layers)
+
+
+class SeparableConvBNAct(nn.Sequential):
+    """Depthwise 3x3 (BatchNorm, no activation) then pointwise 1x1 -> BatchNorm -> ReLU6 (or
+    none): a 3x3 ConvBNAct's receptive field for 1/9 + 1/cout of its multiply-adds (the
+    feature head's 3x3 convs were 39 % of tiny's per-view network on CPU)."""
+
+    def __init__(self, cin: int, cout: int, act: bool = True) -> None:
+        layers: list[nn.Module] = [
+            nn.Conv2d(cin, cin, 3, 1, 1, groups=cin, bias=False),
+            nn.BatchNorm2d(cin),
+            nn.Conv2d(cin, cout, 1, bias=False),
+            nn.BatchNorm2d(cout),
+        ]
+        if act:
+            layers.append(nn.ReLU6(inplace=True))
+        super().__init__(*layers)
+
+
+def fuse_conv(cin: int, cout: int, head: str, act: bool = True) -> nn.Module:
+    """The feature head's 3x3 fusion conv, by the config's ``feature_head``: "dense" (ConvBNAct)
+    or "separable" (SeparableConvBNAct)."""
+    if head == "dense":
+        return ConvBNAct(cin, cout, act=act)
+    if head == "separable":
+        return SeparableConvBNAct(cin, cout, act=act)
+    raise ValueError(f"feature_head is 'dense' or 'separable', not {head!r}")

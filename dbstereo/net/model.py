@@ -32,7 +32,8 @@ class DBStereo(nn.Module):
         c = self.cfg
         if c.max_disparity % 4:
             raise ValueError("max_disparity must be a multiple of 4")
-        self.features = FeatureExtractor(c.backbone_width, c.feature_channels, c.backbone, c.freeze_backbone_bn)
+        self.features = FeatureExtractor(c.backbone_width, c.feature_channels, c.backbone, c.freeze_backbone_bn,
+                                         c.feature_head)
         f4, f8, f16 = self.features.out_channels
         if f4 % c.groups:
             raise ValueError(f"feature_channels[2]={f4} is not divisible by groups={c.groups}")

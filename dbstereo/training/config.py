@@ -44,6 +44,29 @@ class TrainConfig:
     imagenet: str = ""  # optional local ImageNet state dict for the trunk (lite0 defaults to PyPI's)
 
 
+@dataclass
+class DistillConfig:
+    """``dbstereo distill-head``: a cheaper feature head fitted to a trained model's (distill_head.py)."""
+
+    teacher: str = "model_store/dbstereo-tiny"
+    head: str = "separable"
+    data: str = "synthetic,photo-scenes"
+    hard: float = 0.5
+    steps: int = 1500
+    batch: int = 4
+    crop: str = "256x512"
+    lr: float = 2e-3
+    # Weight of 1 - cosine between the student's and teacher's group-normalised F4 (what the
+    # cost volume correlates) beside the variance-normalised squared errors of F4, F8, F16.
+    cosine_weight: float = 1.0
+    out: str = "runs/distill"
+    seed: int = 31
+    threads: int = 2
+    workers: int = 1
+    ckpt_every: int = 100
+    log_every: int = 10
+
+
 def parse_crop_schedule(text: str) -> list[tuple[int, int, int]]:
     """'192x384,256x512@3000' -> [(0, 192, 384), (3000, 256, 512)]."""
     out = []
