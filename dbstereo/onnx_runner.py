@@ -200,7 +200,7 @@ class StereoRuntime:
         # cost volume natively between them (runtime/cost_volume.py), and before the context
         # upsampler's parameter-free part, which then runs natively too (runtime/context_upsampler.py).
         self.outputs = graph_outputs(self.manifest, bare=self.stage is not None)
-        self.upsampler = self.volume = self.aggregation = None
+        self.upsampler = self.volume = self.aggregation = self.regression = None
         self.aggregation_io: tuple[list[str], list[str]] = ([], [])
         if self.stage is not None:
             from .runtime.native import set_threads
@@ -217,6 +217,10 @@ class StereoRuntime:
                 have = ([i.name for i in self.aggregation.get_inputs()], [o.name for o in self.aggregation.get_outputs()])
                 if have != self.aggregation_io:
                     raise ValueError(f"{second['file']}: inputs/outputs {have} differ from the manifest's")
+                if "regression" in self.manifest.stage_graph:  # the graph ends with the 1/4 logits
+                    from .runtime.regression import WindowedRegression
+
+                    self.regression = WindowedRegression(int(self.manifest.stage_graph["regression"]["radius"]))
             network_outputs = self.aggregation_io[1] if second is not None else self.outputs
             if network_outputs != self.manifest.output_names:
                 from .runtime.context_upsampler import ContextUpsampler
@@ -258,7 +262,8 @@ class StereoRuntime:
     def graphs(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool = True) -> list[np.ndarray]:
         """What the graphs give before the native context upsampler (where the folder has one):
         the stage-free graph's outputs, or, where the network is two graphs, the cost volume
-        built natively from the first's outputs and the second run on it."""
+        built natively from the first's outputs, the second run on it and, where that ends
+        with the 1/4 logits, their native regression (context_upsampler.GRAPH_OUTPUTS either way)."""
         outs = run_batch(self.session, self.manifest, left, right, run_options, split=split, outputs=self.outputs)
         if self.aggregation is None:
             return outs
@@ -266,7 +271,8 @@ class StereoRuntime:
         g_left, g_right, *guides = outs
         names, wanted = self.aggregation_io
         feeds = dict(zip(names, [self.volume(g_left, g_right), *guides, left], strict=True))
-        return run_feeds(self.aggregation, feeds, wanted, run_options, split)
+        outs = run_feeds(self.aggregation, feeds, wanted, run_options, split)
+        return [*self.regression(outs[0]), *outs[1:]] if self.regression is not None else outs
 
     def _pass(self, left: np.ndarray, right: np.ndarray, run_options, split: bool) -> list[np.ndarray]:
         outs = self.network(left, right, run_options, split)

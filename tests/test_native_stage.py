@@ -45,19 +45,20 @@ def test_native_stage_reproduces_the_graphs_stage(folder):
 @pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
 def test_the_native_upsampler_reproduces_the_networks_context_upsampling(folder):
     """The shipped stage-free network is two graphs with the cost volume natively between them
-    (runtime/cost_volume.py), and ends before the context upsampler's parameter-free part
+    (runtime/cost_volume.py), and ends with the 1/4 logits, regressed natively
+    (runtime/regression.py), and the context upsampler's learned parts, combined natively
     (runtime/context_upsampler.py): the runtime's network answer, disparity and confidence, is
     the PyTorch network's (the folder's weights.pt, no full-resolution stage)."""
     import torch
 
     from dbstereo.net.export import with_stage_settings
-    from dbstereo.runtime.context_upsampler import GRAPH_OUTPUTS
+    from dbstereo.runtime.regression import AGGREGATION_OUTPUTS
     from dbstereo.training.checkpoints import load_model_from_checkpoint
 
     man = Manifest.read(folder / "model.json")
-    assert man.stage_graph is not None and man.stage_graph["aggregation"]["outputs"] == list(GRAPH_OUTPUTS)
+    assert man.stage_graph is not None and man.stage_graph["aggregation"]["outputs"] == list(AGGREGATION_OUTPUTS)
     runtime = StereoRuntime(folder, intra_threads=2)
-    assert runtime.upsampler is not None and runtime.volume is not None
+    assert runtime.upsampler is not None and runtime.volume is not None and runtime.regression is not None
     model = with_stage_settings(load_model_from_checkpoint(str(folder / "weights.pt")), search_radius=0,
                                 propagation_steps=()).eval()
     for left, right in _pairs():
@@ -87,6 +88,31 @@ def test_the_native_cost_volume_is_the_networks(channels, groups, candidates, wi
     np.testing.assert_allclose(ours, theirs, atol=2e-6)
     with pytest.raises(ValueError):
         CostVolume(5, candidates)(left, right)  # 5 divides none of the channel counts
+
+
+def test_the_native_regression_is_the_networks():
+    """runtime/regression.py against net/regression.py's windowed_regression: sharp, flat and
+    two-peaked distributions, a peak at either end of the range (its window cut short), ties
+    (the first maximum wins, as ArgMax)."""
+    import torch
+
+    from dbstereo.net.regression import windowed_regression
+    from dbstereo.runtime.regression import WindowedRegression
+
+    rng = np.random.default_rng(4)
+    logits = (rng.standard_normal((2, 48, 6, 33)) * 4).astype(np.float32)
+    logits[0, :, 0] = 0.0                    # flat: every candidate ties, candidate 0 is the mode
+    logits[0, 0, 1] += 40.0                   # a peak at the first candidate
+    logits[0, 47, 2] += 40.0                  # ... and at the last
+    logits[1, 10, 3] = logits[1, 30, 3] = 60.0  # two equal peaks: the first wins
+    logits[1, :, 4] *= 0.01                   # nearly flat
+    disp, conf = WindowedRegression(4)(logits)
+    ref_disp, ref_conf = (t[:, 0].numpy() for t in windowed_regression(torch.from_numpy(logits), 4))
+    np.testing.assert_allclose(disp, ref_disp, atol=2e-5)
+    np.testing.assert_allclose(conf, ref_conf, atol=2e-6)
+    assert disp[1, 3].max() < 12  # the first of the two peaks
+    with pytest.raises(ValueError):
+        WindowedRegression(0)
 
 
 def test_the_runtime_chooses_native_on_cpu_and_the_graph_on_gpu_providers():

@@ -50,8 +50,8 @@ class VolumeInputs(nn.Module):
 
 class FromVolume(nn.Module):
     """The second: from the cost volume to the context upsampler's parameter-free part
-    (``DBStereo.upsampler_inputs``), whose outputs runtime/context_upsampler.py turns into the
-    full-resolution disparity and confidence."""
+    (``DBStereo.upsampler_inputs``): the 1/4 logits, which runtime/regression.py regresses, and
+    the parts runtime/context_upsampler.py turns into the full-resolution disparity and confidence."""
 
     def __init__(self, model: DBStereo) -> None:
         super().__init__()
@@ -68,8 +68,8 @@ def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 
     (``VolumeInputs``) and "from-volume" (``FromVolume``)."""
     from torch.export import Dim
 
-    from ..runtime.context_upsampler import GRAPH_OUTPUTS
     from ..runtime.cost_volume import AGGREGATION_INPUTS, VOLUME_INPUTS
+    from ..runtime.regression import AGGREGATION_OUTPUTS
     from .cost_volume import groupwise_correlation
 
     model = model.eval()
@@ -87,7 +87,7 @@ def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 
     elif part == "volume-inputs":
         wrapper, names = VolumeInputs(model), list(VOLUME_INPUTS)
     elif part == "from-volume":
-        wrapper, names = FromVolume(model), list(GRAPH_OUTPUTS)
+        wrapper, names = FromVolume(model), list(AGGREGATION_OUTPUTS)
         with torch.no_grad():
             g_left, g_right, f4, f8, f16 = model.volume_inputs(x, x.clone())
             volume = groupwise_correlation(g_left, g_right, model.cfg.groups, model.cfg.num_candidates)
@@ -195,10 +195,11 @@ def export_stage_graph(model: DBStereo, folder: Path) -> dict:
     """Write the network without its full-resolution stage beside the full graph; returns the
     manifest's ``stage_graph`` entry. Where the variant has a confidence, that network is two
     graphs, up to the cost volume's inputs and from the volume to the context upsampler's
-    parameter-free part, both of which the native runtime does (runtime/cost_volume.py,
-    runtime/context_upsampler.py): the entry lists both graphs with their inputs and outputs."""
-    from ..runtime.context_upsampler import GRAPH_OUTPUTS
+    parameter-free part, with the 1/4 regression between them, all of which the native runtime
+    does (runtime/cost_volume.py, runtime/regression.py, runtime/context_upsampler.py): the entry
+    lists both graphs with their inputs and outputs."""
     from ..runtime.cost_volume import AGGREGATION_INPUTS, VOLUME_INPUTS
+    from ..runtime.regression import AGGREGATION_OUTPUTS
 
     bare = with_stage_settings(model, search_radius=0, propagation_steps=())
     path = folder / STAGE_GRAPH_FILE
@@ -214,5 +215,6 @@ def export_stage_graph(model: DBStereo, folder: Path) -> dict:
             "cost_volume": {"implementation": "dbstereo.runtime.cost_volume", "groups": model.cfg.groups,
                             "candidates": model.cfg.num_candidates},
             "aggregation": {"file": second.name, "sha256": sha256_of(second), "inputs": list(AGGREGATION_INPUTS),
-                            "outputs": list(GRAPH_OUTPUTS)},
+                            "outputs": list(AGGREGATION_OUTPUTS)},
+            "regression": {"implementation": "dbstereo.runtime.regression", "radius": model.cfg.inference_radius},
             "upsampler": "dbstereo.runtime.context_upsampler"}

@@ -135,14 +135,14 @@ class DBStereo(nn.Module):
     def upsampler_inputs(self, volume: torch.Tensor, f4: torch.Tensor, f8: torch.Tensor, f16: torch.Tensor,
                          left: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The second stage-free graph (eval mode, a confidence window): from the cost volume
-        (B, G, D, h, w) and ``volume_inputs``' guides to the 1/4 disparity (B, h, w) in 1/4
-        pixels, its confidence (B, h, w), and the context upsampler's two logit parts
-        (``ContextUpsampler.logit_parts``), which runtime/context_upsampler.py combines."""
-        _, disp4, conf4 = self._from_volume(volume, f4, f8, f16)
-        if conf4 is None:
+        (B, G, D, h, w) and ``volume_inputs``' guides to the 1/4 logits (B, D, h, w), which
+        runtime/regression.py regresses in their window, and the context upsampler's two logit
+        parts (``ContextUpsampler.logit_parts``), which runtime/context_upsampler.py combines."""
+        if self.training or self.cfg.inference_radius <= 0:
             raise ValueError("upsampler_inputs needs eval mode and a regression window (inference_radius > 0)")
+        logits = self.aggregation(channel2disp(volume), f4, f8, f16)
         from_features, from_image = self.upsampler.logit_parts(f4, (left - self.mean) / self.std)
-        return disp4.squeeze(1), conf4.squeeze(1), from_features, from_image
+        return logits, from_features, from_image
 
     def loss(
         self,
