@@ -129,6 +129,10 @@ VARIANTS: dict[str, VariantConfig] = {
 VARIANTS["tiny-lite0"] = replace(VARIANTS["tiny"], name="tiny-lite0", backbone="lite0", freeze_backbone_bn=True,
                                  search_radius=3, propagation_steps=(4, 8))
 
+# tiny-lite0 with the separable feature head (layers.SeparableConvBNAct): the head 7x cheaper,
+# fitted to tiny-lite0's by ``dbstereo distill-head``, then trained end to end with --init.
+VARIANTS["tiny-lite0-sep"] = replace(VARIANTS["tiny-lite0"], name="tiny-lite0-sep", feature_head="separable")
+
 # S on the same pretrained Lite0 trunk (to 1/16, 0.72M parameters of its own) with a wider
 # aggregation at 1/16 (224 channels instead of 152), so that it stays within 10 % of the paper's
 # 2.57M parameters (2.57M): the paper's S recipe with tiny-lite0's real-scene changes.

@@ -27,6 +27,9 @@ def test_parameter_counts(name):
         assert n < 1_000_000
     elif name == "tiny-lite0":  # the pretrained Lite0 trunk to 1/16 is 0.72M on its own
         assert n < 1_200_000
+    elif name == "tiny-lite0-sep":  # the separable head: fewer than tiny-lite0's
+        with torch.device("meta"):
+            assert n < count_parameters(DBStereo("tiny-lite0"))
     else:
         assert abs(n - PAPER_PARAMS[name]) / PAPER_PARAMS[name] <= 0.10, n
 
