@@ -331,7 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--teacher", default=dd.teacher, help="model folder with weights.pt")
     q.add_argument("--head", default=dd.head, choices=("separable",))
     for flag, kind in (("data", str), ("hard", float), ("steps", int), ("batch", int), ("crop", str), ("lr", float),
-                       ("cosine-weight", float), ("out", str), ("seed", int), ("threads", int), ("workers", int),
+                       ("cosine-weight", float), ("logits-weight", float), ("init", str),
+                       ("out", str), ("seed", int), ("threads", int), ("workers", int),
                        ("ckpt-every", int), ("log-every", int)):
         key = flag.replace("-", "_")
         q.add_argument(f"--{flag}", dest=key, type=kind, default=getattr(dd, key))

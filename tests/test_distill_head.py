@@ -3,6 +3,7 @@ head (dbstereo/training/distill_head.py), on the shipped tiny's weights."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 from conftest import ROOT
 
@@ -30,11 +31,16 @@ def test_the_separable_head_keeps_every_other_weight_and_costs_a_fraction():
         torch.testing.assert_close(light(flat)[..., 1:-1, 1:-1], dense(flat)[..., 1:-1, 1:-1], atol=1e-5, rtol=1e-5)
 
 
-def test_the_fit_trains_the_head_only_and_its_checkpoint_loads(tmp_path):
+@pytest.mark.parametrize("logits_weight", [0.0, 1.0])
+def test_the_fit_trains_the_head_only_and_its_checkpoint_loads(tmp_path, logits_weight):
+    """Features only, or with the teacher's 1/4 distribution through its frozen aggregation:
+    either way only the head's tensors move."""
     cfg = DistillConfig(teacher=str(TINY), data="synthetic", hard=0.0, steps=2, batch=1, crop="64x128",
-                        out=str(tmp_path / "run"), threads=2, workers=0, ckpt_every=2, log_every=1)
+                        out=str(tmp_path / "run"), threads=2, workers=0, ckpt_every=2, log_every=1,
+                        logits_weight=logits_weight)
     last = distill(cfg, resume=False)
     assert last["step"] == 2 and last["loss"] > 0
+    assert ("kl" in last) == (logits_weight > 0)
     model = load_model_from_checkpoint(tmp_path / "run" / "checkpoint.pt")
     start = student_from(load_store_weights(TINY), "separable").state_dict()
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, start[k])}

@@ -59,6 +59,11 @@ class DistillConfig:
     # Weight of 1 - cosine between the student's and teacher's group-normalised F4 (what the
     # cost volume correlates) beside the variance-normalised squared errors of F4, F8, F16.
     cosine_weight: float = 1.0
+    # Weight of the KL divergence from the teacher's 1/4 disparity distribution to the
+    # student's, through the teacher's frozen aggregation (0: the features only).
+    logits_weight: float = 0.0
+    # Start from this checkpoint's weights (a feature-only fit's), not from the teacher's head.
+    init: str = ""
     out: str = "runs/distill"
     seed: int = 31
     threads: int = 2

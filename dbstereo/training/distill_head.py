@@ -8,6 +8,12 @@ a local regression: given the trunk's maps, reproduce the old head's F4, F8 and 
 1/4, the directions the cost volume correlates). Every other weight is the teacher's; a short
 end-to-end phase (``dbstereo train --init`` on the result) can follow.
 
+With ``logits_weight`` the fit also asks for the teacher's 1/4 disparity distribution (a KL
+divergence per 1/4 pixel) through the student's cost volume and the teacher's own aggregation,
+frozen (BatchNorm statistics too): the head learns the features that aggregation reads best.
+(Training the aggregation as well, its BatchNorm on batches of generated crops, cost Aloe's
+bad-2 a point; so did a ground-truth phase on the generated scenes.)
+
 Initialisation: each separable conv starts as the dense one's response to a flat input (the
 pointwise weight is the sum of the dense kernel's taps, the depthwise one the identity), its
 BatchNorm the dense one's: the student starts at the teacher's answer on smooth features.
@@ -26,6 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader
 
+from ..net.cost_volume import channel2disp, groupwise_correlation, normalize_groups
 from ..net.layers import ConvBNAct, SeparableConvBNAct
 from ..net.model import DBStereo
 from .checkpoints import save_atomic
@@ -83,6 +90,8 @@ def distill(cfg: DistillConfig, resume: bool = True, time_limit_s: float = 0.0) 
     torch.manual_seed(cfg.seed)
     teacher = load_store_weights(cfg.teacher).eval()
     student = student_from(teacher, cfg.head)
+    if cfg.init:
+        student.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=False)["model"])
     params = [p for n, p in student.named_parameters() if n.startswith(HEAD)]
     opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=1e-5)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=cfg.steps, pct_start=0.05,
@@ -108,17 +117,25 @@ def distill(cfg: DistillConfig, resume: bool = True, time_limit_s: float = 0.0) 
                      "train_config": {"distill_head": asdict(cfg), "init": ""}}, ckpt_path)
 
     student.eval()
-    head = [m for n, m in student.features.named_children() if n.startswith("up")]
-    for m in head:
+    for m in [m for n, m in student.features.named_children() if n.startswith("up")]:
         m.train()
     log = open(out / "log.jsonl", "a")
     t0, step, last = time.perf_counter(), start, {}
     for batch in loader:
         images = torch.cat([batch["left"], batch["right"]]).sub(student.mean).div(student.std)
+        b = batch["left"].shape[0]
         with torch.no_grad():
             maps = teacher.features.backbone(images)
             target = teacher.features.head(maps)
-        terms = feature_loss(student.features.head(maps), target, student.cfg.groups, cfg.cosine_weight)
+            if cfg.logits_weight > 0:
+                target_logits = quarter_logits(teacher, target, b)
+        features = student.features.head(maps)
+        terms = feature_loss(features, target, student.cfg.groups, cfg.cosine_weight)
+        if cfg.logits_weight > 0:
+            logits = quarter_logits(student, features, b)
+            terms["kl"] = F.kl_div(F.log_softmax(logits, dim=1), F.log_softmax(target_logits, dim=1), log_target=True,
+                                   reduction="none").sum(dim=1).mean()
+            terms["loss"] = terms["loss"] + cfg.logits_weight * terms["kl"]
         opt.zero_grad(set_to_none=True)
         terms["loss"].backward()
         nn.utils.clip_grad_norm_(params, 1.0)
@@ -138,6 +155,14 @@ def distill(cfg: DistillConfig, resume: bool = True, time_limit_s: float = 0.0) 
             break
     log.close()
     return last
+
+
+def quarter_logits(model: DBStereo, features: tuple[torch.Tensor, ...], b: int) -> torch.Tensor:
+    """The 1/4 logits (b, D, h, w) from both views' features (2b first: left, then right)."""
+    f4, f8, f16 = features
+    g = normalize_groups(f4, model.cfg.groups) if model.cfg.normalize_features else f4
+    volume = groupwise_correlation(g[:b], g[b:], model.cfg.groups, model.cfg.num_candidates)
+    return model.aggregation(channel2disp(volume), f4[:b], f8[:b], f16[:b])
 
 
 def head_multiply_adds(model: DBStereo, height: int, width: int) -> int:
