@@ -1,10 +1,9 @@
 """Where a model's CPU time goes: onnxruntime's own profiler on one pair, kernel time summed by
 op type, by the resolution a node's output has (full, 1/2, 1/4, ...), and the share of the
 largest single nodes. ``python -m bench.profile [MODEL_DIR ...] [--bare]`` (default: every model
-in model_store; ``--bare``: the stage-free graph, the network the CPU runtime runs before its
-native parts; where that network is two graphs, the first, up to the cost volume's inputs:
-bench/results/profile.json was recorded with the single graph, before the split); prints a
-table per model, writes runs/bench/profile.json (``--record``: bench/results)."""
+in model_store; ``--bare``: the stage-free network the CPU runtime runs around its native parts, both graphs
+where it is two, the second on the volume the runtime builds); prints a table per model,
+writes runs/bench/profile.json (``--record``: bench/results)."""
 
 from __future__ import annotations
 
@@ -22,46 +21,68 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def profile(model_dir: Path, threads: int, runs: int, height: int, width: int, bare: bool = False) -> dict:
-    import onnxruntime as ort
-
     man, _ = open_verified(model_dir, bare=bare)
     graph = man.stage_graph["file"] if bare and man.stage_graph else man.file
+    left, right = textured_pair(height, width)
+    lt, rt, _ = prepare_views(left, right, man.divisor, man.value_range)
+    feed = dict(zip(man.input_names, (lt[None], rt[None]), strict=True))
+    graphs = [(graph, feed)]
+    second = man.stage_graph.get("aggregation") if bare and man.stage_graph else None
+    if second is not None:  # the second graph too, on the volume the runtime builds natively
+        from dbstereo.onnx_runner import StereoRuntime
+
+        runtime = StereoRuntime(model_dir, intra_threads=threads)
+        g_left, g_right, *guides = runtime.session.run(runtime.outputs, feed)
+        names = runtime.aggregation_io[0]
+        graphs.append((second["file"], dict(zip(names, [runtime.volume(g_left, g_right), *guides, lt[None]],
+                                                strict=True))))
+    by_op: dict[str, float] = defaultdict(float)
+    by_node: dict[str, float] = defaultdict(float)
+    by_scale: dict[str, float] = defaultdict(float)
+    by_graph: dict[str, float] = {}
+    for file, graph_feed in graphs:
+        by_graph[file] = _kernel_times(model_dir / file, graph_feed, threads, runs, height, by_op, by_node, by_scale)
+    total = sum(by_op.values()) or 1.0
+    ops = sorted(by_op.items(), key=lambda kv: -kv[1])
+    return {"model": model_dir.name, "version": man.version, "graph": " + ".join(f for f, _ in graphs),
+            "size": [height, width], "threads": threads, "kernel_ms_per_run": total / runs / 1000,
+            "by_graph_ms": {k: v / runs / 1000 for k, v in by_graph.items()},
+            "by_resolution": {k: {"ms": v / runs / 1000, "share": v / total}
+                              for k, v in sorted(by_scale.items(), key=lambda kv: -kv[1])},
+            "by_op": {k: {"ms": v / runs / 1000, "share": v / total} for k, v in ops},
+            "top_nodes": {k: v / total for k, v in sorted(by_node.items(), key=lambda kv: -kv[1])[:8]}}
+
+
+def _kernel_times(path: Path, feed: dict, threads: int, runs: int, height: int, by_op: dict, by_node: dict,
+                  by_scale: dict) -> float:
+    """onnxruntime's profiler on one graph: ``runs`` runs after a warm-up, kernel time (us) added
+    into the three tables by op, node and output resolution; returns the graph's total."""
+    import onnxruntime as ort
+
     opts = ort.SessionOptions()
     opts.intra_op_num_threads, opts.inter_op_num_threads = threads, 1
     opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     opts.enable_profiling = True
     opts.profile_file_prefix = str(Path(tempfile.mkdtemp()) / "ort")
-    sess = ort.InferenceSession(str(model_dir / graph), opts, providers=["CPUExecutionProvider"])
-    left, right = textured_pair(height, width)
-    lt, rt, _ = prepare_views(left, right, man.divisor, man.value_range)
-    feed = dict(zip(man.input_names, (lt[None], rt[None]), strict=True))
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     for _ in range(runs + 1):  # the first run warms the arena and is not counted
         sess.run(None, feed)
     events = json.loads(Path(sess.end_profiling()).read_text())
     kernel = sorted((e for e in events if e.get("cat") == "Node" and e["name"].endswith("_kernel_time")),
                     key=lambda e: e["ts"])
-    by_op: dict[str, float] = defaultdict(float)
-    by_node: dict[str, float] = defaultdict(float)
-    by_scale: dict[str, float] = defaultdict(float)
     seen: dict[str, int] = defaultdict(int)
+    total = 0.0
     for e in kernel:  # each node runs once per run: its first occurrence is the warm-up run
         node = e["name"].removesuffix("_kernel_time")
         seen[node] += 1
         if seen[node] == 1:
             continue
         by_op[e["args"].get("op_name", "?")] += e["dur"]
-        by_node[node] += e["dur"]
+        by_node[f"{path.stem}:{node}"] += e["dur"]
         by_scale[_scale(e, height)] += e["dur"]
-    runs_seen = max(1, max(seen.values(), default=1) - 1)
-    total = sum(by_op.values()) or 1.0
-    ops = sorted(by_op.items(), key=lambda kv: -kv[1])
-    return {"model": model_dir.name, "version": man.version, "graph": graph, "size": [height, width],
-            "threads": threads, "kernel_ms_per_run": total / runs_seen / 1000,
-            "by_resolution": {k: {"ms": v / runs_seen / 1000, "share": v / total}
-                              for k, v in sorted(by_scale.items(), key=lambda kv: -kv[1])},
-            "by_op": {k: {"ms": v / runs_seen / 1000, "share": v / total} for k, v in ops},
-            "top_nodes": {k: v / total for k, v in sorted(by_node.items(), key=lambda kv: -kv[1])[:8]}}
+        total += e["dur"]
+    return total
 
 
 def _scale(event: dict, height: int) -> str:
@@ -95,6 +116,7 @@ def main() -> None:
         for op, v in list(r["by_op"].items())[:10]:
             print(f"  {op:<22}{v['ms']:>8.1f} ms {100 * v['share']:>6.1f} %")
         print("  by output resolution: " + ", ".join(f"{k} {v['ms']:.1f} ms" for k, v in r["by_resolution"].items()))
+        print("  by graph: " + ", ".join(f"{k} {v:.1f} ms" for k, v in r["by_graph_ms"].items()))
     print(f"wrote {write('profile', {'results': results}, args.record)}")
 
 
