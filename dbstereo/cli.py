@@ -206,7 +206,8 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         print("error: --card records the model as shipped; leave out --no-wide-range", file=sys.stderr)
         return 2
     result = evaluate(args.model, args.data, args.baseline, args.count, args.height, args.width,
-                      args.max_disparity, args.threads, args.split, wide_range=args.wide_range)
+                      args.max_disparity, args.threads, args.split, wide_range=args.wide_range,
+                      as_shipped=args.as_shipped)
     print(format_table(result["summary"]))
     if args.json:
         write_json(result, args.json)
@@ -318,6 +319,9 @@ def build_parser() -> argparse.ArgumentParser:
             q.add_argument("--card", action="store_true", help="record the results in the model's manifest")
             q.add_argument("--no-wide-range", dest="wide_range", action="store_false",
                            help="ONNX models: one pass at full resolution, without the manifest's wide-range pass")
+            q.add_argument("--as-shipped", dest="as_shipped", action="store_true",
+                           help="a .pt checkpoint as export --matching guided --without-refinement ships it "
+                                "(one pass, PyTorch)")
         else:
             q.add_argument("--output", required=True)
             q.add_argument("--pairs", type=int, default=3)

@@ -21,10 +21,13 @@ RIG_CORNERS = "rig-corners:"
 Predictor = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None]]
 
 
-def load_predictor(path: str | Path, threads: int = 0, wide_range: bool = True) -> tuple[Predictor, str]:
+def load_predictor(path: str | Path, threads: int = 0, wide_range: bool = True,
+                   as_shipped: bool = False) -> tuple[Predictor, str]:
     """An ONNX file/model directory runs through onnxruntime (as served: with the manifest's
     wide-range pass unless ``wide_range`` is False); a .pt checkpoint runs through PyTorch with
-    the same padding (the network alone)."""
+    the same padding (the network alone; with ``as_shipped``, as ``dbstereo export --matching
+    guided --without-refinement`` would ship it: refinement out, the guided stage's settings,
+    one pass)."""
     path = Path(path)
     if path.suffix == ".onnx" or (path.is_dir() and (path / "model.json").exists()):
         runner = OnnxStereo(path, intra_threads=threads, wide_range=wide_range)
@@ -36,6 +39,13 @@ def load_predictor(path: str | Path, threads: int = 0, wide_range: bool = True) 
     from .training.checkpoints import load_model_from_checkpoint
 
     model = load_model_from_checkpoint(path).eval()
+    if as_shipped:
+        from .config import GUIDED_MATCHING
+        from .net.export import with_stage_settings, without_refinement
+
+        if model.refinement is not None:
+            model = without_refinement(model)
+        model = with_stage_settings(model, **GUIDED_MATCHING).eval()
     if threads:
         torch.set_num_threads(threads)
 
@@ -46,17 +56,17 @@ def load_predictor(path: str | Path, threads: int = 0, wide_range: bool = True) 
         conf = out["confidence"][0, :h, :w].numpy() if "confidence" in out else None
         return out["disp_final"][0, :h, :w].numpy(), conf
 
-    return predict, f"{path.name} (checkpoint)"
+    return predict, f"{path.name} (checkpoint{', as shipped' if as_shipped else ''})"
 
 
-def _predictor(model: str | Path | Predictor | None, threads: int, wide_range: bool = True
+def _predictor(model: str | Path | Predictor | None, threads: int, wide_range: bool = True, as_shipped: bool = False
                ) -> tuple[Predictor | None, str | None]:
     """A model path through ``load_predictor``, or a predictor as it is (the GPU session's)."""
     if model is None or model == "":
         return None, None
     if callable(model):
         return model, "model"
-    return load_predictor(model, threads, wide_range)
+    return load_predictor(model, threads, wide_range, as_shipped)
 
 
 def evaluate(
@@ -70,17 +80,18 @@ def evaluate(
     threads: int = 0,
     split: str = "test",
     wide_range: bool = True,
+    as_shipped: bool = False,
 ) -> dict:
     if data.startswith(RIG_CORNERS):
         from .rig_corners import evaluate_rig_corners
 
-        predict, label = _predictor(model, threads, wide_range)
+        predict, label = _predictor(model, threads, wide_range, as_shipped)
         result = evaluate_rig_corners(predict, data.removeprefix(RIG_CORNERS), baseline)
         if label:
             result["summary"]["model_corners"]["name"] = label
         return result
     sources = parse_spec(data, split=split, count=count, height=height, width=width, max_disparity=max_disparity)
-    predict, label = _predictor(model, threads, wide_range)
+    predict, label = _predictor(model, threads, wide_range, as_shipped)
     rows: list[dict] = []
     t_model = t_sgbm = 0.0
     for src in sources:

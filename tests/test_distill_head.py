@@ -45,3 +45,17 @@ def test_the_fit_trains_the_head_only_and_its_checkpoint_loads(tmp_path, logits_
     start = student_from(load_store_weights(TINY), "separable").state_dict()
     changed = {k for k, v in model.state_dict().items() if not torch.equal(v, start[k])}
     assert changed and all(k.startswith(HEAD) for k in changed)
+
+
+def test_a_checkpoint_evaluates_as_its_export_would_run():
+    """``dbstereo evaluate --model CKPT.pt --as-shipped`` (how the distilled heads were measured):
+    the PyTorch network with the guided stage and no refinement, as the exported folder runs
+    in one pass."""
+    from dbstereo.evaluate import evaluate
+
+    kw = {"data": "synthetic", "count": 2, "height": 128, "width": 256, "max_disparity": 192, "threads": 2,
+          "split": "val"}
+    onnx = evaluate(TINY, wide_range=False, **kw)["summary"]["model"]["epe"]
+    shipped = evaluate(TINY / "weights.pt", as_shipped=True, **kw)["summary"]["model"]
+    assert abs(shipped["epe"] - onnx) < 0.02, (shipped["epe"], onnx)
+    assert "as shipped" in shipped["name"]

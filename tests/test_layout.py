@@ -8,7 +8,8 @@ import ast
 from conftest import ROOT
 
 TORCH_SIDE = ("dbstereo/net/", "dbstereo/training/trainer.py", "dbstereo/training/checkpoints.py",
-              "dbstereo/training/store_weights.py", "dbstereo/training/gpu_session.py")
+              "dbstereo/training/store_weights.py", "dbstereo/training/gpu_session.py",
+              "dbstereo/training/distill_head.py")
 
 
 def _top_level_imports(path) -> set[str]:
