@@ -104,33 +104,47 @@ class DBStereo(nn.Module):
         views (2B, 3, H, W), left first)."""
         if not torch.compiler.is_exporting():
             check_input_shapes(left, right)
+        b = left.shape[0]
         images = self._normalised(left, right)
-        g_left, g_right, f4, f8, f16 = self._volume_inputs(images, left.shape[0])
-        volume = groupwise_correlation(g_left, g_right, self.cfg.groups, self.cfg.num_candidates)
-        logits, disp4, conf4 = self._from_volume(volume, f4, f8, f16)
-        return logits, disp4, conf4, f4, images
+        features = self.features(images)
+        logits = self.quarter_logits(features, b)
+        disp4, conf4 = self._regress(logits)
+        return logits, disp4, conf4, features[0][:b], images
 
     def _normalised(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         return (torch.cat([left, right], dim=0) - self.mean) / self.std
 
-    def _volume_inputs(self, images: torch.Tensor, b: int) -> tuple[torch.Tensor, ...]:
-        f4, f8, f16 = self.features(images)
+    def _split(self, features: tuple[torch.Tensor, ...], b: int) -> tuple[torch.Tensor, ...]:
+        """Both views' (F4, F8, F16), left batch first -> what the cost volume correlates (each
+        view's group-normalised F4) and the aggregation's guides (the left view's three maps)."""
+        f4, f8, f16 = features
         g = normalize_groups(f4, self.cfg.groups) if self.cfg.normalize_features else f4
         return g[:b], g[b:], f4[:b], f8[:b], f16[:b]
 
-    def _from_volume(self, volume: torch.Tensor, f4: torch.Tensor, f8: torch.Tensor, f16: torch.Tensor):
-        logits = self.aggregation(channel2disp(volume), f4, f8, f16)
+    def quarter_logits(self, features: tuple[torch.Tensor, ...], b: int) -> torch.Tensor:
+        """Both views' feature maps (``FeatureExtractor``'s, left batch first) -> the 1/4
+        logits (b, D, h, w): the cost volume and its aggregation."""
+        g_left, g_right, f4, f8, f16 = self._split(features, b)
+        volume = groupwise_correlation(g_left, g_right, self.cfg.groups, self.cfg.num_candidates)
+        return self.volume_logits(volume, f4, f8, f16)
+
+    def volume_logits(self, volume: torch.Tensor, f4: torch.Tensor, f8: torch.Tensor, f16: torch.Tensor
+                      ) -> torch.Tensor:
+        """The cost volume (B, G, D, h, w) and the left view's guides -> the 1/4 logits."""
+        return self.aggregation(channel2disp(volume), f4, f8, f16)
+
+    def _regress(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The 1/4 disparity and, in eval mode with a window, its window mass (or None)."""
         radius = self.cfg.inference_radius
         if self.training or radius <= 0:
-            return logits, soft_argmin(logits), None
-        disp4, conf4 = windowed_regression(logits, radius)
-        return logits, disp4, conf4
+            return soft_argmin(logits), None
+        return windowed_regression(logits, radius)
 
     def volume_inputs(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The first stage-free graph for the native runtime: what the cost volume correlates
         (both views' group-normalised features (B, C, h, w)) and the aggregation's guides (the
         left features at 1/4, 1/8, 1/16). runtime/cost_volume.py builds the volume natively."""
-        return self._volume_inputs(self._normalised(left, right), left.shape[0])
+        return self._split(self.features(self._normalised(left, right)), left.shape[0])
 
     def upsampler_inputs(self, volume: torch.Tensor, f4: torch.Tensor, f8: torch.Tensor, f16: torch.Tensor,
                          left: torch.Tensor) -> tuple[torch.Tensor, ...]:
@@ -140,7 +154,7 @@ class DBStereo(nn.Module):
         parts (``ContextUpsampler.logit_parts``), which runtime/context_upsampler.py combines."""
         if self.training or self.cfg.inference_radius <= 0:
             raise ValueError("upsampler_inputs needs eval mode and a regression window (inference_radius > 0)")
-        logits = self.aggregation(channel2disp(volume), f4, f8, f16)
+        logits = self.volume_logits(volume, f4, f8, f16)
         from_features, from_image = self.upsampler.logit_parts(f4, (left - self.mean) / self.std)
         return logits, from_features, from_image
 

@@ -32,7 +32,6 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader
 
-from ..net.cost_volume import channel2disp, groupwise_correlation, normalize_groups
 from ..net.layers import ConvBNAct, SeparableConvBNAct
 from ..net.model import DBStereo
 from .checkpoints import save_atomic
@@ -114,7 +113,7 @@ def distill(cfg: DistillConfig, resume: bool = True, time_limit_s: float = 0.0) 
     def save(step: int, elapsed: float) -> None:
         save_atomic({"model": student.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                      "step": step, "config": student.cfg.to_dict(), "elapsed_s": elapsed,
-                     "train_config": {"distill_head": asdict(cfg), "init": ""}}, ckpt_path)
+                     "train_config": {"distill_head": asdict(cfg), "init": cfg.init}}, ckpt_path)
 
     student.eval()
     for m in [m for n, m in student.features.named_children() if n.startswith("up")]:
@@ -128,11 +127,11 @@ def distill(cfg: DistillConfig, resume: bool = True, time_limit_s: float = 0.0) 
             maps = teacher.features.backbone(images)
             target = teacher.features.head(maps)
             if cfg.logits_weight > 0:
-                target_logits = quarter_logits(teacher, target, b)
+                target_logits = teacher.quarter_logits(target, b)
         features = student.features.head(maps)
         terms = feature_loss(features, target, student.cfg.groups, cfg.cosine_weight)
         if cfg.logits_weight > 0:
-            logits = quarter_logits(student, features, b)
+            logits = student.quarter_logits(features, b)
             terms["kl"] = F.kl_div(F.log_softmax(logits, dim=1), F.log_softmax(target_logits, dim=1), log_target=True,
                                    reduction="none").sum(dim=1).mean()
             terms["loss"] = terms["loss"] + cfg.logits_weight * terms["kl"]
@@ -155,14 +154,6 @@ def distill(cfg: DistillConfig, resume: bool = True, time_limit_s: float = 0.0) 
             break
     log.close()
     return last
-
-
-def quarter_logits(model: DBStereo, features: tuple[torch.Tensor, ...], b: int) -> torch.Tensor:
-    """The 1/4 logits (b, D, h, w) from both views' features (2b first: left, then right)."""
-    f4, f8, f16 = features
-    g = normalize_groups(f4, model.cfg.groups) if model.cfg.normalize_features else f4
-    volume = groupwise_correlation(g[:b], g[b:], model.cfg.groups, model.cfg.num_candidates)
-    return model.aggregation(channel2disp(volume), f4[:b], f8[:b], f16[:b])
 
 
 def head_multiply_adds(model: DBStereo, height: int, width: int) -> int:
