@@ -214,7 +214,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
     if args.card:
         # Split, count and size only shape generated data: a card's command for real files leaves them out.
         shape = (f" --split {args.split} --count {args.count} --height {args.height} --width {args.width}"
-                 if is_generated(args.data) else "")
+                 if is_generated(args.data.removeprefix("stability:")) else "")
         command = (f"dbstereo evaluate --model {args.model} --data {args.data}{shape} --max-disparity {args.max_disparity}"
                    + (f" --baseline {args.baseline}" if args.baseline else "") + f" --threads {args.threads} --card")
         record_in_card(args.model, result["summary"], command)
@@ -283,6 +283,12 @@ def build_parser() -> argparse.ArgumentParser:
                    help="learning-rate multiplier of the feature trunk (e.g. 0.2 for a pretrained one)")
     q.add_argument("--realistic-augment", dest="realistic_augment", action="store_true",
                    help="real-rig corruptions in training: vertical misalignment, rotation, JPEG, eraser")
+    q.add_argument("--camera-augment", dest="camera_augment", action="store_true",
+                   help="the sensor model in training (data/camera.py): grey sensors, shot + read noise, per-view "
+                        "exposure / gamma / white balance, vignetting, blur, JPEG")
+    q.add_argument("--consistency-weight", dest="consistency_weight", type=float, default=d.consistency_weight,
+                   help="weight of the consistency between two renderings of each scene (moved by whole pixels, "
+                        "own noise); needs an even --batch")
     q.add_argument("--floors", type=float, default=d.floors,
                    help="chance that a generated scene's background is a steep ground plane (training only)")
     q.add_argument("--hard", type=float, default=d.hard,

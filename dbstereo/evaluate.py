@@ -16,6 +16,8 @@ from .sgbm import fill_holes, sgbm_disparity
 
 # ``--data rig-corners:DIR``: disparity at a real rig's chessboard corners (rig_corners.py).
 RIG_CORNERS = "rig-corners:"
+# ``--data stability:SPEC``: flicker over noisy, jittered static sequences and noise cost (stability.py).
+STABILITY = "stability:"
 
 # (left, right) -> (disparity, confidence or None)
 Predictor = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | None]]
@@ -82,6 +84,14 @@ def evaluate(
     wide_range: bool = True,
     as_shipped: bool = False,
 ) -> dict:
+    if data.startswith(STABILITY):
+        from .stability import evaluate_stability
+
+        predict, label = _predictor(model, threads, wide_range, as_shipped)
+        result = evaluate_stability(predict, data.removeprefix(STABILITY), count, height, width, max_disparity, split)
+        if label:
+            result["summary"]["model_name"] = label
+        return result
     if data.startswith(RIG_CORNERS):
         from .rig_corners import evaluate_rig_corners
 
@@ -133,6 +143,10 @@ def evaluate(
 
 
 def format_table(summary: dict) -> str:
+    if "frames" in summary:
+        from .stability import format_stability
+
+        return format_stability(summary)
     if "calibration" in summary:
         from .rig_corners import format_corner_table
 
@@ -171,12 +185,16 @@ def record_in_card(model_dir: str, summary: dict, command: str) -> None:
     path = path.parent if path.suffix == ".onnx" else path
     manifest = Manifest.read(path / "model.json")
     # Real files are evaluated whole at their own size, whatever --split and the size say.
+    data = summary["data"].removeprefix(STABILITY)
     key = (f"{summary['data']}-{summary['split']}-{summary['size'][0]}x{summary['size'][1]}"
-           if is_generated(summary["data"]) else summary["data"])
+           if is_generated(data) else summary["data"])
+    if is_generated(data) and summary["data"].startswith(STABILITY):
+        key += f"-{summary['pairs']}"
     manifest.metrics[key] = {
         "command": command, "pairs": summary["pairs"], "machine": f"{platform.machine()}, {os_cpus()} CPUs",
         **{k: summary[k] for k in ("model", "sgbm_holes", "sgbm_filled", "sgbm_density_percent", "model_corners",
-                                   "sgbm_corners", "calibration", "focal_px", "baseline") if k in summary},
+                                   "sgbm_corners", "calibration", "focal_px", "baseline", "sgbm", "frames", "sigma")
+           if k in summary},
     }
     manifest.write(path / "model.json")
 

@@ -85,20 +85,26 @@ def corner_summary(errors: np.ndarray, confidence: np.ndarray | None = None) -> 
     return out
 
 
+def rectified_pairs(folder: Path, pattern: tuple[int, int] = (9, 6), square: float = 0.025):
+    """The folder's pairs rectified with its calibration: (named pairs, [(left, right) gray],
+    calibration, where it came from, rectification)."""
+    named = rig_pairs(folder)
+    gray = [(cv2.imread(str(lp), cv2.IMREAD_GRAYSCALE), cv2.imread(str(rp), cv2.IMREAD_GRAYSCALE))
+            for _, lp, rp in named]
+    cal, cal_source = rig_calibration(folder, gray, pattern, square)
+    rect = rectification(cal)
+    return named, [rect.rectify(left, right) for left, right in gray], cal, cal_source, rect
+
+
 def evaluate_rig_corners(predict: Predictor | None, folder: str | Path, baseline: str | None = None,
                          pattern: tuple[int, int] = (9, 6), square: float = 0.025) -> dict:
     """{"summary", "per_image"} in evaluate()'s shape, on the folder's chessboard corners."""
     from .sgbm import sgbm_disparity
 
     folder = Path(folder)
-    named = rig_pairs(folder)
-    gray = [(cv2.imread(str(lp), cv2.IMREAD_GRAYSCALE), cv2.imread(str(rp), cv2.IMREAD_GRAYSCALE))
-            for _, lp, rp in named]
-    cal, cal_source = rig_calibration(folder, gray, pattern, square)
-    rect = rectification(cal)
+    named, rectified, cal, cal_source, rect = rectified_pairs(folder, pattern, square)
     rows, model_err, model_conf, sgbm_err = [], [], [], []
-    for (pid, _, _), (left, right) in zip(named, gray, strict=True):
-        rl, rr = rect.rectify(left, right)
+    for (pid, _, _), (rl, rr) in zip(named, rectified, strict=True):
         truth = corner_truth(rl, rr, pattern)
         if truth is None:
             rows.append({"pair": pid, "corners": 0})

@@ -34,3 +34,25 @@ def distribution_loss(logits: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor
     target = torch.softmax(-((cand - torch.nan_to_num(gt4, 0.0).unsqueeze(1)) ** 2) / (2 * sigma**2), dim=1)
     nll = -(target * torch.log_softmax(logits, dim=1)).sum(dim=1)
     return nll[m4].mean()
+
+
+def shift_consistency(pred: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """Smooth L1 between two renderings of one scene, the second moved by whole pixels.
+
+    pred: (B, H, W) with pairs (2k, 2k + 1); shift: (B, 2) integer (dy, dx) of each sample
+    (the second of a pair carries its shift). Compares a[y, x] with b[y + dy, x + dx] where both
+    exist: a network that follows sensor noise or the pixel grid pays for it here.
+    """
+    h, w = pred.shape[-2:]
+    terms = []
+    for k in range(0, pred.shape[0] - 1, 2):
+        dy, dx = (int(v) for v in shift[k + 1])
+        ya, yb = max(0, -dy), max(0, dy)
+        xa, xb = max(0, -dx), max(0, dx)
+        hh, ww = h - abs(dy), w - abs(dx)
+        a = pred[k, ya : ya + hh, xa : xa + ww]
+        b = pred[k + 1, yb : yb + hh, xb : xb + ww]
+        terms.append(F.smooth_l1_loss(a, b, reduction="mean"))
+    if not terms:
+        return pred.sum() * 0.0
+    return torch.stack(terms).mean()

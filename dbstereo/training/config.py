@@ -24,6 +24,13 @@ class TrainConfig:
     backbone_lr_scale: float = 1.0
     # Real-rig corruptions in the training stream (data/augment.py): misalignment, JPEG, eraser.
     realistic_augment: bool = False
+    # The sensor model (data/camera.py): grey sensors, shot + read noise, per-view exposure, gamma
+    # and white balance, vignetting, blur, JPEG.
+    camera_augment: bool = False
+    # Weight of the consistency between two renderings of each scene (net/loss.py's
+    # shift_consistency): samples come in pairs, the second moved by up to 2 whole pixels and
+    # with its own sensor noise. 0: every sample its own scene.
+    consistency_weight: float = 0.0
     # Chance that a generated training scene's background is a steep ground plane (SceneSpec.floors).
     floors: float = 0.0
     # Chance that a generated training scene is a hard one (data/hard_scenes.py): a near

@@ -21,9 +21,10 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from ..config import get_variant
 from ..data.augment import realistic
+from ..data.camera import camera, shifted
 from ..data.datasets import SyntheticSplit, parse_spec, random_crop
 from ..data.synthetic import SceneSpec
-from ..net.loss import valid_mask
+from ..net.loss import shift_consistency, valid_mask
 from ..net.model import DBStereo
 from .checkpoints import save_atomic
 from .config import TrainConfig, crop_at, parse_crop_schedule
@@ -33,9 +34,11 @@ class TrainStream(Dataset):
     """Global index -> training sample (tensors), reproducible from (seed, index)."""
 
     def __init__(self, spec: str, schedule, global_batch: int, max_disparity: int, seed: int,
-                 realistic: bool = False, floors: float = 0.0, hard: float = 0.0) -> None:
+                 realistic: bool = False, floors: float = 0.0, hard: float = 0.0, camera: bool = False,
+                 pairs: bool = False) -> None:
         self.sources = parse_spec(spec, split="train", max_disparity=max_disparity)
         self.realistic, self.floors, self.hard = realistic, floors, hard
+        self.camera, self.pairs = camera, pairs
         self.schedule, self.global_batch = schedule, global_batch
         self.max_disparity, self.seed = max_disparity, seed
 
@@ -44,22 +47,35 @@ class TrainStream(Dataset):
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         h, w = crop_at(self.schedule, index // self.global_batch)
-        rng = np.random.default_rng([self.seed, index])
+        # With pairs, indices 2k and 2k + 1 render one scene; the second is moved by whole pixels
+        # and gets its own corruptions (its own rng), so the two differ as consecutive frames do.
+        scene = index - index % 2 if self.pairs else index
+        rng = np.random.default_rng([self.seed, scene])
         src = self.sources[int(rng.integers(len(self.sources)))]
         if isinstance(src, SyntheticSplit):
-            s = src.sample(index, SceneSpec(h, w, self.max_disparity, textures=src.spec.textures,
+            s = src.sample(scene, SceneSpec(h, w, self.max_disparity, textures=src.spec.textures,
                                              floors=self.floors, hard=self.hard))
         else:
             s = random_crop(src[int(rng.integers(len(src)))], rng, h, w)
-        if self.realistic:
+        dy = dx = 0
+        if self.pairs:
+            rng = np.random.default_rng([self.seed, index, 1])
+            if index % 2:
+                dy, dx = (int(v) for v in rng.integers(-2, 3, size=2))
+                s = shifted(s, dy, dx)
+        if self.realistic or self.camera:
             s = {**s}
+        if self.realistic:
             s["left"], s["right"] = realistic(rng, s["left"], s["right"])
+        if self.camera:
+            s["left"], s["right"] = camera(rng, s["left"], s["right"])
         to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a))  # noqa: E731
         return {
             "left": to_t(s["left"]).permute(2, 0, 1).float() / 255.0,
             "right": to_t(s["right"]).permute(2, 0, 1).float() / 255.0,
             "disparity": to_t(np.nan_to_num(s["disparity"], nan=0.0, posinf=0.0, neginf=0.0)),
             "valid": to_t(s["valid"]),
+            "shift": torch.tensor([dy, dx], dtype=torch.int64),
         }
 
 
@@ -166,7 +182,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         saved = state["train_config"]
         for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale", "backbone_lr_scale",
-                    "realistic_augment", "floors", "hard"):
+                    "realistic_augment", "floors", "hard", "camera_augment", "consistency_weight"):
             was = saved.get(key, getattr(TrainConfig, key))
             if was != getattr(cfg, key):
                 raise ValueError(f"--resume with a different {key}: checkpoint has {was!r}")
@@ -203,8 +219,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         scaler.load_state_dict(state["scaler"])
         start = state["step"]
 
+    if cfg.consistency_weight > 0 and cfg.batch % 2:
+        raise ValueError("--consistency-weight needs an even --batch (samples come in pairs)")
     stream = TrainStream(cfg.data, schedule, cfg.batch * world, cfg.max_disparity, cfg.seed, cfg.realistic_augment,
-                         cfg.floors, cfg.hard)
+                         cfg.floors, cfg.hard, camera=cfg.camera_augment, pairs=cfg.consistency_weight > 0)
     loader = DataLoader(
         stream, batch_size=cfg.batch, sampler=StepSampler(start, cfg.steps, cfg.batch, rank, world),
         num_workers=cfg.workers, pin_memory=use_cuda, persistent_workers=False,
@@ -243,6 +261,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
             outputs = ddp(left, right)
         outputs = {k: v.float() for k, v in outputs.items()}
         losses = model.loss(outputs, gt, valid, distribution_weight=cfg.distribution_weight)
+        if cfg.consistency_weight > 0:
+            l_cons = shift_consistency(outputs["disp_up"], batch["shift"])  # what ships (no refinement)
+            losses["loss"] = losses["loss"] + cfg.consistency_weight * l_cons
+            losses["consistency"] = l_cons.detach()
         opt.zero_grad(set_to_none=True)
         scaler.scale(losses["loss"]).backward()
         scaler.unscale_(opt)
@@ -258,6 +280,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
                 epe = (outputs["disp_final"] - gt).abs()[m].mean().item() if m.any() else math.nan
             last = {
                 "step": step, "loss": round(losses["loss"].item(), 5), "epe": round(epe, 4),
+                **({"consistency": round(losses["consistency"].item(), 5)} if "consistency" in losses else {}),
                 "lr": sched.get_last_lr()[0], "grad_norm": round(float(gnorm), 4),
                 "crop": list(crop_at(schedule, step - 1)),
                 "elapsed_s": round(elapsed0 + t_prev - t_start, 1), "data_wait_s": round(wait, 2),

@@ -1,0 +1,99 @@
+"""The sensor model, the two-rendering consistency and the stability measurement (issue:
+robust on cameras we have never seen)."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from dbstereo.data.camera import camera, shifted
+from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
+from dbstereo.net.loss import shift_consistency
+from dbstereo.stability import JITTER, back, evaluate_stability, format_stability, frame, noisy
+from dbstereo.training.config import parse_crop_schedule
+from dbstereo.training.trainer import TrainStream
+
+
+def _pair(i: int = 0):
+    p = generate_pair(pair_rng("test", i, 0), SceneSpec(96, 192, max_disparity=64, augment=False))
+    return p["left"], p["right"], p["disparity"]
+
+
+def test_camera_model_is_reproducible_noisy_and_keeps_grey_grey():
+    left, right, _ = _pair()
+    a = camera(np.random.default_rng(3), left, right)
+    b = camera(np.random.default_rng(3), left, right)
+    assert all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+    assert a[0].dtype == np.uint8 and a[0].shape == left.shape
+    grey_seen = 0
+    for seed in range(40):
+        out = camera(np.random.default_rng(seed), left, right)
+        for view, clean in zip(out, (left, right), strict=True):
+            assert np.abs(view.astype(int) - clean.astype(int)).mean() > 0.5  # never the clean view
+        if all((v[..., 0] == v[..., 1]).all() and (v[..., 1] == v[..., 2]).all() for v in out):
+            grey_seen += 1
+    assert 5 <= grey_seen <= 25  # grey sensors: identical channels, as the service replicates grey
+
+
+def test_shift_moves_content_and_marks_the_uncovered_border_invalid():
+    left, right, disp = _pair()
+    s = {"left": left, "right": right, "disparity": disp, "valid": np.ones(disp.shape, bool)}
+    m = shifted(s, 2, -1)
+    assert np.array_equal(m["left"][2:, :-1], left[:-2, 1:])
+    assert np.array_equal(m["disparity"][2:, :-1], disp[:-2, 1:])
+    assert not m["valid"][:2].any() and not m["valid"][:, -1:].any() and m["valid"][2:, :-1].all()
+
+
+def test_shift_consistency_is_zero_for_the_truth_and_positive_for_noise():
+    _, _, disp = _pair()
+    d = torch.from_numpy(disp)
+    moved = torch.from_numpy(shifted({"d": disp}, -1, 2)["d"])
+    shift = torch.tensor([[0, 0], [-1, 2]])
+    assert shift_consistency(torch.stack([d, moved]), shift).item() == 0.0
+    noisy_pred = torch.stack([d, moved + torch.randn_like(moved)])
+    assert shift_consistency(noisy_pred, shift).item() > 0.1
+
+
+def test_training_pairs_share_a_scene_and_differ_by_shift_and_noise():
+    stream = TrainStream("synthetic", parse_crop_schedule("96x192"), 4, 64, seed=7, camera=True, pairs=True)
+    a, b = stream[0], stream[1]
+    dy, dx = (int(v) for v in b["shift"])
+    assert a["shift"].tolist() == [0, 0]
+    h, w = a["disparity"].shape
+    ga = a["disparity"][max(0, -dy): h - max(0, dy), max(0, -dx): w - max(0, dx)]
+    gb = b["disparity"][max(0, dy): h - max(0, -dy), max(0, dx): w - max(0, -dx)]
+    assert torch.equal(ga, gb)  # one scene, moved
+    assert not torch.equal(a["left"], b["left"])  # its own noise
+    c = stream[2]
+    assert not torch.equal(a["disparity"], c["disparity"])  # the next pair is another scene
+
+
+def test_static_sequence_frames_and_back_undo_the_jitter():
+    left, right, disp = _pair()
+    for t in range(len(JITTER)):
+        fl, _ = frame(left, right, t, 0.0, seed=0)
+        dx, dy = JITTER[t]
+        back_d, inside = back(fl[..., 0].astype(np.float32), t)
+        assert np.array_equal(back_d[inside], left[..., 0].astype(np.float32)[inside])
+        assert inside.sum() == (disp.shape[0] - abs(dy)) * (disp.shape[1] - abs(dx))
+    grey = np.repeat(left[..., :1], 3, axis=2)
+    n = noisy(grey, 2.0, np.random.default_rng(0))
+    assert (n[..., 0] == n[..., 2]).all() and not np.array_equal(n, grey)
+
+
+def test_stability_counts_a_noise_follower_and_not_a_perfect_model():
+    left, right, disp = _pair()
+
+    def exact(fl, fr):  # ignores the noise: the truth, moved as the frame was
+        return np.full(fl.shape[:2], 20.0, np.float32), None
+
+    def follower(fl, fr):  # an answer driven by the noise
+        return fl[..., 0].astype(np.float32), None
+
+    steady = evaluate_stability(exact, "synthetic", count=1, height=96, width=192, max_disparity=64)["summary"]
+    assert steady["model"]["flicker_all_percent"] == 0.0
+    shaky = evaluate_stability(follower, "synthetic", count=1, height=96, width=192, max_disparity=64)["summary"]
+    assert shaky["model"]["flicker_all_percent"] > 30.0
+    assert set(shaky["model"]["noise_bad2"]) == {"0", "2", "4"} and set(shaky["sgbm"]["noise_bad2"]) == {"0", "2", "4"}
+    assert 0.0 <= shaky["sgbm"]["flicker_textured_percent"] <= 100.0
+    assert "flicker textured" in format_stability(shaky)
