@@ -14,6 +14,9 @@ import cv2
 import numpy as np
 
 from . import textures
+from .render import render_pair
+from .scene import SceneSpec, background_layer, background_plane, box_of, layer_on, plane
+from .shapes import board_mask, shape_mask
 
 
 def calibration_board(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
@@ -72,7 +75,7 @@ def text_pattern(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         line = "".join(chars[int(i)] for i in rng.integers(0, len(chars), w // max(4, int(12 * scale)) + 2))
         cv2.putText(img, line, (2, y), cv2.FONT_HERSHEY_SIMPLEX, scale, 0, max(1, int(2 * scale)), cv2.LINE_AA)
     gray = img.astype(np.float32) / 255.0
-    return textures._colorize(gray[..., None], rng).astype(np.float32)
+    return textures.colorize(gray[..., None], rng).astype(np.float32)
 
 
 def repetitive_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
@@ -111,53 +114,33 @@ def vignette(rng: np.random.Generator, img: np.ndarray) -> np.ndarray:
     return img * np.clip(fall, 0.4, 1)[..., None].astype(np.float32)
 
 
-def _board_mask(rng: np.random.Generator, h: int, wp: int, w: int) -> np.ndarray:
-    """A large quadrilateral (a board held up, a tiled wall section, a shelf) with a mild
-    perspective: 25-80 % of the view's width."""
-    mask = np.zeros((h, wp), np.uint8)
-    bw, bh = rng.uniform(0.25, 0.8) * w, rng.uniform(0.3, 0.95) * h
-    cx, cy = rng.uniform(0.25, 0.95) * w, rng.uniform(0.3, 0.7) * h
-    corners = np.array([[-bw, -bh], [bw, -bh], [bw, bh], [-bw, bh]], np.float32) / 2
-    corners += rng.uniform(-0.08, 0.08, (4, 2)).astype(np.float32) * [bw, bh]
-    cv2.fillPoly(mask, [(corners + [cx, cy]).astype(np.int32)], 1)
-    return mask.astype(np.float32)
-
-
-def generate_hard_pair(rng: np.random.Generator, spec) -> dict[str, np.ndarray]:
+def generate_hard_pair(rng: np.random.Generator, spec: SceneSpec) -> dict[str, np.ndarray]:
     """One hard pair (same contract as synthetic.generate_pair): a weakly textured or ordinary
     background, one or two near repetitive boards at 60-190 px, a few ordinary objects."""
-    from .synthetic import _Layer, _plane, _shaded_texture, _shape_mask, background_plane, render_pair
-
     h, w = spec.height, spec.width
     d_cap = max(20.0, min(spec.max_disparity - 2.0, 0.6 * w))
     d_max = float(rng.uniform(min(90.0, d_cap), d_cap))
-    pad = int(np.ceil(d_max)) + 2
-    wp = w + pad
-    bd0, bgx, bgy = background_plane(rng, spec, d_max, 0.35, slant=0.15)
-    background = weak_texture(rng, h, wp) if rng.random() < 0.6 else _shaded_texture(rng, h, wp)
-    layers = [_Layer(bd0, bgx, bgy, w / 2, h / 2, 0, 0, np.ones((h, wp), np.float32), background)]
+    wp = w + int(np.ceil(d_max)) + 2
+    back = background_plane(rng, spec, d_max, 0.35, slant=0.15)
+    background = weak_texture(rng, h, wp) if rng.random() < 0.6 else textures.shaded_texture(rng, h, wp)
+    layers = [background_layer(back, background, spec)]
     for _ in range(int(rng.integers(1, 3))):
-        mask = _board_mask(rng, h, wp, w)
-        ys, xs = np.nonzero(mask)
-        if len(xs) == 0:
+        mask = board_mask(rng, h, wp, w)
+        box = box_of(mask)
+        if box is None:
             continue
-        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-        d0, gx, gy = _plane(rng, 0.6 * d_max, d_max, h, w, slant=0.1)
-        tex = repetitive_texture(rng, int(y1 - y0), int(x1 - x0))
+        surface = plane(rng, 0.6 * d_max, d_max, h, w, slant=0.1)
+        tex = repetitive_texture(rng, *box.shape)
         if rng.random() < 0.5:
-            tex = tex * (0.6 + 0.4 * textures.fractal_noise(rng, int(y1 - y0), int(x1 - x0), 1))
-        layers.append(_Layer(d0, gx, gy, float(xs.mean()), float(ys.mean()), int(x0), int(y0),
-                             mask[y0:y1, x0:x1].copy(), tex.astype(np.float32)))
+            tex = tex * (0.6 + 0.4 * textures.fractal_noise(rng, *box.shape, 1))
+        layers.append(layer_on(box, surface, mask, tex.astype(np.float32)))
     for _ in range(int(rng.integers(0, 6))):
-        mask = _shape_mask(rng, h, wp, scale=min(h, w) * 0.6)
-        ys, xs = np.nonzero(mask)
-        if len(xs) == 0:
+        mask = shape_mask(rng, h, wp, scale=min(h, w) * 0.6)
+        box = box_of(mask)
+        if box is None:
             continue
-        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-        d0, gx, gy = _plane(rng, 0.5, d_max, h, w, slant=0.05)
-        tex = _shaded_texture(rng, int(y1 - y0), int(x1 - x0))
-        layers.append(_Layer(d0, gx, gy, float(xs.mean()), float(ys.mean()), int(x0), int(y0),
-                             mask[y0:y1, x0:x1].copy(), tex))
+        surface = plane(rng, 0.5, d_max, h, w, slant=0.05)
+        layers.append(layer_on(box, surface, mask, textures.shaded_texture(rng, *box.shape)))
     pair = render_pair(rng, layers, spec, specular_chance=0.15)
     for key in ("left", "right"):
         img = vignette(rng, pair[key].astype(np.float32) / 255.0)

@@ -17,7 +17,8 @@ import cv2
 import numpy as np
 
 from . import textures
-from .synthetic import SceneSpec, _Layer, _plane, background_plane, render_pair
+from .render import render_pair
+from .scene import Layer, SceneSpec, background_layer, background_plane, box_of, layer_on, plane
 
 # Mean |horizontal Sobel| of a segment's pixels (grey in [0, 1]) below which it stays on the
 # background plane: about the 25th percentile of the objects this generator cuts.
@@ -81,18 +82,18 @@ def generate_photo_pair(rng: np.random.Generator, spec: SceneSpec = SceneSpec())
     # What the background holds behind the objects: only the right view ever sees it there.
     fill = textures.random_texture(rng, h, wp)
     background = np.where(hidden[..., None], fill, photo).astype(np.float32)
-    layers = [_Layer(bd0, bgx, bgy, w / 2, h / 2, 0, 0, np.ones((h, wp), np.float32), background)]
+    layers: list[Layer] = [background_layer((bd0, bgx, bgy), background, spec)]
     for m in objects:
-        ys, xs = np.nonzero(m)
-        y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
-        ocx, ocy = float(xs.mean()), float(ys.mean())
+        box = box_of(m)
+        assert box is not None  # _objects keeps non-empty masks only
         # In front of the background everywhere on its box, so the left view stays the photo.
-        corners = [(x, y) for x in (x0, x1) for y in (y0, y1)]
+        # (numpy corners: the floor and so the plane's slopes stay float64, as in the data the
+        # shipped models were trained on.)
+        corners = [(x, y) for x in np.array((box.x0, box.x1)) for y in np.array((box.y0, box.y1))]
         floor = max(bd0 + bgx * (x - w / 2) + bgy * (y - h / 2) for x, y in corners) + 1.0
         if floor >= d_max - 1.0:
             continue
-        d0, gx, gy = _plane(rng, floor, d_max, h, w, slant=float(rng.choice([0.0, 0.05, 0.2])))
-        # _plane's slopes keep d within [floor, d_max] for any |x - cx| <= w, so on this box too.
-        layers.append(_Layer(d0, gx, gy, ocx, ocy, int(x0), int(y0),
-                             m[y0:y1, x0:x1].astype(np.float32), photo[y0:y1, x0:x1].copy()))
+        surface = plane(rng, floor, d_max, h, w, slant=float(rng.choice([0.0, 0.05, 0.2])))
+        # plane's slopes keep d within [floor, d_max] for any |x - cx| <= w, so on this box too.
+        layers.append(layer_on(box, surface, m, photo[box.y0:box.y1, box.x0:box.x1].copy()))
     return render_pair(rng, layers, spec, specular_chance=0.15)

@@ -62,7 +62,7 @@ def _random_palette(rng: np.random.Generator, n: int) -> np.ndarray:
     return rng.random((n, 3), dtype=np.float32)
 
 
-def _colorize(gray: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+def colorize(gray: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     a, b = _random_palette(rng, 2)
     g = gray[..., :1]
     return a * (1 - g) + b * g
@@ -76,14 +76,14 @@ def stripes(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     wave = 0.5 + 0.5 * np.sin(2 * np.pi * phase / period)
     if rng.random() < 0.5:
         wave = (wave > 0.5).astype(np.float32)
-    return _colorize(wave[..., None], rng)
+    return colorize(wave[..., None], rng)
 
 
 def checkers(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     yy, xx = np.mgrid[0:h, 0:w]
     s = int(rng.integers(3, 32))
     board = (((xx // s) + (yy // s)) % 2).astype(np.float32)
-    return _colorize(board[..., None], rng)
+    return colorize(board[..., None], rng)
 
 
 def gradient(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
@@ -91,7 +91,7 @@ def gradient(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     theta = rng.uniform(0, 2 * np.pi)
     g = xx * np.cos(theta) + yy * np.sin(theta)
     g = (g - g.min()) / max(1e-6, float(np.ptp(g)))
-    return _colorize(g[..., None], rng)
+    return colorize(g[..., None], rng)
 
 
 def repeated(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
@@ -111,7 +111,7 @@ def flat(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
 def noise_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     if rng.random() < 0.5:
         return fractal_noise(rng, h, w, 3)
-    return _colorize(fractal_noise(rng, h, w, 1), rng)
+    return colorize(fractal_noise(rng, h, w, 1), rng)
 
 
 def photo_crop(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
@@ -150,3 +150,13 @@ def random_texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
     if rng.random() < 0.3:  # mix in fine detail so few surfaces are perfectly smooth
         tex = np.clip(tex + (fractal_noise(rng, h, w, 1) - 0.5) * rng.uniform(0.05, 0.3), 0, 1)
     return tex.astype(np.float32)
+
+
+def shaded_texture(rng: np.random.Generator, h: int, wp: int, photos: bool = False) -> np.ndarray:
+    """A surface texture (a photo crop with ``photos``) under its own soft illumination most of
+    the time; the shading is on the surface, so both views see it."""
+    tex = photo_crop(rng, h, wp) if photos else random_texture(rng, h, wp)
+    if rng.random() < 0.7:
+        shade = 0.55 + 0.45 * fractal_noise(rng, h, wp, 1)
+        tex = tex * shade
+    return tex
