@@ -10,6 +10,7 @@ nav:
   - Home: index.md
   - API: api.md
   - Models: models.md
+  - Experiment log: experiments.md
   - Deployment: deployment.md
   - Development: development.md
   - Benchmarks: benchmarks.md

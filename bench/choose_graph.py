@@ -25,7 +25,7 @@ from dbstereo.config import GUIDED_MATCHING
 from dbstereo.data.datasets import parse_spec
 from dbstereo.metrics import mean_metrics, stereo_metrics
 from dbstereo.net.export import with_stage_settings, without_refinement
-from dbstereo.onnx_runner import prepare_views
+from dbstereo.runtime.views import prepare_views
 from dbstereo.training.checkpoints import load_model_from_checkpoint
 
 REALVAL = "middlebury:../shared/realval/middlebury"

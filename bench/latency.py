@@ -16,7 +16,8 @@ from pathlib import Path
 
 import numpy as np
 
-from dbstereo.onnx_runner import OnnxStereo, prepare_views
+from dbstereo.runtime.executor import OnnxStereo
+from dbstereo.runtime.views import prepare_views
 from dbstereo.sgbm import sgbm_disparity
 from service.heap import limit_heap_growth
 
@@ -111,11 +112,10 @@ def main() -> None:
     for _, other in others:
         if other.manifest.name not in shipped:
             raise SystemExit(f"--compare: no shipped model named {other.manifest.name!r} in {store}")
-    # Where a shipped model runs its stage natively: its full graph (the stage inside
-    # onnxruntime), the network alone (the stage-free graph and, where that graph ends before it,
-    # the context upsampler's native part), each of those two parts alone, one pass with the
-    # native stage (no wide-range pass) and the native stage alone, in the same loop, so the
-    # stage's cost each way and the wide-range pass's cost come from one run.
+    # Where a shipped model runs its blocks natively: one pass with every block as its graph (as on
+    # a host without numba), the network block alone natively and as its graph (what GPU providers
+    # run), one pass natively (no wide-range pass) and the native stage alone, in the same loop, so
+    # each block's cost each way and the wide-range pass's cost come from one run.
     native = {name: (OnnxStereo(store / name, intra_threads=args.threads, native=False, wide_range=False),
                      OnnxStereo(store / name, intra_threads=args.threads, wide_range=False))
               for name, r in shipped.items() if r.implementation == "native"}
@@ -129,30 +129,18 @@ def main() -> None:
         lt, rt = views(one)
         return lambda: one.network(lt, rt)
 
-    def graph_alone(one):
-        # The stage-free graphs (and, between two of them, the native cost volume).
-        lt, rt = views(one)
-        return lambda: one.graphs(lt, rt)
-
-    def upsampler_alone(one):
-        # The context upsampler's native part on the graphs' outputs for this pair (0 where the
-        # stage-free graph has the upsampler inside).
-        lt, rt = views(one)
-        outs = one.graphs(lt, rt)
-        return (lambda: one.upsampler(*outs)) if one.upsampler is not None else (lambda: None)
-
     def stage_alone(one):
-        # The native stage by itself, on the network's answer for this pair: its cost measured
-        # directly, beside the difference of two medians (one pass - network alone), which
-        # carries both timings' noise.
+        # The stage by itself, on the network's answer for this pair: its cost measured directly,
+        # beside the difference of two medians (one pass - network alone), which carries both
+        # timings' noise.
         lt, rt = views(one)
-        disp = one.network(lt, rt)[0][0]
-        return lambda: one.stage(disp, lt[0], rt[0])
+        disp = one.network(lt, rt)[0]
+        return lambda: one.refine(disp, lt, rt)
 
     fns = [lambda: sgbm_disparity(left, right, 192)] + [predict(r) for r in shipped.values()] + \
         [predict(r) for r in staged.values()] + [predict(r) for _, r in others] + \
         [f for full, one in native.values()
-         for f in (predict(full), network(one), graph_alone(one), upsampler_alone(one), predict(one), stage_alone(one))]
+         for f in (predict(full), network(one), network(full), predict(one), stage_alone(one), stage_alone(full))]
     times = iter(interleaved(fns, args.repeats))
     stat = lambda t: {"median_ms": float(np.median(t) * 1000), "min_ms": float(np.min(t) * 1000)}  # noqa: E731
     rows = {"opencv-sgbm-3way": {"median_ms": float(np.median(next(times)) * 1000)}}
@@ -168,12 +156,12 @@ def main() -> None:
             "median_ms": theirs, "shipped_median_ms": mine, "shipped_over_other": mine / theirs}
     runtime = {}
     for name in native:
-        graph_ms, bare_ms, graph_part_ms, up_ms, one_ms, alone_ms = (float(np.median(next(times)) * 1000)
-                                                                    for _ in range(6))
+        graph_ms, bare_ms, graph_net_ms, one_ms, alone_ms, graph_alone_ms = (float(np.median(next(times)) * 1000)
+                                                                            for _ in range(6))
         shipped_ms = rows[name]["median_ms"]
         runtime[name] = {"native_ms": one_ms, "graph_ms": graph_ms, "bare_network_ms": bare_ms,
-                         "stage_free_graph_ms": graph_part_ms, "native_upsampler_ms": up_ms,
-                         "native_stage_ms": one_ms - bare_ms, "graph_stage_ms": graph_ms - bare_ms,
+                         "graph_network_ms": graph_net_ms, "graph_stage_alone_ms": graph_alone_ms,
+                         "native_stage_ms": one_ms - bare_ms, "graph_stage_ms": graph_ms - graph_net_ms,
                          "native_stage_over_bare": (one_ms - bare_ms) / bare_ms,
                          "stage_alone_ms": alone_ms, "stage_alone_over_bare": alone_ms / bare_ms,
                          "shipped_ms": shipped_ms, "wide_range_ms": shipped_ms - one_ms}
@@ -193,10 +181,10 @@ def main() -> None:
     for name, r in stages.items():
         print(f"{name:<22}{r['median_ms']:>9.1f}{r['median_ms'] / base:>9.2f}  (stage ablation {r['config']})")
     for name, r in runtime.items():
-        print(f"{name}: network alone {r['bare_network_ms']:.1f} ms (its graph {r['stage_free_graph_ms']:.1f}, "
-              f"native upsampler {r['native_upsampler_ms']:.1f}); stage native {r['native_stage_ms']:.1f} ms "
+        print(f"{name}: network natively {r['bare_network_ms']:.1f} ms (as one graph {r['graph_network_ms']:.1f}); "
+              f"stage native {r['native_stage_ms']:.1f} ms "
               f"({r['native_stage_over_bare']:.2f}x the network; timed alone {r['stage_alone_ms']:.1f} ms, "
-              f"{r['stage_alone_over_bare']:.2f}x), in the graph {r['graph_stage_ms']:.1f} ms; "
+              f"{r['stage_alone_over_bare']:.2f}x), as a graph {r['graph_stage_alone_ms']:.1f} ms alone; "
               f"one pass {r['native_ms']:.1f} ms, the wide-range pass {r['wide_range_ms']:.1f} ms more")
     for name, r in compare.items():
         print(f"{name}: {r['median_ms']:.1f} ms against the shipped {r['shipped_version']}'s "

@@ -13,7 +13,7 @@ import tempfile
 from collections import defaultdict
 from pathlib import Path
 
-from dbstereo.onnx_runner import open_verified, prepare_views
+from dbstereo.runtime.views import prepare_views
 
 from .common import add_record_flag, textured_pair, write
 
@@ -21,21 +21,23 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def profile(model_dir: Path, threads: int, runs: int, height: int, width: int, bare: bool = False) -> dict:
-    man, _ = open_verified(model_dir, bare=bare)
-    graph = man.stage_graph["file"] if bare and man.stage_graph else man.file
+    """Every graph step of the network block, each on the feeds the pipeline gives it: the
+    native implementation's graphs with ``bare`` (what the CPU runs around its native steps),
+    else the graph implementation's."""
+    from dbstereo.runtime.executor import StereoRuntime
+
+    runtime = StereoRuntime(model_dir, intra_threads=threads, native=True if bare else False, wide_range=False)
+    man = runtime.manifest
     left, right = textured_pair(height, width)
     lt, rt, _ = prepare_views(left, right, man.divisor, man.value_range)
-    feed = dict(zip(man.input_names, (lt[None], rt[None]), strict=True))
-    graphs = [(graph, feed)]
-    second = man.stage_graph.get("aggregation") if bare and man.stage_graph else None
-    if second is not None:  # the second graph too, on the volume the runtime builds natively
-        from dbstereo.onnx_runner import StereoRuntime
-
-        runtime = StereoRuntime(model_dir, intra_threads=threads)
-        g_left, g_right, *guides = runtime.session.run(runtime.outputs, feed)
-        names = runtime.aggregation_io[0]
-        graphs.append((second["file"], dict(zip(names, [runtime.volume(g_left, g_right), *guides, lt[None]],
-                                                strict=True))))
+    env = {"left": lt[None], "right": rt[None]}
+    graphs = []
+    for step, run in runtime.blocks["network"]:
+        feeds = {k: env[v] for k, v in step.inputs.items()}
+        if step.graph is not None:
+            graphs.append((step.graph, feeds))
+        for own, value in run(feeds).items():
+            env[step.outputs.get(own, own)] = value
     by_op: dict[str, float] = defaultdict(float)
     by_node: dict[str, float] = defaultdict(float)
     by_scale: dict[str, float] = defaultdict(float)

@@ -29,7 +29,8 @@ import numpy as np
 
 from dbstereo.manifest import Manifest, sha256_of
 from dbstereo.metrics import mean_metrics, stereo_metrics
-from dbstereo.onnx_runner import OnnxStereo, prepare_views
+from dbstereo.runtime.executor import OnnxStereo
+from dbstereo.runtime.views import prepare_views
 
 from .common import add_record_flag, machine, textured_pair, write
 

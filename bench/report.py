@@ -169,11 +169,12 @@ def latency_section() -> list[str]:
             out.append(f"| {name} | {_stages(r['config'])} | {up(r['median_ms'], 1)} | {diff} |")
     runtime = d.get("runtime", {})
     if runtime:
-        out += ["", "The full-resolution stage, native (numba, after the stage-free graph: what runs on CPU) and "
-                    "inside the full graph (onnxruntime: what runs on GPU providers), in the same run:", "",
-                "| model | network alone ms (its graph + native upsampler) | + native stage ms | "
+        out += ["", "The pipeline's blocks, native (numba between the stage-free graphs: what runs on CPU) and as "
+                    "graphs (onnxruntime: every block as its graph, as on a host without numba), one pass, in the "
+                    "same run:", "",
+                "| model | network natively ms | + native stage ms | "
                 "stage native ms (difference) | x the network | "
-                "stage timed alone ms | x the network | full graph ms | stage in the graph ms | "
+                "stage timed alone ms | x the network | all graphs ms | stage as a graph ms | "
                 "+ wide-range pass ms (shipped) |",
                 "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
         for name, r in runtime.items():
@@ -226,8 +227,9 @@ def peers_section() -> list[str]:
            f"batching, OpenCV decode and encode; {d['model']}, 640x480 multipart PNGs in, 16-bit PNG out, "
            f"{d['threads']} threads each, {d['rounds']} interleaved rounds, loopback; largest difference between "
            f"the two answers {up(d['max_abs_diff_px'], 4)} px, at near-tie pixels of the stage). BentoML runs "
-           "`model.onnx` whole, as a team given our ONNX would; ours runs the stage-free graph and the native "
-           "stage, as it does on every CPU. Throughput is the median of the rounds, p99 the worst round's:", "",
+           "the graph implementations of the pipeline in order (`model.onnx`, the network, then `model.stage.onnx`), "
+           "as a team given our ONNX would, in one pass; ours runs the native steps, as it does on every CPU, "
+           "with the wide-range pass. Throughput is the median of the rounds, p99 the worst round's:", "",
            "| concurrency | ours pairs/s | BentoML pairs/s | ours / BentoML | ours p99 ms | BentoML p99 ms |",
            "| --- | --- | --- | --- | --- | --- |"]
     for lv in d["levels"]:

@@ -12,7 +12,8 @@ from pathlib import Path
 import httpx
 import numpy as np
 
-from dbstereo.onnx_runner import StereoRuntime, prepare_views
+from dbstereo.runtime.executor import StereoRuntime
+from dbstereo.runtime.views import prepare_views
 from service.codecs import decode_image, encode_disparity_png
 from service.cpu import available_cpus
 from service.heap import limit_heap_growth

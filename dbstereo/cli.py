@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import time
 from pathlib import Path
 
 from .config import VARIANTS
@@ -29,14 +30,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     import torch
 
     from .config import GUIDED_MATCHING
-    from .net.export import (
-        build_manifest,
-        export_onnx,
-        export_stage_graph,
-        has_native_stage,
-        with_stage_settings,
-        without_refinement,
-    )
+    from .net.export import build_manifest, export_pipeline, with_stage_settings, without_refinement
     from .net.model import DBStereo
     from .training.checkpoints import load_model_from_checkpoint, training_phases
 
@@ -73,11 +67,12 @@ def _cmd_export(args: argparse.Namespace) -> int:
     training.update(card.get("training", {}))
     out = Path(args.output)
     onnx_path = out / "model.onnx"
-    seconds = export_onnx(model, onnx_path)
+    t0 = time.perf_counter()
+    pipeline = export_pipeline(model, out)
+    seconds = time.perf_counter() - t0
     name = args.name or f"dbstereo-{model.cfg.name}"
     manifest = build_manifest(model, onnx_path, name, args.version, training=training, metrics=card.get("metrics", {}))
-    if has_native_stage(model):
-        manifest.stage_graph = export_stage_graph(model, out)
+    manifest.pipeline = pipeline
     if args.wide_range:
         from .runtime.wide_range import WideRange
 
@@ -96,7 +91,7 @@ def _export_from_store(args: argparse.Namespace) -> int:
     """The shipped graph again, from the folder's weights.pt and its manifest's stage settings,
     name, version, training and metrics: the same model under a new sha256."""
     from .manifest import Manifest
-    from .net.export import build_manifest, export_onnx, export_stage_graph, has_native_stage
+    from .net.export import build_manifest, export_pipeline
     from .training.store_weights import load_store_weights
 
     src = Path(args.from_store)
@@ -104,11 +99,12 @@ def _export_from_store(args: argparse.Namespace) -> int:
     model = load_store_weights(src)
     out = Path(args.output)
     onnx_path = out / "model.onnx"
-    seconds = export_onnx(model, onnx_path)
+    t0 = time.perf_counter()
+    pipeline = export_pipeline(model, out)
+    seconds = time.perf_counter() - t0
     manifest = build_manifest(model, onnx_path, args.name or shipped.name, shipped.version,
                               training=shipped.training, metrics=shipped.metrics)
-    if has_native_stage(model):
-        manifest.stage_graph = export_stage_graph(model, out)
+    manifest.pipeline = pipeline
     manifest.wide_range = shipped.wide_range
     manifest.write(out / "model.json")
     print(json.dumps({"onnx": str(onnx_path), "from": str(src), "export_seconds": round(seconds, 1),
@@ -130,21 +126,27 @@ def _cmd_set_wide_range(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_add_stage_graph(args: argparse.Namespace) -> int:
-    """A shipped folder's stage-free graph, from its weights.pt; model.onnx is untouched."""
+def _cmd_export_pipeline(args: argparse.Namespace) -> int:
+    """A shipped folder's graphs again from its weights.pt, with its pipeline (every block's
+    implementations); name, version, card and wide-range settings are kept."""
     from .manifest import Manifest
-    from .net.export import export_stage_graph, has_native_stage
+    from .net.export import export_pipeline
     from .training.store_weights import load_store_weights
 
     folder = Path(args.model)
     model = load_store_weights(folder)
-    if not has_native_stage(model):
-        print(f"error: {folder.name}'s stage has no native implementation", file=sys.stderr)
-        return 2
     manifest = Manifest.read(folder / "model.json")
-    manifest.stage_graph = export_stage_graph(model, folder)
+    half_rounds = args.half_rounds
+    if half_rounds is None and manifest.pipeline is not None and manifest.pipeline.half_stage is not None:
+        native = manifest.pipeline.half_stage.native
+        half_rounds = int(native[0].params["rounds"]) if native else None
+    pipeline = export_pipeline(model, folder, manifest.file, half_rounds)
+    from .manifest import sha256_of
+
+    manifest.pipeline, manifest.stage_graph = pipeline, None
+    manifest.sha256 = sha256_of(folder / manifest.file)
     manifest.write(folder / "model.json")
-    print(json.dumps(manifest.stage_graph))
+    print(json.dumps({"model": manifest.name, "graphs": pipeline.graph_files()}))
     return 0
 
 
@@ -356,10 +358,13 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--pairs", type=int, default=8, help="synthetic train pairs for the BatchNorm statistics")
     q.set_defaults(func=_cmd_recover_weights)
 
-    q = sub.add_parser("add-stage-graph", help="write a model folder's stage-free graphs (model.bare.onnx, "
-                                               "model.aggregation.onnx) from its weights.pt, for the native CPU runtime")
-    q.add_argument("--model", required=True, help="model folder (model.onnx + model.json + weights.pt)")
-    q.set_defaults(func=_cmd_add_stage_graph)
+    q = sub.add_parser("export-pipeline", help="re-export a model folder's graphs from its weights.pt and write its "
+                                               "pipeline (native and graph implementations of each block)")
+    q.add_argument("--model", required=True, help="model folder (model.json + weights.pt)")
+    q.add_argument("--half-rounds", type=int, default=None,
+                   help="propagation rounds of the stage on the wide-range pass's half-resolution answer "
+                        "(a half_stage block; default: the folder's own, else the stage's)")
+    q.set_defaults(func=_cmd_export_pipeline)
 
     q = sub.add_parser("set-wide-range", help="turn a model folder's wide-range pass (a second pass at half "
                                               "resolution for near surfaces) on or off in its manifest")
@@ -367,24 +372,11 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--off", action="store_true", help="remove it: one pass at full resolution")
     q.set_defaults(func=_cmd_set_wide_range)
 
-    q = sub.add_parser("rewrite-onnx", help="exp/sum softmaxes and a confidence output for an exported model "
-                                            "(same results, no checkpoint needed)")
-    q.add_argument("--model", required=True, help="model folder (model.onnx + model.json)")
-    q.add_argument("--output", required=True)
-    q.add_argument("--version", help="the rewritten model's version")
-    q.set_defaults(func=_cmd_rewrite)
 
     from .remote_infer import add_parser as add_infer
 
     add_infer(sub)
     return p
-
-
-def _cmd_rewrite(args: argparse.Namespace) -> int:
-    from .graph_rewrite import rewrite
-
-    print(json.dumps(rewrite(Path(args.model), Path(args.output), args.version)))
-    return 0
 
 
 def main(argv: list[str] | None = None, parser: argparse.ArgumentParser | None = None) -> int:

@@ -66,6 +66,10 @@ class VariantConfig:
     # answer stays where the images cannot tell hypotheses apart (occlusions, no texture).
     guided_prior_weight: float = 0.002
     guided_prior_cap: float | None = 8.0
+    # Inference only ("guided"): a neighbour's propagated hypothesis must cost this much less than
+    # the pixel's own to replace it (hysteresis; 0: plain argmin), so near ties, which float
+    # rounding or sensor noise decide, keep the answer the pixel has.
+    guided_switch_margin: float = 0.0
     extra: dict = field(default_factory=dict)
 
     @property

@@ -11,7 +11,8 @@ import numpy as np
 
 from .data.datasets import is_generated, parse_spec
 from .metrics import METRIC_NAMES, gt_valid, mean_metrics, mean_sparsification, sparsification, stereo_metrics
-from .onnx_runner import OnnxStereo, prepare_views
+from .runtime.executor import OnnxStereo
+from .runtime.views import prepare_views
 from .sgbm import fill_holes, sgbm_disparity
 
 # ``--data rig-corners:DIR``: disparity at a real rig's chessboard corners (rig_corners.py).

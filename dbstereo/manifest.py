@@ -12,6 +12,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from .runtime.pipeline import Pipeline, from_full_graph, from_stage_graph
+
 MANIFEST_SCHEMA = 1
 
 # The second graph output, where a model has it (net/export.py, graph_rewrite.py).
@@ -44,9 +46,12 @@ class Manifest(BaseModel):
     metrics: dict[str, Any] = {}
     # Reduced-precision variants measured against this model (bench/quantize.py --card).
     quantization: dict[str, Any] = {}
-    # The network without its full-resolution stage, for runtimes that run the stage natively
-    # (onnx_runner.StereoRuntime on CPU): {"file", "sha256", "stage"}; the stage's settings are
-    # ``config``'s. None: only the full graph (``file``) exists.
+    # What the runtime executes (runtime/pipeline.py): the network and the full-resolution stage,
+    # each with its implementations (native steps, graphs). None in folders written before it:
+    # ``resolved_pipeline`` derives theirs from ``stage_graph`` or ``file``.
+    pipeline: Pipeline | None = None
+    # Folders written before pipelines: the stage-free graph(s) and the native parts between them,
+    # as a free-form entry ({"file", "sha256", "stage", ...}). Read, never written.
     stage_graph: dict[str, Any] | None = None
     # The wide-range pass the runtime adds (dbstereo/runtime/wide_range.py): the same graph on the
     # pair at half resolution, merged where the full pass fails on near surfaces;
@@ -66,6 +71,19 @@ class Manifest(BaseModel):
     def value_range(self) -> tuple[float, float]:
         lo, hi = self.inputs[0].get("value_range", [0.0, 1.0])
         return float(lo), float(hi)
+
+    def resolved_pipeline(self) -> Pipeline:
+        """The pipeline the folder runs: its own, or one derived from an older folder's entries
+        (the stage-free graphs with the native stage where the stage's settings are implemented
+        natively, else the full graph alone)."""
+        if self.pipeline is not None:
+            return self.pipeline
+        if self.stage_graph is not None:
+            from .runtime.guided_settings import supports
+
+            if self.stage_graph.get("stage") == "guided" and supports(self.config):
+                return from_stage_graph(self.stage_graph, self.config, self.file, self.sha256, self.output_names)
+        return from_full_graph(self.file, self.sha256, self.output_names)
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(self.model_dump(), indent=2) + "\n")

@@ -9,7 +9,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from dbstereo.onnx_runner import batch_splits, padded_size
+from dbstereo.runtime.sessions import batch_splits
+from dbstereo.runtime.views import padded_size
 from dbstereo.shapes import parse_hw
 
 from .admission import PixelBudget
@@ -42,7 +43,7 @@ class Engine:
 
     def max_batch(self, model: LoadedModel) -> int:
         """The setting, or where it is unset: 1 where the provider runs each pair of a batch alone
-        (CPU: ``onnx_runner.batch_splits``), 4 where it runs the batch whole (GPU)."""
+        (CPU: ``runtime.sessions.batch_splits``), 4 where it runs the batch whole (GPU)."""
         if self.settings.max_batch is not None:
             return self.settings.max_batch
         return 1 if batch_splits(model.providers_active) else GPU_MAX_BATCH

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from dbstereo.manifest import Manifest
-from dbstereo.onnx_runner import StereoRuntime
+from dbstereo.runtime.executor import StereoRuntime
 
 log = logging.getLogger("dbstereo.service")
 
@@ -18,7 +18,7 @@ log = logging.getLogger("dbstereo.service")
 @dataclass
 class LoadedModel:
     manifest: Manifest
-    runtime: StereoRuntime  # its session, and the native stage where one runs
+    runtime: StereoRuntime  # its pipeline: graph sessions and native steps
     providers_requested: list[str]
     providers_active: list[str]
     warmed: bool = False
@@ -42,7 +42,7 @@ class LoadedModel:
         ``control`` (an onnxruntime RunOptions from ``new_run_options``) lets another thread stop
         the run. A batch bigger than anything seen in warm-up shrinks the memory arena afterwards,
         so one large request does not leave the process gigabytes bigger for good. On the CPU
-        provider each pair runs alone (``onnx_runner.batch_splits``): its answer is the same
+        provider each pair runs alone (``runtime.sessions.batch_splits``): its answer is the same
         whatever shares its batch."""
         import onnxruntime as ort
 
@@ -94,7 +94,7 @@ def load_model(folder: Path, providers: list[str], threads: int, trt_cache: Path
     manifest = runtime.manifest
     if manifest.name != folder.name:
         raise ValueError(f"manifest name {manifest.name!r} differs from its folder {folder.name!r}")
-    return LoadedModel(manifest, runtime, list(providers), list(runtime.session.get_providers()))
+    return LoadedModel(manifest, runtime, list(providers), list(runtime.providers))
 
 
 def load_store(root: Path, providers: list[str], threads: int, trt_cache: Path, wide_range: bool = True

@@ -1,7 +1,7 @@
 """Per-request work around inference: the plan from the image headers (sizes, working
-resolution, cost), then on the codec pool decode, rectify (a rig's calibration), resize, pad;
-then crop and rescale. Kept
-apart from routing so the policy is easy to find."""
+resolution, cost), then on the codec pool decode and rectify (a rig's calibration); resizing,
+padding, cropping and rescaling are runtime/views.py's, called from here. Kept apart from
+routing so the policy is easy to find."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from dbstereo.calibration import Rectification
-from dbstereo.onnx_runner import padded_size, prepare_views
+from dbstereo.runtime.views import padded_size, prepare_views, to_work_size
+from dbstereo.runtime.views import restore as restore_views
 
 from .codecs import decode_image, read_header
 from .problems import Problem
@@ -139,23 +139,12 @@ def prepare_arrays(left: np.ndarray, right: np.ndarray, plan: Plan, *, divisor: 
                    started: float | None = None) -> Prepared:
     """Resize to the plan's working size, scale to the model's value range, pad."""
     t0 = time.perf_counter() if started is None else started
-    if plan.work != plan.size:
-        left = cv2.resize(left, (plan.work[1], plan.work[0]), interpolation=cv2.INTER_AREA)
-        right = cv2.resize(right, (plan.work[1], plan.work[0]), interpolation=cv2.INTER_AREA)
+    left, right = to_work_size(left, right, plan.work)
     lt, rt, _ = prepare_views(left, right, divisor, value_range)
     return Prepared(lt, rt, plan.size, plan.work, time.perf_counter() - t0)
 
 
 def restore(outputs_padded: np.ndarray, prep: Prepared) -> tuple[np.ndarray, np.ndarray | None]:
-    """(K, H', W') model outputs -> (disparity, confidence or None) at the request's size: crop the
-    padding; if the pair was downsampled, upsample both, and rescale the disparity so it is in
-    pixels of the request's resolution (confidence is a probability: not rescaled)."""
-    h, w = prep.work
-    maps = [outputs_padded[k, :h, :w] for k in range(outputs_padded.shape[0])]
-    if prep.resized:
-        H, W = prep.size
-        maps = [cv2.resize(m, (W, H), interpolation=cv2.INTER_LINEAR) for m in maps]
-        maps[0] = maps[0] * np.float32(W / w)
-    disp = np.ascontiguousarray(maps[0], dtype=np.float32)
-    conf = np.ascontiguousarray(np.clip(maps[1], 0.0, 1.0), dtype=np.float32) if len(maps) > 1 else None
-    return disp, conf
+    """(K, H', W') model outputs -> (disparity, confidence or None) at the request's size
+    (runtime/views.py's ``restore``: crop, resize back, disparity rescaled)."""
+    return restore_views(outputs_padded, prep.work, prep.size)

@@ -143,6 +143,7 @@ def _losses(out: Path) -> dict[int, float]:
     return {r["step"]: r["loss"] for r in map(json.loads, (out / "log.jsonl").read_text().splitlines())}
 
 
+@pytest.mark.slow
 def test_resume_continues_bit_for_bit(tmp_path):
     train(_cfg(tmp_path / "a"), progress=False)
     train(_cfg(tmp_path / "b"), progress=False, stop_at=2)
@@ -351,6 +352,7 @@ def test_hard_scenes_are_training_only_near_and_repetitive():
     assert np.median(near) >= 54, "a hard scene holds a near target (0.6 * at least 90 px)"
 
 
+@pytest.mark.slow
 def test_init_from_a_model_folder_records_its_history(tmp_path, model_store):
     """``--init model_store/NAME`` starts from the folder's weights.pt; the shipped phases come first."""
     from dbstereo.manifest import Manifest

@@ -31,6 +31,7 @@ def test_the_separable_head_keeps_every_other_weight_and_costs_a_fraction():
         torch.testing.assert_close(light(flat)[..., 1:-1, 1:-1], dense(flat)[..., 1:-1, 1:-1], atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("logits_weight", [0.0, 1.0])
 def test_the_fit_trains_the_head_only_and_its_checkpoint_loads(tmp_path, logits_weight):
     """Features only, or with the teacher's 1/4 distribution through its frozen aggregation:
@@ -47,6 +48,7 @@ def test_the_fit_trains_the_head_only_and_its_checkpoint_loads(tmp_path, logits_
     assert changed and all(k.startswith(HEAD) for k in changed)
 
 
+@pytest.mark.slow
 def test_a_checkpoint_evaluates_as_its_export_would_run():
     """``dbstereo evaluate --model CKPT.pt --as-shipped`` (how the distilled heads were measured):
     the PyTorch network with the guided stage and no refinement, as the exported folder runs

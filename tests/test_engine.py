@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from conftest import png_bytes, stereo_pair
 
-from dbstereo.onnx_runner import OnnxStereo
+from dbstereo.runtime.executor import OnnxStereo
 from service.app import create_app
 from service.cpu import available_cpus, quota_from_cpu_max
 
@@ -73,14 +73,15 @@ async def test_on_cpu_a_batch_holds_one_pair_unless_max_batch_is_set(settings_fa
 def test_answer_does_not_depend_on_batch_mates_or_thread_count(model_store):
     """Straight through the runtime contract: a pair batched with three others, and alone on 1, 2
     and 3 intra-op threads, gets the same disparity (issue bound: <= 0.1 % of pixels > 0.01 px)."""
-    from dbstereo.onnx_runner import batch_splits, prepare_views
+    from dbstereo.runtime.sessions import batch_splits
+    from dbstereo.runtime.views import prepare_views
 
     pairs = [stereo_pair(96, 128, shift=2 + i, seed=i) for i in range(4)]
     views = [prepare_views(left, right, 32) for left, right in pairs]
     left, right = np.stack([v[0] for v in views]), np.stack([v[1] for v in views])
     runners = {t: OnnxStereo(model_store / "dbstereo-tiny", intra_threads=t) for t in (1, 2, 3)}
     base = runners[2]
-    assert batch_splits(base.session.get_providers())
+    assert batch_splits(base.providers)
     batched = base.run(left, right)[0]
     for i in range(4):
         for t, runner in runners.items():

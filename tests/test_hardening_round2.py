@@ -81,21 +81,41 @@ def _jpeg(h: int = 48, w: int = 64) -> bytes:
     return buf.tobytes()
 
 
+def _python_lines(fn):
+    """fn()'s result and how many Python lines ran inside it (sys.settrace): a loop turn per
+    byte shows as hundreds of thousands of lines here, one C-speed step as a handful. A count,
+    not a clock: the same on any machine."""
+    count = 0
+
+    def tracer(frame, event, arg):
+        nonlocal count
+        if event == "line":
+            count += 1
+        return tracer
+
+    sys.settrace(tracer)
+    try:
+        result = fn()
+    finally:
+        sys.settrace(None)
+    return result, count
+
+
 def test_fill_bytes_before_a_marker_are_skipped_in_one_step():
     data = _jpeg()
-    padded = data[:2] + b"\xff" * 30_000_000 + data[2:]  # 30 MB of fill before the first marker
-    t0 = time.perf_counter()
-    assert image_size(padded, "JPEG") == (64, 48)
-    assert time.perf_counter() - t0 < 1.0  # one C-speed step (a loop turn per byte took 5.8 s)
+    padded = data[:2] + b"\xff" * 300_000 + data[2:]  # 300 kB of fill before the first marker
+    size, lines = _python_lines(lambda: image_size(padded, "JPEG"))
+    assert size == (64, 48)
+    assert lines < 2_000, f"{lines} Python lines for 300 kB of fill"
 
 
 def test_stuffed_bytes_in_the_scan_are_skipped_in_one_step():
     data = _jpeg()
     eoi = data.rindex(b"\xff\xd9")
-    padded = data[:eoi] + b"\xff\x00" * 10_000_000 + data[eoi:]  # 20 MB of stuffed 0xFF00 in the scan
-    t0 = time.perf_counter()
-    assert jpeg_scan_count(padded, 64) == 1
-    assert time.perf_counter() - t0 < 1.0
+    padded = data[:eoi] + b"\xff\x00" * 100_000 + data[eoi:]  # 200 kB of stuffed 0xFF00 in the scan
+    scans, lines = _python_lines(lambda: jpeg_scan_count(padded, 64))
+    assert scans == 1
+    assert lines < 2_000, f"{lines} Python lines for 200 kB of stuffed bytes"
     assert [m for m, _ in jpeg_markers(padded)].count(0xDA) == 1
 
 
@@ -179,6 +199,7 @@ def test_a_numeric_id_is_refused_and_a_string_id_is_echoed(client):
 
 # -- 3. connections that cannot be hoarded ----------------------------------------------------
 
+@pytest.mark.slow
 def test_idle_keep_alive_connections_make_room_for_a_new_client(server):
     """At the connection cap, connections idle between requests are closed first: a new client
     is served at once instead of getting 503 for the whole keep-alive period."""
@@ -212,6 +233,7 @@ def test_idle_keep_alive_connections_make_room_for_a_new_client(server):
             s.close()
 
 
+@pytest.mark.slow
 def test_a_client_hanging_up_mid_upload_is_client_gone_not_500(server):
     port, _ = server()
     s = socket.create_connection(("127.0.0.1", port))

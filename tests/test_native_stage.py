@@ -1,6 +1,6 @@
-"""The native CPU full-resolution stage (dbstereo/runtime/guided_stage.py) against the graph's:
-the shipped folder's full graph, and its stage-free graph followed by the native stage, on the
-same pairs (issue: the full-resolution stage at native speed)."""
+"""The native implementations (dbstereo/runtime/: the cost volume, the regression, the context
+upsampler, the kernels' cache) against the network's PyTorch reference (the stage's two
+implementations are held together in test_pipeline.py)."""
 
 from __future__ import annotations
 
@@ -10,7 +10,8 @@ from conftest import ROOT, stereo_pair
 
 from dbstereo.data.datasets import SyntheticSplit
 from dbstereo.manifest import Manifest
-from dbstereo.onnx_runner import StereoRuntime, native_stage_for, prepare_views
+from dbstereo.runtime.executor import StereoRuntime
+from dbstereo.runtime.views import prepare_views
 
 SHIPPED = sorted(p for p in (ROOT / "model_store").iterdir() if (p / "model.json").exists())
 
@@ -18,28 +19,6 @@ SHIPPED = sorted(p for p in (ROOT / "model_store").iterdir() if (p / "model.json
 def _pairs():
     ds = SyntheticSplit("test", 2, 192, 384)
     return [(ds[i]["left"], ds[i]["right"]) for i in range(2)] + [stereo_pair(96, 160, shift=9, seed=3)]
-
-
-@pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
-def test_native_stage_reproduces_the_graphs_stage(folder):
-    man = Manifest.read(folder / "model.json")
-    assert man.stage_graph is not None, f"{folder.name} ships no stage-free graph"
-    graph = StereoRuntime(folder, intra_threads=2, native=False)
-    native = StereoRuntime(folder, intra_threads=2)
-    assert graph.implementation == "graph" and native.implementation == "native"
-    flips = total = 0
-    for left, right in _pairs():
-        lt, rt, (h, w) = prepare_views(left, right, man.divisor)
-        a = graph.run(lt[None], rt[None])[0][0, :h, :w]
-        b = native.run(lt[None], rt[None])[0][0, :h, :w]
-        diff = np.abs(a - b)
-        # Everything but the near-tie flips agrees to float rounding ...
-        assert np.median(diff) < 1e-4
-        flips += int((diff > 0.01).sum())
-        total += diff.size
-    # ... and the flips (a hypothesis that wins by less than the float noise of its cost) are
-    # at most 0.5 % of the pixels.
-    assert flips / total <= 0.005, f"{flips} of {total} pixels differ by more than 0.01 px"
 
 
 @pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
@@ -56,9 +35,12 @@ def test_the_native_upsampler_reproduces_the_networks_context_upsampling(folder)
     from dbstereo.training.checkpoints import load_model_from_checkpoint
 
     man = Manifest.read(folder / "model.json")
-    assert man.stage_graph is not None and man.stage_graph["aggregation"]["outputs"] == list(AGGREGATION_OUTPUTS)
     runtime = StereoRuntime(folder, intra_threads=2)
-    assert runtime.upsampler is not None and runtime.volume is not None and runtime.regression is not None
+    steps = {s.name: s for s, _ in runtime.blocks["network"]}
+    assert runtime.implementations["network"] == "native"
+    assert list(steps["aggregation"].outputs) == list(AGGREGATION_OUTPUTS)
+    assert {steps[n].native for n in ("cost_volume", "regression", "upsampler")} == {
+        "cost_volume", "windowed_regression", "context_upsampler"}
     model = with_stage_settings(load_model_from_checkpoint(str(folder / "weights.pt")), search_radius=0,
                                 propagation_steps=()).eval()
     for left, right in _pairs():
@@ -115,16 +97,6 @@ def test_the_native_regression_is_the_networks():
         WindowedRegression(0)
 
 
-def test_the_runtime_chooses_native_on_cpu_and_the_graph_on_gpu_providers():
-    folder = ROOT / "model_store" / "dbstereo-tiny"
-    man = Manifest.read(folder / "model.json")
-    assert native_stage_for(man, ["CPUExecutionProvider"]) is not None
-    assert native_stage_for(man, None) is not None
-    assert native_stage_for(man, ["CUDAExecutionProvider", "CPUExecutionProvider"]) is None
-    assert native_stage_for(man, [("TensorrtExecutionProvider", {}), "CPUExecutionProvider"]) is None
-    assert native_stage_for(man.model_copy(update={"stage_graph": None}), ["CPUExecutionProvider"]) is None
-
-
 def test_the_service_says_where_the_stage_runs(client):
     models = {m["name"]: m for m in client.get("/v1/models").json()["models"]}
     assert models["dbstereo-tiny"]["stage"] == "native"
@@ -141,14 +113,15 @@ def test_kernel_cache_goes_to_the_writable_directory_even_if_numba_was_imported_
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"} | {"TMPDIR": str(tmp_path)}
     code = ("import numba\n"
             "from dbstereo.manifest import Manifest\n"
-            "from dbstereo.onnx_runner import native_stage_for\n"
-            f"assert native_stage_for(Manifest.read({str(SHIPPED[0] / 'model.json')!r}), None) is not None\n"
+            "from dbstereo.runtime.executor import StereoRuntime\n"
+            f"assert StereoRuntime({str(SHIPPED[0])!r}).implementation == 'native'\n"
             "print(numba.config.CACHE_DIR)\n")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == str(tmp_path / "dbstereo-numba")
 
 
+@pytest.mark.slow
 def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
     """numba caches a kernel under its module and name; the kernels used to be closures, which
     it looked up by per-process objects, so every process (each replica, each test server)
@@ -159,7 +132,8 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
     import subprocess
     import sys
 
-    from dbstereo.runtime.guided_stage import GuidedStage, StageSettings
+    from dbstereo.runtime.guided_settings import StageSettings
+    from dbstereo.runtime.guided_stage import GuidedStage
 
     man = Manifest.read(SHIPPED[0] / "model.json")
     left, right = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in stereo_pair(32, 48, shift=4))
@@ -177,7 +151,8 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
                 "CostVolume(2, 4)(np.ones((1, 4, 3, 6), np.float32), np.ones((1, 4, 3, 6), np.float32))\n")
     code = ("import numpy as np\n"
             "from dbstereo.manifest import Manifest\n"
-            "from dbstereo.runtime.guided_stage import GuidedStage, StageSettings, kernels\n"
+            "from dbstereo.runtime.guided_settings import StageSettings\n"
+            "from dbstereo.runtime.guided_stage import GuidedStage, kernels\n"
             "from dbstereo.runtime.context_upsampler import ContextUpsampler, kernels as up_kernels\n"
             f"man = Manifest.read({str(SHIPPED[0] / 'model.json')!r})\n"
             "v = np.random.default_rng(0).random((3, 32, 48), dtype=np.float32)\n"
@@ -194,30 +169,31 @@ def test_a_second_process_loads_the_compiled_kernels_from_the_cache():
     assert misses == 0 and hits >= 5, out.stdout
 
 
-def test_the_stage_threads_sleep_when_idle():
+@pytest.mark.slow
+def test_the_stage_threads_wait_passively():
     """numba's OpenMP layer (libgomp) spins idle threads after each parallel kernel by default,
-    taking the cores the next network run needs; the stage makes them wait passively. In a
-    fresh interpreter: after a stage call, a 150 ms sleep costs (almost) no CPU time."""
+    taking the cores the next network run needs; the runtime asks it to wait passively before
+    libgomp starts. In a fresh interpreter, after a stage call, libgomp was started with
+    OMP_WAIT_POLICY=PASSIVE (and a user's own value wins). What that saves in CPU time is
+    measured by bench.idle_cpu, not here."""
     import os
     import subprocess
     import sys
 
-    code = ("import time, numpy as np, numba\n"
+    code = ("import os, numpy as np, numba\n"
             "from dbstereo.manifest import Manifest\n"
-            "from dbstereo.runtime.guided_stage import GuidedStage, StageSettings\n"
+            "from dbstereo.runtime.guided_settings import StageSettings\n"
+            "from dbstereo.runtime.guided_stage import GuidedStage\n"
             f"man = Manifest.read({str(SHIPPED[0] / 'model.json')!r})\n"
-            "v = np.random.default_rng(0).random((3, 480, 640), dtype=np.float32)\n"
-            "st = GuidedStage(StageSettings.from_config(man.config))\n"
-            "d = np.full((480, 640), 4.0, np.float32)\n"
-            "st(d, v, v)\n"
-            "cpu = []\n"
-            "for _ in range(3):\n"
-            "    st(d, v, v); c0 = time.process_time(); time.sleep(0.15); cpu.append(time.process_time() - c0)\n"
-            "print(numba.threading_layer(), min(cpu))\n")
-    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300, cwd=ROOT)
-    assert out.returncode == 0, out.stderr[-2000:]
-    layer, cpu = out.stdout.split()
-    if layer != "omp":
-        pytest.skip(f"numba's threading layer here is {layer}, not OpenMP")
-    assert float(cpu) < 0.001, f"{float(cpu) * 1000:.1f} ms of CPU while the process slept"
+            "v = np.random.default_rng(0).random((3, 64, 96), dtype=np.float32)\n"
+            "GuidedStage(StageSettings.from_config(man.config))(np.full((64, 96), 4.0, np.float32), v, v)\n"
+            "print(numba.threading_layer(), os.environ['OMP_WAIT_POLICY'])\n")
+    for given, expected in ((None, "PASSIVE"), ("ACTIVE", "ACTIVE")):
+        env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+        if given:
+            env["OMP_WAIT_POLICY"] = given
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300,
+                             cwd=ROOT)
+        assert out.returncode == 0, out.stderr[-2000:]
+        layer, policy = out.stdout.split()
+        assert policy == expected, (given, policy)

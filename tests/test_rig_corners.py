@@ -9,6 +9,7 @@ import sys
 
 import cv2
 import numpy as np
+import pytest
 from conftest import ROOT
 
 from dbstereo.calibration import StereoCalibration, read_calibration, rectification
@@ -97,6 +98,7 @@ def test_opencv_filestorage_calibration_reads_like_json(tmp_path):
     assert abs(rect.baseline - BASELINE) < 1e-9 and rect.size == (W, H)
 
 
+@pytest.mark.slow
 def test_evaluate_cli_reports_corners_next_to_sgbm(tmp_path, model_store):
     make_rig(tmp_path / "rig", with_calibration=True)
     out = tmp_path / "r.json"

@@ -13,7 +13,7 @@ import torch
 from conftest import ROOT
 
 from dbstereo.data.datasets import SyntheticSplit
-from dbstereo.onnx_runner import OnnxStereo
+from dbstereo.runtime.executor import OnnxStereo
 from dbstereo.training.store_weights import load_store_weights, weights_from_onnx
 
 SHIPPED = sorted(p for p in (ROOT / "model_store").iterdir() if (p / "model.json").exists())

@@ -9,7 +9,7 @@ import pytest
 from conftest import ROOT, stereo_pair
 
 from dbstereo.manifest import Manifest
-from dbstereo.onnx_runner import OnnxStereo
+from dbstereo.runtime.executor import OnnxStereo
 from dbstereo.runtime.wide_range import WideRange, downsample_views, merge, upsample
 
 TINY = ROOT / "model_store" / "dbstereo-tiny"
@@ -75,7 +75,7 @@ def test_it_reaches_past_the_networks_range_and_leaves_far_scenes_alone():
 def test_where_the_half_pass_takes_over_the_answer_is_refined_at_full_resolution():
     """A near surface (140 px, fine texture): the half pass finds it but only to its own
     precision; the native stage, run on the merged map, brings it to the full resolution's."""
-    from dbstereo.onnx_runner import prepare_views
+    from dbstereo.runtime.views import pad_to, padded_size, prepare_views
 
     wide = OnnxStereo(TINY, intra_threads=2)
     assert wide.implementation == "native"
@@ -83,14 +83,17 @@ def test_where_the_half_pass_takes_over_the_answer_is_refined_at_full_resolution
     inner = (slice(16, -16), slice(200, -16))
     merged = np.abs(wide.predict(left, right)[inner] - 140)
     lt, rt, _ = prepare_views(left, right, wide.manifest.divisor)
-    half = wide._pass(downsample_views(lt[None]), downsample_views(rt[None]), None, True)[0][0] * 2
+    h, w = lt.shape[1] // 2, lt.shape[2] // 2
+    sl, sr = (np.stack([pad_to(v, *padded_size(h, w, wide.manifest.divisor)) for v in downsample_views(x[None])])
+              for x in (lt, rt))
+    half = wide.refine(wide.network(sl, sr)[0], sl, sr, block="half_stage")[0, :h, :w] * 2  # the half pass alone
     half_only = np.abs(upsample(half[None], *left.shape[:2])[0][inner] - 140)  # as merge enlarges it
     assert np.median(merged) < 0.8
     assert np.median(merged) < 0.6 * np.median(half_only)
 
 
 def test_without_the_half_pass_refinement_the_full_resolution_stage_still_refines_the_merge():
-    """``refine_half: false`` in a card's wide_range (measured, not shipped: docs/models.md): the
+    """``refine_half: false`` in a card's wide_range (measured, not shipped: docs/experiments.md): the
     half pass's network answer goes into the merge unrefined; the stage's one run at full
     resolution still finds the near surface, but less of it than the shipped setting does."""
     from dataclasses import replace

@@ -1,6 +1,7 @@
 """The peer: the same model folder served by BentoML (``@bentoml.service``, one worker, no
-batching), doing what a team would write by hand: OpenCV decode, the model's padding, one
-``session.run`` with the same session options as ours, a 16-bit KITTI PNG back. Runs in its own
+batching), doing what a team would write by hand: OpenCV decode, the model's padding, the
+graphs of the manifest's pipeline in order (the network's graph, then the stage's: no
+wide-range pass) with the same session options as ours, a 16-bit KITTI PNG back. Runs in its own
 venv (``.venv-peers``, bench/peers.py makes it), never imported by the service or the tests."""
 
 from __future__ import annotations
@@ -30,8 +31,12 @@ class Stereo:
         opts.intra_op_num_threads = THREADS
         opts.inter_op_num_threads = 1
         opts.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        self.session = ort.InferenceSession(str(MODEL_DIR / manifest["file"]), sess_options=opts,
-                                            providers=["CPUExecutionProvider"])
+        pipeline = manifest.get("pipeline")
+        files = ([pipeline["network"]["graph"][0]["graph"]]
+                 + ([pipeline["stage"]["graph"][0]["graph"]] if pipeline.get("stage") else [])
+                 if pipeline else [manifest["file"]])
+        self.sessions = [ort.InferenceSession(str(MODEL_DIR / f), sess_options=opts, providers=["CPUExecutionProvider"])
+                         for f in files]
         self.divisor = int(manifest["divisor"])
         self.out = tempfile.mkdtemp(prefix="peer-", dir="/dev/shm" if os.path.isdir("/dev/shm") else None)
 
@@ -47,7 +52,11 @@ class Stereo:
         ph, pw = max(2 * d, -(-h // d) * d), max(2 * d, -(-w // d) * d)
         pad = ((0, 0), (0, ph - h), (0, pw - w))
         feed = {"left": np.pad(lt, pad, mode="edge")[None], "right": np.pad(rt, pad, mode="edge")[None]}
-        disp = self.session.run(["disparity"], feed)[0][0, :h, :w]
+        disp = self.sessions[0].run(["disparity"], feed)[0]
+        if len(self.sessions) > 1:
+            stage = self.sessions[1]
+            disp = stage.run([stage.get_outputs()[0].name], {"disparity": disp, **feed})[0]
+        disp = disp[0, :h, :w]
         png = np.where(disp > 0, np.maximum(np.rint(disp * 256), 1), 0).clip(0, 65535).astype(np.uint16)
         path = Path(self.out) / f"{os.getpid()}-{id(png)}.png"
         cv2.imwrite(str(path), png, [cv2.IMWRITE_PNG_COMPRESSION, 1])

@@ -11,9 +11,12 @@ import torch
 from torch import nn
 
 from ..manifest import CONFIDENCE_OUTPUT, Manifest, sha256_of
+from ..runtime.pipeline import Pipeline, Step
 from .model import DIVISOR, IMAGENET_MEAN, IMAGENET_STD, DBStereo, count_parameters
 
 OPSET = 18
+# The stage graph's output (an output may not share its input's name).
+STAGE_OUTPUT = "refined"
 
 
 def has_confidence(model: DBStereo) -> bool:
@@ -62,10 +65,27 @@ class FromVolume(nn.Module):
         return self.model.upsampler_inputs(volume, f4, f8, f16, left)
 
 
+class StageOnly(nn.Module):
+    """The full-resolution stage alone (the pipeline's ``stage`` block as a graph): disparity
+    (B, H, W) and both views -> the refined disparity (B, H, W). No parameters."""
+
+    def __init__(self, model: DBStereo) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, disparity: torch.Tensor, left: torch.Tensor, right: torch.Tensor):
+        m, d = self.model, disparity.unsqueeze(1)
+        for stage in (m.propagation, m.search, m.matching):
+            if stage is not None:
+                d = stage(d, left, right)
+        return d.squeeze(1)
+
+
 def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 512), part: str = "full") -> float:
     """Write ``path``; returns the export wall time in seconds. ``part``: "full" (left, right ->
-    disparity[, confidence]), or the native runtime's two stage-free graphs, "volume-inputs"
-    (``VolumeInputs``) and "from-volume" (``FromVolume``)."""
+    disparity[, confidence], with whatever stages the model has), the native runtime's two
+    stage-free graphs, "volume-inputs" (``VolumeInputs``) and "from-volume" (``FromVolume``), or
+    "stage" (``StageOnly``: disparity, left, right -> refined)."""
     from torch.export import Dim
 
     from ..runtime.cost_volume import AGGREGATION_INPUTS, VOLUME_INPUTS
@@ -94,8 +114,13 @@ def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 
         args, inputs = (volume, f4, f8, f16, x), list(AGGREGATION_INPUTS)
         shapes = {"volume": {0: batch, 3: 8 * hq, 4: 8 * wq}, "f4": {0: batch, 2: 8 * hq, 3: 8 * wq},
                   "f8": {0: batch, 2: 4 * hq, 3: 4 * wq}, "f16": {0: batch, 2: 2 * hq, 3: 2 * wq}, "left": spec}
+    elif part == "stage":
+        wrapper, names = StageOnly(model), [STAGE_OUTPUT]
+        disp = torch.rand(2, h, w) * 40.0
+        args, inputs = (disp, x, x.clone()), ["disparity", "left", "right"]
+        shapes = {"disparity": {0: batch, 1: DIVISOR * hq, 2: DIVISOR * wq}, "left": spec, "right": spec}
     else:
-        raise ValueError(f"part is full, volume-inputs or from-volume, not {part!r}")
+        raise ValueError(f"part is full, volume-inputs, from-volume or stage, not {part!r}")
     wrapper = wrapper.eval()
     path.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -186,7 +211,7 @@ AGGREGATION_GRAPH_FILE = "model.aggregation.onnx"
 def has_native_stage(model: DBStereo) -> bool:
     """Whether the model's full-resolution stage has a native runtime implementation
     (dbstereo/runtime/guided_stage.py), so its folder should carry the stage-free graph too."""
-    from ..runtime.guided_stage import supports
+    from ..runtime.guided_settings import supports
 
     return supports(model.cfg.to_dict())
 
@@ -218,3 +243,56 @@ def export_stage_graph(model: DBStereo, folder: Path) -> dict:
                             "outputs": list(AGGREGATION_OUTPUTS)},
             "regression": {"implementation": "dbstereo.runtime.regression", "radius": model.cfg.inference_radius},
             "upsampler": "dbstereo.runtime.context_upsampler"}
+
+
+STAGE_FILE = "model.stage.onnx"
+# The half_stage block's graph (runtime/pipeline.py): the stage with the wide-range pass's rounds.
+HALF_STAGE_FILE = "model.stage-half.onnx"
+
+
+def network_only(model: DBStereo) -> DBStereo:
+    """The same weights without any full-resolution stage: what the pipeline's network block computes."""
+    return with_stage_settings(model, search_radius=0, propagation_steps=())
+
+
+def _stage_graph(model: DBStereo, path: Path) -> list[Step]:
+    export_onnx(model, path, part="stage")
+    return [Step(name="stage", graph=path.name, sha256=sha256_of(path),
+                 inputs={"disparity": "disparity", "left": "left", "right": "right"}, outputs={STAGE_OUTPUT: "disparity"})]
+
+
+def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.onnx",
+                    half_rounds: int | None = None) -> Pipeline:
+    """Every graph of the model's pipeline into ``folder``, and the pipeline (runtime/pipeline.py):
+
+    - the network block's graph implementation, ``network_file`` (the network without its stage);
+    - where the stage has a native implementation, the network's native implementation (the
+      stage-free graphs of ``export_stage_graph`` with the native kernels between them) and the
+      native stage;
+    - where the model has a stage, its graph implementation (``StageOnly``, ``STAGE_FILE``);
+    - with ``half_rounds``, a ``half_stage`` block: the same stage with that many propagation
+      rounds, for the wide-range pass (natively and as ``HALF_STAGE_FILE``).
+    """
+    from ..runtime.pipeline import Block, from_stage_graph, guided_stage_step
+
+    net = network_only(model)
+    path = folder / network_file
+    export_onnx(net, path)
+    outputs = ["disparity", "confidence"] if has_confidence(model) else ["disparity"]
+    network_graph = [Step(name="network", graph=path.name, sha256=sha256_of(path), inputs={"left": "left", "right": "right"},
+                          outputs={n: n for n in outputs})]
+    has_stage = any(s is not None for s in (model.propagation, model.search, model.matching))
+    if half_rounds is not None and model.matching is None:
+        raise ValueError("half_rounds: only the guided stage has propagation rounds")
+    stage_graph = _stage_graph(model, folder / STAGE_FILE) if has_stage else None
+    half_graph = (_stage_graph(with_stage_settings(model, propagation_rounds=half_rounds), folder / HALF_STAGE_FILE)
+                  if half_rounds is not None else None)
+    if has_native_stage(model):
+        config = model.cfg.to_dict()
+        native = from_stage_graph(export_stage_graph(model, folder), config, path.name, sha256_of(path), outputs)
+        stage = Block(native=native.stage.native if native.stage else None, graph=stage_graph)
+        half = (Block(native=[guided_stage_step(config, half_rounds)], graph=half_graph)
+                if half_rounds is not None else None)
+        return Pipeline(network=Block(native=native.network.native, graph=network_graph), stage=stage, half_stage=half)
+    return Pipeline(network=Block(graph=network_graph), stage=Block(graph=stage_graph) if stage_graph else None,
+                    half_stage=Block(graph=half_graph) if half_graph else None)

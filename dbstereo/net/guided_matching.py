@@ -104,7 +104,8 @@ class GuidedMatching(nn.Module):
                  filter_radius: int = 4, filter_eps: float = 1e-4, gradient_weight: float = 0.9,
                  max_intensity: float = 1.0, max_gradient: float = 0.3, normalize_window: int = 15,
                  normalize_eps: float = 0.02, prior_weight: float = 0.002, prior_cap: float | None = 8.0,
-                 min_texture: float = 0.02, filter_subsample: int = 1, filter_upsample: str = "coefficients") -> None:
+                 min_texture: float = 0.02, filter_subsample: int = 1, filter_upsample: str = "coefficients",
+                 switch_margin: float = 0.0) -> None:
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
@@ -118,6 +119,7 @@ class GuidedMatching(nn.Module):
         self.normalize_window, self.normalize_eps = normalize_window, normalize_eps
         self.prior_weight, self.prior_cap = prior_weight, prior_cap
         self.min_texture = min_texture
+        self.switch_margin = switch_margin
 
     def cost(self, warped: torch.Tensor, gray_left: torch.Tensor, guide_stats: tuple,
              norm_left: torch.Tensor) -> torch.Tensor:
@@ -155,6 +157,8 @@ class GuidedMatching(nn.Module):
             if self.prior_weight > 0:
                 jump = (hyp - prior).abs()
                 cost = cost + self.prior_weight * (jump if self.prior_cap is None else jump.clamp(max=self.prior_cap))
+            if self.switch_margin > 0:  # the neighbours' planes must win by the margin
+                cost = torch.cat([cost[:, :1], cost[:, 1:] + self.switch_margin], dim=1)
             # Plane 0 is the pixel's own disparity: ArgMin keeps it on ties.
             disp = torch.gather(hyp, 1, cost.argmin(dim=1, keepdim=True))
         # The search's hypotheses are d + whole offsets: one shared fractional weight, one gather.

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .guided_stage import GRADIENT_WEIGHT, MAX_GRADIENT, MAX_INTENSITY
+from .guided_settings import GRADIENT_WEIGHT, MAX_GRADIENT, MAX_INTENSITY
 
 njit = nb.njit(cache=True, nogil=True)
 pjit = nb.njit(cache=True, nogil=True, parallel=True)
@@ -419,8 +419,10 @@ def blend_value(dst, value, mask):
 
 
 @pjit
-def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_weight, prior_cap):
-    """One round: every pixel takes the best of its own and its neighbours' disparities."""
+def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_weight, prior_cap, switch_margin):
+    """One round: every pixel takes the best of its own and its neighbours' disparities; a
+    neighbour's must cost ``switch_margin`` less than the pixel's own (hysteresis: a near tie
+    keeps the pixel's answer instead of letting float rounding or sensor noise decide it)."""
     h, w = disp.shape
     k = dx.shape[0]
     hh, ww = h // 2, w // 2
@@ -431,6 +433,7 @@ def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_wei
     ty0, ty1, tly = upsample_table(h, hh)
     pw = np.float32(prior_weight)
     cap = np.float32(prior_cap)
+    margin = np.float32(switch_margin)
     for y in prange(h):
         best_c = np.empty(w, np.float32)
         c = np.empty(w, np.float32)
@@ -446,6 +449,8 @@ def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_wei
                 best_c[:] = c
                 orow[:] = hyp
             else:
+                if margin > 0:
+                    c += margin
                 take_lower(c, hyp, best_c, orow, mask)
     return out
 

@@ -22,39 +22,21 @@ level, where numba's cache finds them again in the next process); this module se
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from types import ModuleType
 
 import numpy as np
 
+from .guided_settings import (
+    FILTER_EPS,
+    FILTER_RADIUS,
+    GRADIENT_WEIGHT,
+    MIN_TEXTURE,
+    NORMALIZE_EPS,
+    NORMALIZE_WINDOW,
+    TEXTURE_WINDOW,
+    StageSettings,
+)
 from .native import RUN_LOCK, numba_module
-
-# The guided stage's fixed constants (GuidedMatching's defaults, which every export uses).
-FILTER_RADIUS, FILTER_EPS = 4, 1e-4
-GRADIENT_WEIGHT, MAX_INTENSITY, MAX_GRADIENT = 0.9, 1.0, 0.3
-NORMALIZE_WINDOW, NORMALIZE_EPS = 15, 0.02
-MIN_TEXTURE, TEXTURE_WINDOW = 0.02, 7
-
-
-@dataclass(frozen=True)
-class StageSettings:
-    steps: tuple[int, ...]
-    rounds: int
-    radius: int
-    prior_weight: float
-    prior_cap: float | None
-
-    @classmethod
-    def from_config(cls, cfg: dict) -> StageSettings:
-        return cls(tuple(int(s) for s in cfg["propagation_steps"]), int(cfg["propagation_rounds"]),
-                   int(cfg["search_radius"]), float(cfg["guided_prior_weight"]),
-                   None if cfg.get("guided_prior_cap") is None else float(cfg["guided_prior_cap"]))
-
-
-def supports(cfg: dict) -> bool:
-    """Whether a manifest's variant config has a stage this module implements."""
-    return (cfg.get("full_res_matching") == "guided" and int(cfg.get("search_radius", 0)) >= 1
-            and int(cfg.get("guided_filter_subsample", 1)) == 2 and cfg.get("guided_filter_upsample") == "output")
 
 
 def kernels() -> ModuleType:
@@ -104,5 +86,5 @@ class GuidedStage:
         cap = -1.0 if s.prior_cap is None else s.prior_cap
         for _ in range(s.rounds if len(self.dx) > 1 else 0):
             disp = k.propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, self.dx, self.dy,
-                                  s.prior_weight, cap)
+                                  s.prior_weight, cap, s.switch_margin)
         return k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable)

@@ -44,7 +44,7 @@ def measure(model_dir: Path, checkpoint: Path, realval: Path, check: bool) -> di
     from ..data.datasets import SyntheticSplit
     from ..metrics import mean_metrics, stereo_metrics
     from ..net.model import DIVISOR
-    from ..onnx_runner import prepare_views
+    from ..runtime.views import prepare_views
     from .store_weights import load_store_weights
 
     model = load_store_weights(model_dir)

@@ -1,0 +1,186 @@
+"""The one runtime that executes a model folder's pipeline (pipeline.py), for the service,
+``dbstereo evaluate`` and the benches alike.
+
+The order is the same on every provider: the ``network`` block on the pair; where the manifest
+has a wide-range pass, the network again at half resolution (refined first where ``refine_half``,
+by the ``half_stage`` block where the pipeline has one, else the stage), merged into the full
+answer (wide_range.py); then the ``stage`` block once, on the merged map. Only the
+implementation of each block depends on the provider (``choose``): native steps on the CPU
+provider, where graphs of elementwise full-resolution work are bound by memory traffic, graphs
+on GPU providers, where they are cheap. Both compute the same function (tests/test_pipeline.py
+holds them together on the real rig's and Middlebury's pairs).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..manifest import Manifest
+from . import registry
+from .pipeline import BLOCK_OUTPUTS, Block, Pipeline, Step
+from .sessions import batch_splits, check_io, make_session, run_feeds, verify_files
+from .views import pad_to, padded_size, prepare_views
+from .wide_range import WideRange, downsample_views, merge
+
+CPU = "CPUExecutionProvider"
+
+
+def first_provider(providers: list | None) -> str:
+    first = providers[0] if providers else CPU
+    return first[0] if isinstance(first, tuple) else first
+
+
+def choose(name: str, block: Block, providers: list | None, native: bool | None) -> str:
+    """Which implementation of block ``name`` runs.
+
+    ``native`` True/False forces one for every block (False: the graph where a block has one, as
+    on a host without numba). None: where numba is installed, the stage natively on every
+    provider (its argmin over hypotheses flips at near ties when its sums run in another order,
+    so the graph stage differs from the native one on 0.1-0.2 % of a rig pair's pixels, and the
+    wide-range pass compounds that: one implementation everywhere gives one answer everywhere),
+    and the network natively on the CPU provider, as its graph on the others (the two agree to
+    about 1e-4 px). A block with one implementation runs that one."""
+    impls = block.implementations()
+    if native is True:
+        if "native" not in impls:
+            raise ValueError(f"block {name!r} has no native implementation")
+        return "native"
+    if native is False:
+        return "graph" if "graph" in impls else "native"
+    can_native = "native" in impls and registry.supported()
+    if name == "network" and first_provider(providers) != CPU and "graph" in impls:
+        return "graph"
+    if can_native:
+        return "native"
+    if "graph" in impls:
+        return "graph"
+    raise ValueError(f"block {name!r} runs only natively, and numba is not installed")
+
+
+def plan(pipeline: Pipeline, providers: list | None, native: bool | None = None) -> dict[str, str]:
+    """Each block's implementation for these providers (``choose``)."""
+    return {name: choose(name, block, providers, native) for name, block in pipeline.blocks().items()}
+
+
+class _Graph:
+    """A graph step: its session, run on the step's feeds by name."""
+
+    def __init__(self, step: Step, model_dir: Path, providers: list | None, intra_threads: int) -> None:
+        assert step.graph is not None
+        self.session = make_session(model_dir / step.graph, providers, intra_threads)
+        self.outputs = list(step.outputs)
+        check_io(self.session, step.graph, list(step.inputs), self.outputs)
+
+    def __call__(self, feeds: dict[str, np.ndarray], run_options=None, split: bool = True) -> dict[str, np.ndarray]:
+        return dict(zip(self.outputs, run_feeds(self.session, feeds, self.outputs, run_options, split), strict=True))
+
+
+class _Native:
+    def __init__(self, step: Step) -> None:
+        assert step.native is not None
+        self.impl = registry.build(step.native, step.params)
+        if sorted(step.inputs) != sorted(self.impl.inputs) or not set(step.outputs) <= set(self.impl.outputs):
+            raise ValueError(f"step {step.name!r}: {step.native} takes {list(self.impl.inputs)} and gives "
+                             f"{list(self.impl.outputs)}; the manifest wires {list(step.inputs)} -> {list(step.outputs)}")
+
+    def __call__(self, feeds: dict[str, np.ndarray], run_options=None, split: bool = True) -> dict[str, np.ndarray]:
+        return self.impl(feeds)
+
+
+class StereoRuntime:
+    """One model folder ready to run batches of padded pairs through its pipeline."""
+
+    def __init__(self, model_dir: str | Path, providers: list | None = None, intra_threads: int = 0,
+                 native: bool | None = None, wide_range: bool = True,
+                 implementations: dict[str, str] | None = None) -> None:
+        """``implementations`` overrides ``plan``'s choice per block (``{"network": "graph"}``
+        runs on CPU what GPU providers run)."""
+        model_dir = Path(model_dir)
+        if model_dir.suffix == ".onnx":
+            model_dir = model_dir.parent
+        self.manifest = manifest = Manifest.read(model_dir / "model.json")
+        self.pipeline = manifest.resolved_pipeline()
+        verify_files(model_dir, {manifest.file: manifest.sha256, **self.pipeline.graph_files()})
+        self.implementations = {**plan(self.pipeline, providers, native), **(implementations or {})}
+        self.blocks: dict[str, list[tuple[Step, _Graph | _Native]]] = {}
+        for name, kind in self.implementations.items():
+            block = getattr(self.pipeline, name)
+            if kind not in block.implementations():
+                raise ValueError(f"block {name!r} has no {kind} implementation")
+            steps = block.implementations()[kind]
+            if kind == "native" or any(s.native for s in steps):
+                from .native import set_threads
+
+                set_threads(intra_threads)
+            self.blocks[name] = [(s, _Graph(s, model_dir, providers, intra_threads) if s.graph else _Native(s))
+                                 for s in steps]
+        self.providers = (self.blocks["network"][0][1].session.get_providers()
+                          if isinstance(self.blocks["network"][0][1], _Graph) else [CPU])
+        self.outputs = list(BLOCK_OUTPUTS["network"][: 2 if manifest.confidence_output else 1])
+        # The manifest's wide-range pass (wide_range.py), unless the caller turns it off.
+        self.wide_range = (WideRange.from_manifest(manifest.wide_range)
+                           if wide_range and manifest.wide_range is not None else None)
+
+    @property
+    def implementation(self) -> str:
+        """Where the full-resolution stage runs ("native" or "graph"; the network's where the
+        model has no stage block)."""
+        return self.implementations.get("stage", self.implementations["network"])
+
+    def block(self, name: str, values: dict[str, np.ndarray], run_options=None, split: bool = True
+              ) -> dict[str, np.ndarray]:
+        """Run one block's steps on ``values``: every value its steps produce, by name."""
+        env = dict(values)
+        for step, run in self.blocks[name]:
+            results = run({k: env[v] for k, v in step.inputs.items()}, run_options, split)
+            for own, value in step.outputs.items():
+                env[value] = results[own]
+        return env
+
+    def network(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool = True) -> list[np.ndarray]:
+        """(B, 3, H, W) padded views -> the network's [disparity, confidence?], before the stage."""
+        env = self.block("network", {"left": left, "right": right}, run_options, split)
+        return [env[n] for n in self.outputs]
+
+    def refine(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray, run_options=None,
+               split: bool = True, block: str = "stage") -> np.ndarray:
+        """The stage block (or ``half_stage``, falling back to the stage where the pipeline has
+        none) on (B, H, W) disparity; unchanged where the model has no stage."""
+        if block not in self.blocks:
+            block = "stage"
+        if block not in self.blocks:
+            return disp
+        return self.block(block, {"disparity": disp, "left": left, "right": right}, run_options, split)["disparity"]
+
+    def run(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool | None = None) -> list[np.ndarray]:
+        """(B, 3, H, W) float32 padded views -> [disparity, confidence?], each (B, H, W) float32:
+        the network, the wide-range pass merged in where the manifest has one, then the stage."""
+        split = batch_splits(self.providers) if split is None else split
+        outs = self.network(left, right, run_options, split)
+        if self.wide_range is not None:
+            h, w = left.shape[2] // 2, left.shape[3] // 2
+            ph, pw = padded_size(h, w, self.manifest.divisor)
+            small = [np.stack([pad_to(v, ph, pw) for v in downsample_views(views)]) for views in (left, right)]
+            half = self.network(small[0], small[1], run_options, split)
+            if self.wide_range.refine_half:
+                half[0] = self.refine(half[0], small[0], small[1], run_options, split, block="half_stage")
+            outs = merge(outs, [o[:, :h, :w] for o in half], self.wide_range)
+        outs[0] = self.refine(outs[0], left, right, run_options, split)
+        return outs
+
+
+class OnnxStereo(StereoRuntime):
+    """A model directory ready to predict one pair at a time."""
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        """left, right: (H, W[, C]) images -> (H, W) float32 disparity in pixels."""
+        return self.predict_all(left, right)[0]
+
+    def predict_all(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(disparity, confidence or None), each (H, W) float32."""
+        lt, rt, (h, w) = prepare_views(left, right, self.manifest.divisor, self.manifest.value_range)
+        outs = self.run(lt[None], rt[None])
+        disp = outs[0][0, :h, :w]
+        return disp, (outs[1][0, :h, :w] if len(outs) > 1 else None)

@@ -1,0 +1,37 @@
+"""The guided full-resolution stage's settings and fixed constants, apart from its kernels:
+guided_kernels.py (numba, compiled on import) and guided_stage.py (which sets numba up first) both
+read them, and the manifest asks ``supports`` without importing numba."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+# The guided stage's fixed constants (GuidedMatching's defaults, which every export uses).
+FILTER_RADIUS, FILTER_EPS = 4, 1e-4
+GRADIENT_WEIGHT, MAX_INTENSITY, MAX_GRADIENT = 0.9, 1.0, 0.3
+NORMALIZE_WINDOW, NORMALIZE_EPS = 15, 0.02
+MIN_TEXTURE, TEXTURE_WINDOW = 0.02, 7
+
+
+@dataclass(frozen=True)
+class StageSettings:
+    steps: tuple[int, ...]
+    rounds: int
+    radius: int
+    prior_weight: float
+    prior_cap: float | None
+    # A neighbour's hypothesis must cost this much less than the pixel's own (0: plain argmin).
+    switch_margin: float = 0.0
+
+    @classmethod
+    def from_config(cls, cfg: dict) -> StageSettings:
+        return cls(tuple(int(s) for s in cfg["propagation_steps"]), int(cfg["propagation_rounds"]),
+                   int(cfg["search_radius"]), float(cfg["guided_prior_weight"]),
+                   None if cfg.get("guided_prior_cap") is None else float(cfg["guided_prior_cap"]),
+                   float(cfg.get("guided_switch_margin", 0.0)))
+
+
+def supports(cfg: dict) -> bool:
+    """Whether a manifest's variant config has a stage this module implements."""
+    return (cfg.get("full_res_matching") == "guided" and int(cfg.get("search_radius", 0)) >= 1
+            and int(cfg.get("guided_filter_subsample", 1)) == 2 and cfg.get("guided_filter_upsample") == "output")

@@ -1,0 +1,164 @@
+"""The typed pipeline (dbstereo/runtime/pipeline.py, executor.py): the manifest's named steps,
+the implementation each provider runs, the same answer on every provider, older folders
+(issue: one typed pipeline)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+from conftest import ROOT
+from pydantic import ValidationError
+
+from dbstereo.manifest import Manifest
+from dbstereo.runtime.executor import OnnxStereo, StereoRuntime, plan
+from dbstereo.runtime.pipeline import Pipeline, Step
+
+SHIPPED = sorted(p for p in (ROOT / "model_store").iterdir() if (p / "model.json").exists())
+TINY = ROOT / "model_store" / "dbstereo-tiny"
+RIG = next((p for p in (ROOT.parent / "shared" / "realval" / "rig", Path("/usr/share/doc/opencv-doc/examples/data"))
+            if (p / "left01.jpg").exists()), None)
+ALOE = [p for p in (ROOT.parent / "shared" / "realval" / "middlebury" / "aloe-half" / "im0.png",
+                    Path("/usr/share/doc/opencv-doc/examples/data/aloeL.jpg")) if p.exists()]
+
+
+def _rig_pairs():
+    from dbstereo.rig_corners import rectified_pairs
+
+    _, rectified, *_ = rectified_pairs(RIG)
+    return [(cv2.cvtColor(rl, cv2.COLOR_GRAY2RGB), cv2.cvtColor(rr, cv2.COLOR_GRAY2RGB)) for rl, rr in rectified]
+
+
+def _aloe_pairs():
+    out = []
+    for left in ALOE[:1]:
+        right = left.with_name("im1.png") if left.name == "im0.png" else left.with_name("aloeR.jpg")
+        out.append(tuple(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in (left, right)))
+    return out
+
+
+@pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_shipped_folders_have_both_implementations_of_every_block(folder):
+    pipe = Manifest.read(folder / "model.json").pipeline
+    assert pipe is not None, f"{folder.name}: no pipeline in its manifest (dbstereo export-pipeline)"
+    assert set(pipe.network.implementations()) == {"native", "graph"}
+    assert pipe.stage is not None and set(pipe.stage.implementations()) == {"native", "graph"}
+    assert pipe.half_stage is not None and set(pipe.half_stage.implementations()) == {"native", "graph"}
+    assert pipe.half_stage.native[0].params["rounds"] < pipe.stage.native[0].params["rounds"]
+    assert [s.name for s in pipe.network.native or []] == ["features", "cost_volume", "aggregation", "regression",
+                                                           "upsampler"]
+
+
+def test_each_provider_runs_the_stage_natively_and_gpus_the_network_graph():
+    pipe = Manifest.read(TINY / "model.json").resolved_pipeline()
+    native = {"stage": "native", "half_stage": "native"}
+    assert plan(pipe, None) == {"network": "native", **native}
+    assert plan(pipe, ["CPUExecutionProvider"]) == {"network": "native", **native}
+    assert plan(pipe, ["CUDAExecutionProvider", "CPUExecutionProvider"]) == {"network": "graph", **native}
+    assert plan(pipe, [("TensorrtExecutionProvider", {}), "CPUExecutionProvider"])["network"] == "graph"
+    assert plan(pipe, None, native=False) == {"network": "graph", "stage": "graph", "half_stage": "graph"}
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(RIG is None, reason="OpenCV's stereo sample is not installed (opencv-doc)")
+@pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
+def test_the_gpu_providers_function_is_the_cpus_on_real_pairs(folder):
+    """What GPU providers run (the network as one graph, then the same merge and native stage),
+    run here on the CPU provider, against the CPU's native steps: on every rectified rig pair
+    and Middlebury pair, at most 0.5 % of pixels differ by more than 0.5 px."""
+    cpu = OnnxStereo(folder, intra_threads=2)
+    gpu = OnnxStereo(folder, intra_threads=2, implementations=plan(cpu.pipeline, ["CUDAExecutionProvider"]))
+    assert cpu.implementations == {"network": "native", "stage": "native", "half_stage": "native"}
+    assert gpu.implementations == {"network": "graph", "stage": "native", "half_stage": "native"}
+    worst = []
+    for left, right in _rig_pairs() + _aloe_pairs():
+        a, ca = cpu.predict_all(left, right)
+        b, cb = gpu.predict_all(left, right)
+        worst.append(float((np.abs(a - b) > 0.5).mean() * 100))
+    assert max(worst) <= 0.5, worst
+
+
+@pytest.mark.parametrize("block", ["stage", "half_stage"])
+def test_the_graph_stage_is_the_native_one_on_the_same_input(block):
+    """Each stage block's two implementations on one network answer (one pass): everything but
+    near-tie flips agrees to float rounding, the flips on at most 0.5 % of pixels."""
+    from conftest import stereo_pair
+
+    from dbstereo.data.datasets import SyntheticSplit
+    from dbstereo.runtime.views import prepare_views
+
+    native = StereoRuntime(TINY, intra_threads=2, wide_range=False)
+    graph = StereoRuntime(TINY, intra_threads=2, wide_range=False, implementations={block: "graph"})
+    ds = SyntheticSplit("test", 2, 192, 384)
+    flips = total = 0
+    for left, right in [(ds[i]["left"], ds[i]["right"]) for i in range(2)] + [stereo_pair(96, 160, shift=9, seed=3)]:
+        lt, rt, (h, w) = prepare_views(left, right, 32)
+        disp = native.network(lt[None], rt[None])[0]
+        a = native.refine(disp, lt[None], rt[None], block=block)[0, :h, :w]
+        b = graph.refine(disp, lt[None], rt[None], block=block)[0, :h, :w]
+        diff = np.abs(a - b)
+        assert np.median(diff) < 1e-4
+        flips += int((diff > 0.01).sum())
+        total += diff.size
+    assert flips / total <= 0.005
+
+
+def test_a_folder_written_before_pipelines_still_runs_the_same(tmp_path):
+    """A manifest with the older free-form ``stage_graph`` entry (no pipeline): its pipeline is
+    derived (stage-free graphs, native parts, native stage; the stage on the wide-range pass
+    too, as before half_stage blocks) and gives the shipped answer of one pass."""
+    old = tmp_path / "old"
+    shutil.copytree(TINY, old)
+    man = json.loads((old / "model.json").read_text())
+    net = {s["name"]: s for s in man["pipeline"]["network"]["native"]}
+    man["stage_graph"] = {
+        "file": net["features"]["graph"], "sha256": net["features"]["sha256"], "stage": "guided",
+        "outputs": list(net["features"]["outputs"]),
+        "cost_volume": {"groups": net["cost_volume"]["params"]["groups"],
+                        "candidates": net["cost_volume"]["params"]["candidates"]},
+        "aggregation": {"file": net["aggregation"]["graph"], "sha256": net["aggregation"]["sha256"],
+                        "inputs": list(net["aggregation"]["inputs"]), "outputs": list(net["aggregation"]["outputs"])},
+        "regression": {"radius": net["regression"]["params"]["radius"]}}
+    del man["pipeline"]
+    (old / "model.json").write_text(json.dumps(man))
+    derived = OnnxStereo(old, intra_threads=2, wide_range=False)
+    assert derived.implementations == {"network": "native", "stage": "native"}
+    from conftest import stereo_pair
+
+    left, right = stereo_pair(96, 160, shift=9, seed=5)
+    shipped = OnnxStereo(TINY, intra_threads=2, wide_range=False)
+    np.testing.assert_array_equal(derived.predict(left, right), shipped.predict(left, right))
+
+
+def test_steps_that_do_not_connect_are_refused_at_load():
+    step = {"name": "net", "graph": "model.onnx", "sha256": "0" * 64, "inputs": {"left": "left", "right": "right"},
+            "outputs": {"disparity": "disparity"}}
+    Pipeline.model_validate({"network": {"graph": [step]}})
+    with pytest.raises(ValidationError, match="reads"):
+        Pipeline.model_validate({"network": {"graph": [{**step, "inputs": {"left": "left", "right": "volume"}}]}})
+    with pytest.raises(ValidationError, match="no disparity"):
+        Pipeline.model_validate({"network": {"graph": [{**step, "outputs": {"disparity": "other"}}]}})
+    with pytest.raises(ValidationError, match="exactly one"):
+        Step(name="x", graph="a.onnx", sha256="0" * 64, native="cost_volume", inputs={}, outputs={})
+    with pytest.raises(ValidationError, match="no implementation"):
+        Pipeline.model_validate({"network": {}})
+
+
+def test_a_damaged_or_miswired_folder_is_refused(tmp_path):
+    bad = tmp_path / "bad"
+    shutil.copytree(TINY, bad)
+    stage_file = next(s.graph for s in Manifest.read(bad / "model.json").pipeline.stage.graph)
+    (bad / stage_file).write_bytes(b"not a graph")
+    with pytest.raises(ValueError, match="sha256"):
+        StereoRuntime(bad)  # a graph the CPU would not even run is still checked
+    shutil.rmtree(bad)
+    shutil.copytree(TINY, bad)
+    man = json.loads((bad / "model.json").read_text())
+    man["pipeline"]["network"]["native"][1]["native"] = "no_such_kernel"
+    (bad / "model.json").write_text(json.dumps(man))
+    with pytest.raises(ValueError, match="no native implementation"):
+        StereoRuntime(bad)
