@@ -98,11 +98,14 @@ def accuracy_section() -> list[str]:
             out += _corner_block(man, key, res)
     for real in (True, False):
         blocks = [(man, key, res) for man in cards for key, res in man.metrics.items()
-                  if "model" in res and _is_real(key) == real]
+                  if "model" in res and "frames" not in res and _is_real(key) == real]
         if blocks:
             out += ["### Real scenes" if real else "### Synthetic test split", ""]
         for man, key, res in blocks:
             out += _accuracy_block(man, key, res)
+    stability = [(man, key, res) for man in cards for key, res in man.metrics.items() if "frames" in res]
+    if stability:
+        out += _stability_section(stability)
     for man in cards:
         tr = man.training
         if tr.get("weights") == "trained":
@@ -110,6 +113,31 @@ def accuracy_section() -> list[str]:
                     f"{up(tr.get('wall_time_s', 0) / 60, 0)} min on {tr.get('hardware', 'unknown hardware')}; "
                     f"commands and recipe in the card (`model.json`).", ""]
     return out
+
+
+def _stability_section(rows: list[tuple[Manifest, str, dict]]) -> list[str]:
+    """Flicker and noise cost (dbstereo/stability.py), each model beside SGBM 3-way on the same
+    frames: our shares and errors rounded up, SGBM's down."""
+    sigmas = sorted({k for _, _, r in rows for k in r.get("sgbm", {}).get("noise_bad2", {})}, key=float)
+    first = rows[0][2]
+    out = ["### Stability: static scenes, fresh sensor noise and jitter every frame", "",
+           f"`dbstereo evaluate --data stability:SPEC --baseline sgbm --card`: per pair, {first['frames']} frames, each "
+           f"shifted by whole pixels and given fresh Gaussian noise (sigma {first['sigma']:g} grey levels) per view; "
+           "flicker is the share of pixels whose disparity moves by more than 1 px between consecutive frames "
+           "(the shift undone), on all pixels and on those where SGBM 3-way answers in both frames; noise cost is "
+           "bad-2 at each sigma (SGBM's holes filled), where the set has ground truth.", "",
+           "| model | data | pairs | flicker all % | flicker textured % | SGBM flicker textured % | "
+           + " | ".join(f"bad-2 s={k} % | SGBM bad-2 s={k} %" for k in sigmas) + " |",
+           "| --- | --- | --- | --- | --- | --- |" + " --- | --- |" * len(sigmas)]
+    for man, key, res in rows:
+        m, g = res.get("model", {}), res.get("sgbm", {})
+        noise = [(m.get("noise_bad2", {}).get(k), g.get("noise_bad2", {}).get(k)) for k in sigmas]
+        out.append(f"| {man.name} {man.version} | `{key.removeprefix('stability:')}` | {res['pairs']} | "
+                   f"{up(m['flicker_all_percent'], 2)} | {up(m['flicker_textured_percent'], 2)} | "
+                   f"{down(g['flicker_textured_percent'], 2)} | "
+                   + " | ".join(("-" if a is None else up(a, 2)) + " | " + ("-" if b is None else down(b, 2))
+                                for a, b in noise) + " |")
+    return out + [""]
 
 
 def _targets(targets: dict[str, bool]) -> str:

@@ -68,7 +68,8 @@ def _cmd_export(args: argparse.Namespace) -> int:
     out = Path(args.output)
     onnx_path = out / "model.onnx"
     t0 = time.perf_counter()
-    pipeline = export_pipeline(model, out)
+    half_rounds = args.half_rounds if args.wide_range and model.matching is not None else None
+    pipeline = export_pipeline(model, out, half_rounds=half_rounds)
     seconds = time.perf_counter() - t0
     name = args.name or f"dbstereo-{model.cfg.name}"
     manifest = build_manifest(model, onnx_path, name, args.version, training=training, metrics=card.get("metrics", {}))
@@ -100,7 +101,7 @@ def _export_from_store(args: argparse.Namespace) -> int:
     out = Path(args.output)
     onnx_path = out / "model.onnx"
     t0 = time.perf_counter()
-    pipeline = export_pipeline(model, out)
+    pipeline = export_pipeline(model, out, half_rounds=_half_rounds(shipped))
     seconds = time.perf_counter() - t0
     manifest = build_manifest(model, onnx_path, args.name or shipped.name, shipped.version,
                               training=shipped.training, metrics=shipped.metrics)
@@ -126,6 +127,16 @@ def _cmd_set_wide_range(args: argparse.Namespace) -> int:
     return 0
 
 
+# The guided stage's propagation rounds on the wide-range pass (runtime/pipeline.py, half_stage).
+HALF_ROUNDS = 1
+
+
+def _half_rounds(manifest) -> int | None:
+    """A folder's half_stage rounds, None where its pipeline has none (its half pass uses the stage)."""
+    half = manifest.pipeline.half_stage if manifest.pipeline is not None else None
+    return int(half.native[0].params["rounds"]) if half is not None and half.native else None
+
+
 def _cmd_export_pipeline(args: argparse.Namespace) -> int:
     """A shipped folder's graphs again from its weights.pt, with its pipeline (every block's
     implementations); name, version, card and wide-range settings are kept."""
@@ -136,10 +147,7 @@ def _cmd_export_pipeline(args: argparse.Namespace) -> int:
     folder = Path(args.model)
     model = load_store_weights(folder)
     manifest = Manifest.read(folder / "model.json")
-    half_rounds = args.half_rounds
-    if half_rounds is None and manifest.pipeline is not None and manifest.pipeline.half_stage is not None:
-        native = manifest.pipeline.half_stage.native
-        half_rounds = int(native[0].params["rounds"]) if native else None
+    half_rounds = args.half_rounds if args.half_rounds is not None else _half_rounds(manifest)
     pipeline = export_pipeline(model, folder, manifest.file, half_rounds)
     from .manifest import sha256_of
 
@@ -266,6 +274,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--no-wide-range", dest="wide_range", action="store_false",
                    help="no wide-range pass in the manifest (runtime/wide_range.py: a second pass at half "
                         "resolution for near surfaces)")
+    q.add_argument("--half-rounds", type=int, default=HALF_ROUNDS,
+                   help="propagation rounds of the guided stage on the wide-range pass's half-resolution answer "
+                        f"(a half_stage block; default {HALF_ROUNDS}, what the shipped models run)")
     q.set_defaults(func=_cmd_export)
 
     d = TrainConfig()

@@ -66,6 +66,8 @@ class LoadedModel:
             "providers": self.providers_active, "providers_requested": self.providers_requested,
             "provider_fallback": self.fallback, "ready": self.warmed, "metrics": m.metrics,
             "outputs": m.output_names, "stage": self.runtime.implementation,
+            # Each pipeline block's implementation on these providers (dbstereo/runtime/executor.py).
+            "implementations": self.runtime.implementations,
             "wide_range": self.runtime.wide_range.to_manifest() if self.runtime.wide_range else None,
             "training": m.training,
         }
