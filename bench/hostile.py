@@ -1,5 +1,5 @@
 """Hostile inputs and clients against a real ``dbstereo serve`` on loopback: status, time and
-server RSS for each case of the hardening issue. ``python -m bench.hostile [--python PY]``
+server RSS for each hostile case. ``python -m bench.hostile [--python PY]``
 (``--python`` runs another checkout's server, e.g. an old commit through PYTHONPATH, for a
 before/after table). Bounded: every case stops by itself. Writes bench/results/hostile.json."""
 
@@ -94,7 +94,7 @@ class Server:
 
 class HealthProbe:
     """GET /healthz every 50 ms on its own thread while a case runs: the slowest answer says
-    whether the event loop was ever blocked (issue 32: within 0.5 s throughout)."""
+    whether the event loop was ever blocked (the bound: within 0.5 s throughout)."""
 
     def __init__(self, url: str) -> None:
         import threading
@@ -147,7 +147,7 @@ def oip_json(shape: list[int], value: int = 7, **extra) -> bytes:
 
 
 def round_two(srv: Server, rows: dict[str, dict], ok_files: dict) -> None:
-    """Issue 32's cases, each with the /healthz probe running."""
+    """The second round of hostile cases, each with the /healthz probe running."""
     pid, url = srv.proc.pid, srv.url("/v1/disparity")
     health = srv.url("/healthz")
     trick = tiff_size_trick()

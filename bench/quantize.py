@@ -5,7 +5,7 @@ generator pairs of the train split, never a split we score on), with int8 (S8S8)
 (U8S8, the pairing onnxruntime's x86 kernels favour) activations, over every Conv or only the
 Convs after the cost volume. For each: latency at 640x480 (rounds interleaved with the float
 model, so load on the machine hits all alike) and EPE / bad-2 against the float model on the
-synthetic test split and on the real validation pair, the criteria the CPU-speed issue sets for
+synthetic test split and on the real validation pair, the criteria for
 shipping one (faster, and at most +0.1 px EPE and +1 point bad-2 on both).
 
 bf16 / fp16: whether onnxruntime's CPU provider here accepts and speeds up a Conv in that type

@@ -1,5 +1,5 @@
 """Generator invariants, loaders on fixture files, training (steps, exact resume, gloo DDP),
-evaluation and preview (issue: synthetic data, training and evaluation)."""
+evaluation and preview."""
 
 from __future__ import annotations
 

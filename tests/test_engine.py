@@ -50,7 +50,7 @@ async def test_concurrent_mixed_shapes_each_get_their_own_answer(settings_factor
     results, batches = await _with_app(settings_factory(max_batch=4, max_batch_pixels=4 * 96 * 128), run)
     for i, disp in results:
         assert disp.shape == shapes[i]
-        # The issue's bound (at most 0.1 % of pixels off by over 0.01 px); on the CPU provider each
+        # The bound (at most 0.1 % of pixels off by over 0.01 px); on the CPU provider each
         # pair of a batch runs alone, so the answer is bit-identical to a single run.
         off = (np.abs(disp - expected[i]) > 0.01).mean()
         assert off <= 0.001, f"request {i}: {off:.2%} of pixels differ from its single run"
@@ -72,7 +72,7 @@ async def test_on_cpu_a_batch_holds_one_pair_unless_max_batch_is_set(settings_fa
 
 def test_answer_does_not_depend_on_batch_mates_or_thread_count(model_store):
     """Straight through the runtime contract: a pair batched with three others, and alone on 1, 2
-    and 3 intra-op threads, gets the same disparity (issue bound: <= 0.1 % of pixels > 0.01 px)."""
+    and 3 intra-op threads, gets the same disparity (at most 0.1 % of pixels > 0.01 px apart)."""
     from dbstereo.runtime.sessions import batch_splits
     from dbstereo.runtime.views import prepare_views
 

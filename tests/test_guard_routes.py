@@ -1,5 +1,5 @@
-"""One guard for every route that takes a body, and the strict request contract (issue: service
-under load, points 2 and 3). Through a real uvicorn: a 413 must come from the headers, before the
+"""One guard for every route that takes a body, and the strict request contract.
+Through a real uvicorn: a 413 must come from the headers, before the
 body is read, and a chunked body must be cut while it streams."""
 
 from __future__ import annotations

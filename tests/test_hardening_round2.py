@@ -1,4 +1,4 @@
-"""Hardening, second round (issue 32): headers that agree with the decoder, no O(body) work on
+"""Hardening, second round: headers that agree with the decoder, no O(body) work on
 the event loop, connections that cannot be hoarded, no 500 from any input, no silently wrong
 answer. Each case is the hostile input itself, through the real code."""
 

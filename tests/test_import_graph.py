@@ -1,5 +1,5 @@
 """No import circles: no module of dbstereo or service imports one that imports it back, directly
-or through others, counting imports inside functions too (issue: one typed pipeline)."""
+or through others, counting imports inside functions too."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The network, its variants, and the ONNX export (issue: DBStereo network in PyTorch)."""
+"""The network, its variants, and the ONNX export."""
 
 from __future__ import annotations
 

@@ -1,6 +1,5 @@
 """The typed pipeline (dbstereo/runtime/pipeline.py, executor.py): the manifest's named steps,
-the implementation each provider runs, the same answer on every provider, older folders
-(issue: one typed pipeline)."""
+the implementation each provider runs, the same answer on every provider, older folders."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""A real rig end to end (issue: camera rigs): OpenCV's stereo calibration sample (9x6 corners,
+"""A real rig end to end: OpenCV's stereo calibration sample (9x6 corners,
 640x480), calibrated here with OpenCV, served as a rig in each format; its raw pairs come back
 rectified (corner rows agree), with depth from the rig's own rectified camera."""
 

@@ -1,4 +1,4 @@
-"""Camera rigs (issue: raw frames and a calibration in): rigs loaded from DBSTEREO_RIGS_DIR in
+"""Camera rigs: rigs loaded from DBSTEREO_RIGS_DIR in
 each format, inline calibrations, /v1/rectify, depth and points from the rig's rectified camera,
 and the refusals. Real images (a rendered chessboard rig) through the real app."""
 

@@ -1,5 +1,4 @@
-"""The sensor model, the two-rendering consistency and the stability measurement (issue:
-robust on cameras we have never seen)."""
+"""The sensor model, the two-rendering consistency and the stability measurement."""
 
 from __future__ import annotations
 

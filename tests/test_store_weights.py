@@ -1,5 +1,5 @@
 """The shipped models' PyTorch weights (model_store/NAME/weights.pt): they compute the shipped
-graph, and ``dbstereo export --from-store`` rebuilds it (issue: training that accumulates)."""
+graph, and ``dbstereo export --from-store`` rebuilds it."""
 
 from __future__ import annotations
 

@@ -3,12 +3,12 @@ reaches twice as far, and the rule that merges that answer into the full-resolut
 
 Why: the cost volume ends at ``max_disparity`` (192 px), and in the upper part of that range,
 where training saw few scenes, the full-resolution answer fails on near objects. On a real rig's
-chessboard held 0.4-0.8 m away (100-180 px), tiny 3.0.0 matched whole boards one pattern period
-off: median corner error 1.41 px, 40.7 % of corners off by more than 3 px. At half resolution the
-same boards lie at 50-90 px, inside the range the network knows well, and it gets them right
-(0.48 px, 3.4 %), but half resolution loses detail everywhere else. The period of a repetitive
-pattern is a global decision (issue 27, lever 2); this is the coarse full-range proposal with
-the weights the model already has, no second network.
+chessboard held 0.4-0.8 m away (100-180 px), the tiny model matched whole boards one pattern
+period off (median corner error 1.41 px, 40.7 % of corners off by more than 3 px). At half
+resolution the same boards lie at 50-90 px, inside the range the network knows well, and it
+gets them right (0.48 px, 3.4 %), but half resolution loses detail everywhere else. The period
+of a repetitive pattern is a global decision; this is the coarse full-range proposal with the
+weights the model already has, no second network.
 
 The merge: the full-resolution answer stands wherever the half-resolution one agrees with it
 (within ``tolerance_px``) or lies in the lower part of the full pass's range (below
@@ -20,16 +20,15 @@ that where they disagree and the full answer stands: two scales that see differe
 there are a sign of ambiguity (on the validation sets this ranked errors better than the product
 alone). Where the half-resolution answer replaces the full one, its own confidence is the
 pixel's: the full pass's confidence is about the answer that was thrown away, and on a near
-repetitive target it is often high exactly where that answer is a period off (the rig's
-corners: dbstereo-s 2.6.0's 80 % most confident kept 3 of its 6 corners off by > 3 px with the
-product, none with the half pass's own confidence; tiny 3.2.1: 3 of 8 with the product, 2 now).
+repetitive target it is often high exactly where that answer is a period off (on the rig's
+corners, the s model's 80 % most confident kept 3 of its 6 corners off by > 3 px with the
+product, none with the half pass's own confidence).
 
-With the native stage (CPU), the full pass's side of the merge is the network's answer before
-the stage, and the stage runs once, on the merged map (``StereoRuntime.run``): where the half
-pass took over, the full-resolution stage refines its answer (on the rig's corners, tiny's
-median error 0.475 -> 0.320 px, > 3 px 3.1 -> 1.0 %, for the same work). Where the stage is
-inside the graph (GPU providers), both passes come refined and the merge is the last step.
-Plain numpy and OpenCV: no torch.
+The full pass's side of the merge is the network's answer before the stage, and the stage runs
+once, on the merged map (``executor.StereoRuntime.run``, on every provider): where the half pass
+took over, the full-resolution stage refines its answer (on the rig's corners, tiny's median
+error 0.475 -> 0.320 px, > 3 px 3.1 -> 1.0 %, for the same work). Plain numpy and OpenCV: no
+torch.
 """
 
 from __future__ import annotations
