@@ -77,14 +77,34 @@ class StereoCalibration:
                    mat(data["right"]["K"], (3, 3), "right.K"), dist["right"], mat(data["R"], (3, 3), "R"), t, units)
 
 
+# A calibration's JSON is an object of matrices: a few levels deep. Deeper is not a calibration,
+# and the parsers behind it recurse (Python's json raises RecursionError near 1,000 levels).
+MAX_DEPTH = 8
+
+
+def check_depth(data: object, limit: int = MAX_DEPTH) -> None:
+    """ValueError where ``data`` (parsed JSON) nests deeper than ``limit``; iterative, so any depth
+    is measured without recursing."""
+    stack = [(data, 1)]
+    while stack:
+        node, depth = stack.pop()
+        if isinstance(node, dict | list):
+            if depth > limit:
+                raise ValueError(f"calibration is nested deeper than a calibration ({limit} levels)")
+            stack.extend((v, depth + 1) for v in (node.values() if isinstance(node, dict) else node))
+
+
 def parse_calibration(text: str) -> StereoCalibration:
     """The project's JSON format, as text (the ``calibration`` form field); ValueError says why not."""
     try:
         data = json.loads(text)
     except json.JSONDecodeError as e:
         raise ValueError(f"calibration is not JSON: {e.msg} at character {e.pos}") from None
+    except RecursionError:
+        raise ValueError(f"calibration is nested deeper than a calibration ({MAX_DEPTH} levels)") from None
     if not isinstance(data, dict):
         raise ValueError("calibration must be a JSON object")
+    check_depth(data)
     missing = [k for k in ("image_size", "left", "right", "R", "T") if k not in data]
     if missing:
         raise ValueError(f"calibration lacks {', '.join(missing)}")

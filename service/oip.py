@@ -15,6 +15,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from dbstereo.calibration import check_depth
+
 INPUTS = ("left", "right")
 HEADER_LENGTH = "inference-header-content-length"
 # Limits of the JSON reader: digits in one number (a pixel needs 3; Python's int() of thousands
@@ -203,6 +205,10 @@ def parse_request(body: bytes, header_length: str | None, available_outputs: lis
     if calibration is not None and not isinstance(calibration, (str, dict)):
         raise ProtocolError("parameters.calibration must be the calibration's JSON, as an object or a string")
     if isinstance(calibration, dict):
+        try:
+            check_depth(calibration)
+        except ValueError as e:
+            raise ProtocolError(f"parameters.{e}") from None
         calibration = json.dumps(calibration)
     default_binary = _flag(params, "binary_data_output", False, "parameters")
     requested = doc.get("outputs")

@@ -6,6 +6,7 @@ in a bounded LRU. Requests never write anything: replicas given the same files a
 from __future__ import annotations
 
 import logging
+import re
 import threading
 from collections import OrderedDict
 from pathlib import Path
@@ -26,6 +27,10 @@ from .problems import Problem
 log = logging.getLogger("dbstereo.service")
 
 
+# What a rig may be called: its name goes back in a header, which carries Latin-1 at most.
+RIG_NAME = re.compile(r"[A-Za-z0-9._-]{1,64}")
+
+
 def load_rigs(folder: Path | None) -> tuple[dict[str, StereoCalibration], dict[str, str]]:
     """(rigs by name, load failures by name). A bad file never stops the others."""
     rigs: dict[str, StereoCalibration] = {}
@@ -36,6 +41,12 @@ def load_rigs(folder: Path | None) -> tuple[dict[str, StereoCalibration], dict[s
         return rigs, {"<rigs>": f"rigs folder {folder} does not exist"}
     for path in sorted(folder.iterdir()):
         name = path.stem if path.is_file() else path.name
+        is_rig = ((path / "left.yaml").exists() and (path / "right.yaml").exists() if path.is_dir()
+                  else path.suffix.lower() in (".json", ".yaml", ".yml", ".xml"))
+        if is_rig and not RIG_NAME.fullmatch(name):
+            failures[name.encode("ascii", "backslashreplace").decode()] = (
+                "a rig's name is 1-64 of A-Z a-z 0-9 . _ - (it is sent back in the X-Rig header)")
+            continue
         try:
             if path.is_dir():
                 if not ((path / "left.yaml").exists() and (path / "right.yaml").exists()):
@@ -99,6 +110,11 @@ class Rigs:
 
     def resolve(self, rig: str | None, calibration: str | None) -> tuple[StereoCalibration, dict[str, str]] | None:
         """A request's calibration and the header that names it, or None when it gives none."""
+        for field, value in (("rig", rig), ("calibration", calibration)):
+            if value is not None and not value.strip():
+                # An empty field is a client's mistake, not "no calibration": the raw pair would be
+                # answered as if rectified.
+                raise Problem("invalid-parameter", f"{field} is empty: give a {field} or leave the field out")
         if rig is not None and calibration is not None:
             raise Problem("invalid-parameter", "give rig or calibration, not both")
         if rig is not None:

@@ -48,6 +48,8 @@ def rig_dir(tmp_path_factory):
     fs.release()
     write_ros_pair(root / "ros", ROTATED)
     (root / "broken.json").write_text("{not json")
+    (root / "caméra-Ω.json").write_text(json.dumps(ROTATED.to_json()))  # a name no header can carry
+    (root / "notes about rigs.txt").write_text("not a rig, whatever its name")
     return root
 
 
@@ -85,6 +87,7 @@ def test_rigs_are_listed_in_every_format_and_a_broken_one_is_reported(rig_client
     body = rig_client.get("/v1/rigs").json()
     names = {r["name"]: r for r in body["rigs"]}
     assert set(names) == {"front", "opencv", "ros"} and "broken" in body["unavailable"]
+    assert set(body["unavailable"]) == {"broken", "cam\\xe9ra-\\u03a9"}  # named in ASCII, left out
     assert names["front"]["digest"] == names["opencv"]["digest"]  # the same calibration, two formats
     one = rig_client.get("/v1/rigs/front").json()
     assert one["rectified"]["size"] == [W, H] and len(one["rectified"]["Q"]) == 4
@@ -136,6 +139,10 @@ def test_depth_and_points_from_the_rigs_rectified_camera(rig_client, board_pair)
      "invalid-calibration"),
     ({"calibration": json.dumps({**ROTATED.to_json(), "image_size": [320, 240]})}, 422, "calibration-mismatch"),
     ({"rig": "front", "calibration": json.dumps(ROTATED.to_json())}, 422, "invalid-parameter"),
+    ({"calibration": "[" * 1000 + "]" * 1000}, 422, "invalid-calibration"),  # deeper than the parser recurses
+    ({"calibration": json.dumps({**ROTATED.to_json(), "x": [[[[[[[[[1]]]]]]]]]})}, 422, "invalid-calibration"),
+    ({"calibration": ""}, 422, "invalid-parameter"),  # empty is not "no calibration"
+    ({"rig": " "}, 422, "invalid-parameter"),
 ])
 def test_bad_calibrations_are_refused_before_inference(rig_client, board_pair, fields, status, slug):
     body = assert_problem(rig_client.post("/v1/disparity", files=files(board_pair), data=fields), status, slug)
@@ -166,3 +173,14 @@ def test_open_inference_protocol_takes_a_calibration(rig_client, board_pair):
     r = rig_client.post("/v2/models/dbstereo-tiny/infer", content=bad + left.tobytes() + right.tobytes(),
                         headers={"Inference-Header-Content-Length": str(len(bad))})
     assert r.status_code == 400 and "calibration" in r.json()["error"]
+    deep: list = []
+    inner = deep
+    for _ in range(40):  # inside the 64 levels the header may nest, deeper than a calibration
+        inner.append([])
+        inner = inner[0]
+    doc = json.loads(header)
+    doc["parameters"]["calibration"] = {**ROTATED.to_json(), "x": deep}
+    nested = json.dumps(doc).encode()
+    r = rig_client.post("/v2/models/dbstereo-tiny/infer", content=nested + left.tobytes() + right.tobytes(),
+                        headers={"Inference-Header-Content-Length": str(len(nested))})
+    assert r.status_code == 400 and "calibration is nested" in r.json()["error"], r.text

@@ -151,15 +151,20 @@ async def disparity(request: Request, engine: EngineDep, settings: SettingsDep, 
                     scale: ScaleField = None, min_confidence: MinConfidenceField = None,
                     color_min: ColorMinField = None, color_max: ColorMaxField = None, rig: RigField = None,
                     calibration: CalibrationField = None, timeout_ms: TimeoutHeader = None) -> Response:
-    cal, cal_headers = calibration_of(engine, rig, calibration)
+    cal, cal_headers = await calibration_of(request, engine, rig, calibration)
     pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None,
                        calibration=cal)
     return await serve_pair(request, pair, format, disparity_table(color_min, color_max), engine, settings,
                             min_confidence, extra_headers=cal_headers)
 
 
-def calibration_of(engine: Engine, rig: str | None, calibration: str | None):
-    """(calibration or None, the headers that name it), refused before any work if unusable."""
+async def calibration_of(request: Request, engine: Engine, rig: str | None, calibration: str | None):
+    """(calibration or None, the headers that name it), refused before any work if unusable.
+    The form's own values: FastAPI reads an empty field as an absent one, and an empty
+    ``calibration=`` would then answer a raw pair as if it were rectified."""
+    form = await request.form()  # parsed already for the route's fields: no second read
+    rig = form.get("rig", rig) if isinstance(form.get("rig"), str) else rig
+    calibration = form.get("calibration", calibration) if isinstance(form.get("calibration"), str) else calibration
     found = engine.rigs.resolve(rig, calibration)
     return (None, {}) if found is None else found
 
@@ -181,7 +186,7 @@ async def depth(request: Request, engine: EngineDep, settings: SettingsDep, left
                 model: ModelField = None, format: DepthFormatField = None, max_side: MaxSideField = None,
                 scale: ScaleField = None, min_confidence: MinConfidenceField = None, rig: RigField = None,
                 calibration: CalibrationField = None, timeout_ms: TimeoutHeader = None) -> Response:
-    cal, cal_headers = calibration_of(engine, rig, calibration)
+    cal, cal_headers = await calibration_of(request, engine, rig, calibration)
     if cal is not None:
         if fx is not None or baseline is not None:
             raise Problem("invalid-parameter", "with a rig or calibration, fx and baseline come from its rectified "
@@ -239,7 +244,7 @@ async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep,
                      min_confidence: MinConfidenceField = None, rig: RigField = None,
                      calibration: CalibrationField = None, timeout_ms: TimeoutHeader = None) -> Response:
     choose_format(None, request.headers.get("accept"), PLY, "ply")  # 406 before any work if PLY is not acceptable
-    cal, cal_headers = calibration_of(engine, rig, calibration)
+    cal, cal_headers = await calibration_of(request, engine, rig, calibration)
     if cal is not None:
         if Q is not None or any(v is not None for v in (fx, fy, cx, cy, baseline)):
             raise Problem("invalid-parameter", "with a rig or calibration, Q comes from its rectified cameras: "

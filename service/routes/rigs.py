@@ -18,7 +18,7 @@ from ..outputs import encode_npz
 from ..pipeline import check_calibration_size, decode_pair, plan_pair, rectify_pair
 from ..problems import Problem
 from ..schema import BINARY, PROBLEM
-from .inference import CalibrationField, RigField
+from .inference import CalibrationField, RigField, calibration_of
 
 router = APIRouter(tags=["rigs"], dependencies=[Depends(reject_unknown_fields)])
 
@@ -65,10 +65,9 @@ async def rectify(request: Request, engine: EngineDep, settings: SettingsDep,
                   right: Annotated[UploadFile, File(description="Raw right image, same size")],
                   rig: RigField = None, calibration: CalibrationField = None,
                   format: Annotated[str | None, Form(description="npz or png; overrides Accept")] = None) -> Response:
-    found = engine.rigs.resolve(rig, calibration)
-    if found is None:
+    cal, headers = await calibration_of(request, engine, rig, calibration)
+    if cal is None:
         raise Problem("missing-field", "give rig or calibration")
-    cal, headers = found
     want = format or ("npz" if "application/x-npz" in request.headers.get("accept", "") else "png")
     if want not in ("npz", "png"):
         raise Problem("invalid-parameter", f"format is npz or png, not {want!r}")
