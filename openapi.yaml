@@ -1210,6 +1210,7 @@ components:
           - /problems/invalid-parameter
           - /problems/unknown-field
           - /problems/shape-mismatch
+          - /problems/image-too-small
           - /problems/invalid-calibration
           - /problems/calibration-mismatch
           - /problems/confidence-unavailable

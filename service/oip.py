@@ -217,6 +217,8 @@ def parse_request(body: bytes, header_length: str | None, available_outputs: lis
     else:
         if not isinstance(requested, list) or not all(isinstance(o, dict) for o in requested):
             raise ProtocolError("'outputs' must be a list of objects")
+        if not requested:
+            raise ProtocolError("'outputs' is empty: name at least one output, or leave 'outputs' out for all")
         outputs, binary = [], {}
         for o in requested:
             name = o.get("name")

@@ -70,10 +70,17 @@ def plan_arrays(left: np.ndarray, right: np.ndarray, *, divisor: int, max_side: 
     return plan_size(h, w, divisor=divisor, max_side=max_side, scale=scale, max_work_pixels=max_work_pixels)
 
 
+# The smallest side a pair may have, on every route (the model pads smaller work sizes up).
+MIN_SIDE = 16
+
+
 def plan_size(h: int, w: int, *, divisor: int, max_side: int | None, scale: float | None, max_work_pixels: int) -> Plan:
     """The working resolution: ``max_side`` / ``scale`` if asked, and never above
     ``max_work_pixels`` (bigger pairs are downscaled: bounded time and memory, and their
     disparities would exceed the model's range anyway)."""
+    if min(h, w) < MIN_SIDE:
+        # A few pixels hold no stereo: a 1x1 pair got one meaningless disparity with a 200.
+        raise Problem("image-too-small", f"the images are {w}x{h}; at least {MIN_SIDE} pixels per side")
     factor = 1.0
     if max_side is not None and max(h, w) > max_side:
         factor = max_side / max(h, w)

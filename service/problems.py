@@ -23,6 +23,7 @@ PROBLEMS: dict[str, tuple[int, str]] = {
     "invalid-parameter": (422, "A parameter is invalid"),
     "unknown-field": (422, "The request has a field or query parameter the route does not take"),
     "shape-mismatch": (422, "Left and right images differ in size"),
+    "image-too-small": (422, "Image is smaller than the model can match"),
     "invalid-calibration": (422, "The calibration cannot be read or used"),
     "calibration-mismatch": (422, "The images are not the size the calibration is for"),
     "confidence-unavailable": (422, "The model has no confidence output"),

@@ -202,6 +202,7 @@ def test_sgbm_fill_holes():
     assert (fill_holes(np.full((2, 3), np.nan, np.float32)) == 0).all()
 
 
+@pytest.mark.slow
 def test_fine_tune_phase_is_recorded(tmp_path):
     from dbstereo.training.checkpoints import training_phases
 

@@ -144,6 +144,7 @@ def _parse(doc: dict | bytes):
     (json.dumps(_doc(outputs=[{"name": "disparity", "parameters": {"binary_data": 1}}])).encode(),
      "must be true or false"),
     (json.dumps(_doc(id=7)).encode(), "'id' must be a string"),
+    (json.dumps(_doc(outputs=[])).encode(), "'outputs' is empty"),  # would run the model for nothing
 ])
 def test_malformed_oip_requests_are_protocol_errors(body, fragment):
     with pytest.raises(ProtocolError, match=fragment.replace("(", r"\(")):
@@ -260,6 +261,22 @@ def test_a_scale_that_leaves_the_model_nothing_is_422(client, data):
     r = client.post("/v1/disparity", files=_png_files(), data=data)
     assert_problem(r, 422, "invalid-parameter")
     assert "at least 64 per side" in r.json()["detail"]
+
+
+@pytest.mark.parametrize("h,w", [(1, 1), (15, 160), (96, 8)])
+@pytest.mark.parametrize("path", ["/v1/disparity", "/v1/depth", "/v1/pointcloud"])
+def test_a_pair_too_small_to_match_is_422(client, path, h, w):
+    """A 1x1 pair got one meaningless disparity with a 200; below 16 px a side is refused."""
+    data = {"fx": "500", "baseline": "0.1"} if path == "/v1/depth" else (
+        {"fx": "500", "baseline": "0.1", "cx": "0", "cy": "0"} if path == "/v1/pointcloud" else {})
+    r = client.post(path, files=_png_files(h, w), data=data)
+    body = assert_problem(r, 422, "image-too-small")
+    assert f"{w}x{h}" in body["detail"]
+
+
+def test_an_oip_pair_too_small_to_match_is_refused(client):
+    r = client.post("/v2/models/dbstereo-tiny/infer", json=_doc())  # 2x2 tensors
+    assert r.status_code == 422 and "at least 16" in r.text, r.text
 
 
 def test_a_scale_that_leaves_enough_still_works(client):

@@ -190,6 +190,7 @@ def test_infer_cli_single_pair_and_folder(live_server, tmp_path):
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed (.ci/run installs it)")
 def test_page_in_headless_chromium(live_server, tmp_path):
     sync_api = pytest.importorskip("playwright.sync_api")

@@ -103,6 +103,7 @@ def test_the_service_says_where_the_stage_runs(client):
     assert models["dbstereo-tiny"]["implementations"] == {"network": "native", "stage": "native", "half_stage": "native"}
 
 
+@pytest.mark.slow
 def test_kernel_cache_goes_to_the_writable_directory_even_if_numba_was_imported_first(tmp_path):
     """In the read-only container only $TMPDIR is writable: numba's default cache places (next to
     the source, $HOME) fail there with "no locator available". numba reads NUMBA_CACHE_DIR once, at

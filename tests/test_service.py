@@ -312,6 +312,7 @@ def test_docs_page_and_every_asset_it_references_come_from_the_app(client):
     assert_problem(client.get("/docs/assets/..%2Fswagger-ui.js"), 404, "not-found")
 
 
+@pytest.mark.slow
 def test_the_service_app_never_imports_torch():
     import subprocess
     import sys
