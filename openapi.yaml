@@ -1196,6 +1196,7 @@ components:
         type:
           type: string
           enum:
+          - /problems/bad-request
           - /problems/invalid-image
           - /problems/not-found
           - /problems/unknown-model

@@ -37,7 +37,7 @@ class GuardedH11Protocol(H11Protocol):
         if over > 0:
             over -= self._close_idle(over)
         if over > 0:
-            self._reject(503, "not-ready", f"more than {self.max_connections} open connections; retry shortly",
+            self._reject("not-ready", f"more than {self.max_connections} open connections; retry shortly",
                          [(b"retry-after", b"1")])
             return
         self._arm_header_timer()
@@ -89,16 +89,18 @@ class GuardedH11Protocol(H11Protocol):
         if self.transport.is_closing() or not self._waiting_for_headers():
             return
         if self.conn.our_state is h11.IDLE and self.conn.their_state is h11.IDLE and self.conn.trailing_data[0]:
-            self._reject(408, "request-timeout", f"request headers did not arrive within {self.header_timeout_s:g} s")
+            self._reject("request-timeout", f"request headers did not arrive within {self.header_timeout_s:g} s")
         else:
             self.transport.close()  # nothing sent at all (or between requests): just close
 
     def send_400_response(self, msg: str) -> None:
-        self._reject(400, "invalid-parameter", f"malformed HTTP request: {msg}")
+        self._reject("bad-request", f"malformed HTTP request: {msg}")
 
-    def _reject(self, status: int, slug: str, detail: str, extra: list[tuple[bytes, bytes]] | None = None) -> None:
-        """Write a problem+json response and close, whatever state h11 is in."""
+    def _reject(self, slug: str, detail: str, extra: list[tuple[bytes, bytes]] | None = None) -> None:
+        """Write a problem+json response and close, whatever state h11 is in. The status line is
+        the problem type's, so the body and the status never disagree."""
         self._disarm_header_timer()
+        status = PROBLEMS[slug][0]
         body = problem_bytes(slug, detail)
         head = [b"HTTP/1.1 %d %s" % (status, PROBLEMS[slug][1].encode()),
                 b"content-type: " + PROBLEM_MEDIA_TYPE.encode(), b"content-length: %d" % len(body),

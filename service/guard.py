@@ -56,6 +56,18 @@ def route_label(path: str) -> str:
     return "other"
 
 
+def framing_error(raw_headers: list[tuple[bytes, bytes]]) -> str | None:
+    """Why a request's body framing is ambiguous (both Content-Length and Transfer-Encoding, or
+    Content-Lengths that differ), else None."""
+    names = [k.lower() for k, _ in raw_headers]
+    lengths = {v.strip() for k, v in raw_headers if k.lower() == b"content-length"}
+    if b"transfer-encoding" in names and b"content-length" in names:
+        return "the request has both Content-Length and Transfer-Encoding"
+    if len(lengths) > 1:
+        return "the request has Content-Length headers that differ"
+    return None
+
+
 class _Refused(Exception):
     """The body cannot be taken: (problem slug, detail, response headers)."""
 
@@ -128,6 +140,14 @@ class RequestGuard:
             await send(message)
 
         try:
+            framing = framing_error(scope["headers"])
+            if framing:
+                # RFC 9112 6.3: a request framed two ways is an error, and the connection must close
+                # after the answer: what follows it might be read as another request (smuggling).
+                state["problem"] = "bad-request"
+                await problem_response("bad-request", framing, instance=path, headers={"Connection": "close"})(
+                    scope, receive, send_wrapped)
+                return
             if takes_body(scope["method"]):
                 try:
                     self._precheck(headers, path)

@@ -9,6 +9,7 @@ PROBLEM_MEDIA_TYPE = "application/problem+json"
 
 # slug -> (status, title). The type URI is "/problems/<slug>"; GET it for the description.
 PROBLEMS: dict[str, tuple[int, str]] = {
+    "bad-request": (400, "Malformed HTTP request"),
     "invalid-image": (400, "The image could not be decoded"),
     "not-found": (404, "No such resource"),
     "unknown-model": (404, "No such model"),

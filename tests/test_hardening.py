@@ -231,6 +231,13 @@ def test_connections_that_send_nothing_or_dribble_headers_are_closed(server):
     assert got.startswith(b"HTTP/1.1 408") and b"/problems/request-timeout" in got and closed_after < 3
     got, _ = raw(port, b"POST /v1/disparity HTTP/1.1\r\nHost: x\r\nContent-Length: abc\r\n\r\n")
     assert got.startswith(b"HTTP/1.1 400") and b"application/problem+json" in got
+    assert b'"status":400' in got.replace(b" ", b"") and b"/problems/bad-request" in got  # body and status agree
+    # Both framings at once (RFC 9112 6.3: close after answering): the request smuggled behind it
+    # must never be answered.
+    smuggle = (b"POST /v1/disparity HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=x\r\n"
+               b"Content-Length: 5\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\nGET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+    got, _ = raw(port, smuggle)
+    assert got.startswith(b"HTTP/1.1 400") and got.count(b"HTTP/1.1 ") == 1, got[:600]
     assert httpx.get(f"http://127.0.0.1:{port}/healthz").status_code == 200
 
 
