@@ -2,7 +2,8 @@
 is refused (422 unknown-field, naming it), never ignored. A misspelt ``fromat=npy`` or a
 ``calibration`` this version does not know would otherwise silently give another answer than
 the caller asked for. The route's own declaration (FastAPI's dependant) is the list of what
-it takes: one source of truth, nothing to keep in step."""
+it takes: one source of truth, nothing to keep in step. A form field sent twice is refused too
+(422 invalid-parameter): which of two ``left`` files, or two ``rig`` names, was meant?"""
 
 from __future__ import annotations
 
@@ -25,6 +26,11 @@ async def reject_unknown_fields(request: Request) -> None:
         form = await request.form()
         unknown = sorted(set(form.keys()) - known_body)
         where = "form field"
+    if not unknown and where == "form field":
+        # A field sent twice is ambiguous (which 'left'?): refused instead of silently taking one.
+        repeated = sorted({k for k in form if len(form.getlist(k)) > 1})
+        if repeated:
+            raise Problem("invalid-parameter", f"field(s) sent more than once: {', '.join(repeated)}")
     if unknown:
         names = ", ".join(repr(n) for n in unknown)
         raise Problem("unknown-field", f"unknown {where}{'s' if len(unknown) > 1 else ''} {names}; this route takes "

@@ -83,7 +83,6 @@ async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settin
     started = time.perf_counter()
     model = resolve_model(engine, settings, pair.model, pair.needs_confidence)
     request.state.model = model.name
-    await refuse_repeated_fields(request)
     deadline = request.state.arrived + budget_ms(settings.request_timeout_ms, pair.timeout_ms) / 1000.0
     left_bytes, right_bytes = await pair.left.read(), await pair.right.read()
     m = model.manifest
@@ -175,14 +174,6 @@ async def until(deadline: float, stage: str, work: Awaitable):
         return await asyncio.wait_for(work, max(0.0, deadline - time.monotonic()))
     except TimeoutError:
         raise Problem("deadline-exceeded", f"the request's deadline passed while {stage}") from None
-
-
-async def refuse_repeated_fields(request: Request) -> None:
-    """A field sent twice is ambiguous (which 'left'?): 422 instead of silently taking one."""
-    form = await request.form()
-    repeated = sorted({k for k in form if len(form.getlist(k)) > 1})
-    if repeated:
-        raise Problem("invalid-parameter", f"field(s) sent more than once: {', '.join(repeated)}")
 
 
 async def await_job(request: Request, batcher: MicroBatcher, job: Job):

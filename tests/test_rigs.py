@@ -149,6 +149,21 @@ def test_bad_calibrations_are_refused_before_inference(rig_client, board_pair, f
     assert body["detail"]
 
 
+def test_rectify_follows_the_request_contract(rig_client, board_pair):
+    """Repeated fields are refused, and Accept is negotiated with its quality values."""
+    twice = [("left", ("l.png", board_pair[0], "image/png")), ("right", ("r.png", board_pair[1], "image/png"))]
+    r = rig_client.post("/v1/rectify", files=twice, data={"rig": ["front", "opencv"]})
+    assert "more than once: rig" in assert_problem(r, 422, "invalid-parameter")["detail"]
+    r = rig_client.post("/v1/rectify", files=[*twice, ("left", ("l2.png", board_pair[0], "image/png"))],
+                        data={"rig": "front"})
+    assert "more than once: left" in assert_problem(r, 422, "invalid-parameter")["detail"]
+    r = rig_client.post("/v1/rectify", files=files(board_pair), data={"rig": "front"},
+                        headers={"Accept": "application/x-npz;q=0, image/png"})
+    assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+    r = rig_client.post("/v1/rectify", files=files(board_pair), data={"rig": "front"}, headers={"Accept": "image/jpeg"})
+    assert_problem(r, 406, "not-acceptable")
+
+
 def test_depth_with_a_rig_takes_no_camera_numbers(rig_client, board_pair):
     r = rig_client.post("/v1/depth", files=files(board_pair), data={"rig": "front", "fx": "500", "baseline": "0.1"})
     assert_problem(r, 422, "invalid-parameter")

@@ -14,6 +14,7 @@ from fastapi.responses import Response
 
 from ..contract import reject_unknown_fields
 from ..deps import EngineDep, SettingsDep
+from ..negotiation import choose_format
 from ..outputs import encode_npz
 from ..pipeline import check_calibration_size, decode_pair, plan_pair, rectify_pair
 from ..problems import Problem
@@ -36,11 +37,14 @@ async def get_rig(name: str, engine: EngineDep) -> dict:
     return await asyncio.get_running_loop().run_in_executor(engine.codec_pool, engine.rigs.describe, name)
 
 
+# What /v1/rectify offers, by media type (negotiation.choose_format: quality values, 406 otherwise).
+RECTIFIED = {"application/x-npz": "npz", "image/png": "png", "image/*": "png", "application/*": "npz", "*/*": "png"}
+
 RECTIFY_RESPONSES: dict = {
     200: {"description": "The rectified pair: NPZ (Accept: application/x-npz; left, right uint8, Q, P1, P2) or a "
                          "side-by-side PNG with horizontal guide lines (for a person)",
           "content": {"application/x-npz": BINARY, "image/png": BINARY}},
-    **{s: PROBLEM for s in (400, 404, 413, 415, 422, 503)},
+    **{s: PROBLEM for s in (400, 404, 406, 413, 415, 422, 503)},
 }
 
 
@@ -68,9 +72,9 @@ async def rectify(request: Request, engine: EngineDep, settings: SettingsDep,
     cal, headers = await calibration_of(request, engine, rig, calibration)
     if cal is None:
         raise Problem("missing-field", "give rig or calibration")
-    want = format or ("npz" if "application/x-npz" in request.headers.get("accept", "") else "png")
-    if want not in ("npz", "png"):
-        raise Problem("invalid-parameter", f"format is npz or png, not {want!r}")
+    if format is not None and format not in ("npz", "png"):
+        raise Problem("invalid-parameter", f"format is npz or png, not {format!r}")
+    want = choose_format(format, request.headers.get("accept"), RECTIFIED, default="png")
     t0 = time.perf_counter()
     lb, rb = await left.read(), await right.read()
     plan = plan_pair(lb, rb, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit, divisor=1,
