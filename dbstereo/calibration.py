@@ -73,8 +73,41 @@ class StereoCalibration:
             raise ValueError(f"calibration units {units!r}: one of {sorted(UNITS)}")
         if not np.isfinite(t).all() or abs(t[0]) < 1e-12:
             raise ValueError("calibration T must be finite, with a horizontal baseline (T[0] != 0)")
+        check_geometry((w, h), [mat(data[s]["K"], (3, 3), f"{s}.K") for s in ("left", "right")],
+                       [dist["left"], dist["right"]], rot, t)
         return cls((w, h), mat(data["left"]["K"], (3, 3), "left.K"), dist["left"],
                    mat(data["right"]["K"], (3, 3), "right.K"), dist["right"], mat(data["R"], (3, 3), "R"), t, units)
+
+
+# What a side-by-side rig that the service can rectify looks like; outside these a calibration
+# gave a black or one-colour rectified pair, depths of 5e10 m or a negative focal length, with a 200.
+MAX_ROTATION_DEG = 30.0  # between the two cameras
+MAX_DISTORTION = 1e3  # any one coefficient
+
+
+def check_geometry(size: tuple[int, int], ks: list[np.ndarray], ds: list[np.ndarray], rot: np.ndarray,
+                   t: np.ndarray) -> None:
+    """ValueError unless the calibration is a horizontal rig whose cameras can be rectified side
+    by side: the baseline mostly along x, the right camera to the right, cameras turned by at most
+    ``MAX_ROTATION_DEG``, principal points near the image, no skew, distortion within reason."""
+    w, h = size
+    if abs(t[0]) < 2 * max(abs(t[1]), abs(t[2])):
+        raise ValueError(f"calibration T = {t.tolist()} is not a horizontal rig (|T[0]| must be at least twice "
+                         "|T[1]| and |T[2]|); vertical and depth-wise rigs are not supported")
+    if t[0] > 0:
+        raise ValueError("calibration T[0] > 0: the right camera is left of the left one; swap the views "
+                         "(and the cameras) and send the pair again")
+    angle = float(np.degrees(np.arccos(np.clip((np.trace(rot) - 1) / 2, -1.0, 1.0))))
+    if angle > MAX_ROTATION_DEG:
+        raise ValueError(f"calibration R turns the cameras {angle:.1f} degrees apart; at most {MAX_ROTATION_DEG:g}")
+    for side, k, d in zip(("left", "right"), ks, ds, strict=True):
+        if abs(k[0, 1]) > 1e-9 * k[0, 0]:
+            raise ValueError(f"calibration {side}.K has a skew term (K[0][1] = {k[0, 1]:g}); it is not supported")
+        if not (-w <= k[0, 2] <= 2 * w and -h <= k[1, 2] <= 2 * h):
+            raise ValueError(f"calibration {side}.K's principal point ({k[0, 2]:g}, {k[1, 2]:g}) is far outside "
+                             f"the {w}x{h} image")
+        if np.abs(d).max(initial=0.0) > MAX_DISTORTION:
+            raise ValueError(f"calibration {side}.D has a coefficient of {np.abs(d).max():g}; at most {MAX_DISTORTION:g}")
 
 
 # A calibration's JSON is an object of matrices: a few levels deep. Deeper is not a calibration,
@@ -220,6 +253,12 @@ class Rectification:
                 cv2.remap(right, rx, ry, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT))
 
 
+# The least share of a rectified view that must come from inside its raw image, and how far the
+# rectified focal length may be from the cameras' own.
+MIN_INSIDE = 0.5
+MAX_ZOOM = 4.0
+
+
 def rectification(cal: StereoCalibration, alpha: float = 0.0) -> Rectification:
     """OpenCV ``stereoRectify`` (zero disparity at infinity: principal points aligned) and
     ``initUndistortRectifyMap`` for both views, at the calibration's image size."""
@@ -228,8 +267,21 @@ def rectification(cal: StereoCalibration, alpha: float = 0.0) -> Rectification:
                                                 alpha=alpha)
     if not all(np.isfinite(m).all() for m in (r1, r2, p1, p2, q)):
         raise ValueError("stereoRectify gave non-finite cameras for this calibration")
+    if not (p1[0, 0] > 0 and p2[0, 0] > 0):
+        raise ValueError("stereoRectify gave a rectified focal length <= 0 for this calibration")
+    raw_f = float(np.mean([cal.k_left[0, 0], cal.k_right[0, 0]]))
+    if not 1 / MAX_ZOOM <= p1[0, 0] / raw_f <= MAX_ZOOM:
+        raise ValueError(f"the rectified focal length {p1[0, 0]:.4g} px is {p1[0, 0] / raw_f:.3g}x the cameras' "
+                         f"{raw_f:.4g} px (at most {MAX_ZOOM:g}x either way): this calibration does not describe a "
+                         "rig that can be rectified")
     lx, ly = cv2.initUndistortRectifyMap(cal.k_left, cal.d_left, r1, p1, cal.image_size, cv2.CV_16SC2)
     rx, ry = cv2.initUndistortRectifyMap(cal.k_right, cal.d_right, r2, p2, cal.image_size, cv2.CV_16SC2)
+    for side, m in (("left", lx), ("right", rx)):
+        inside = ((m[..., 0] >= 0) & (m[..., 0] < cal.image_size[0]) & (m[..., 1] >= 0)
+                  & (m[..., 1] < cal.image_size[1])).mean()
+        if inside < MIN_INSIDE:
+            raise ValueError(f"the rectified {side} view would take {inside:.0%} of its pixels from inside the image "
+                             f"(at least {MIN_INSIDE:.0%}): this calibration does not describe these cameras")
     return Rectification(p1, p2, q, r1, r2, (lx, ly, rx, ry), cal.image_size, UNITS[cal.units])
 
 

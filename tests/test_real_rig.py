@@ -104,6 +104,16 @@ def test_every_form_gives_the_same_rectification(client):
     (lambda c: {**c, "left": {**c["left"], "K": [[-500, 0, 320], [0, 500, 240], [0, 0, 1]]}}, "invalid-calibration"),
     (lambda c: {**c, "R": [[1, 0, 0], [0, 1, 0], [0, 0, -1]]}, "invalid-calibration"),         # not a rotation
     (lambda c: {**c, "image_size": [320, 240]}, "calibration-mismatch"),
+    # Degenerate rigs, each of which was rectified into a black or one-colour pair with a 200:
+    (lambda c: {**c, "T": [0.1 * c["T"][0], -10 * c["T"][0], 0.0]}, "invalid-calibration"),     # vertical
+    (lambda c: {**c, "T": [c["T"][0], 0.0, -5 * c["T"][0]]}, "invalid-calibration"),            # depth-wise
+    (lambda c: {**c, "T": [-c["T"][0], 0.0, 0.0]}, "invalid-calibration"),                      # swapped cameras
+    (lambda c: {**c, "R": [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]}, "invalid-calibration"),          # 90 degrees apart
+    (lambda c: {**c, "left": {**c["left"], "K": [[500, 0, 1e9], [0, 500, 240], [0, 0, 1]]}}, "invalid-calibration"),
+    (lambda c: {**c, "left": {**c["left"], "K": [[500, 3, 320], [0, 500, 240], [0, 0, 1]]}}, "invalid-calibration"),
+    (lambda c: {**c, "left": {**c["left"], "D": [1e10, 0, 0, 0, 0]}}, "invalid-calibration"),
+    (lambda c: {**c, "left": {**c["left"], "D": [-900.0, 0, 0, 0, 0]}}, "invalid-calibration"),  # 3 % inside
+    (lambda c: {**c, "right": {**c["right"], "D": [-50.0, 900.0, 0, 0, 0]}}, "invalid-calibration"),  # f x270
 ])
 def test_bad_calibrations_are_422(client, sample, change, slug):
     body = json.dumps(change(sample[0].to_json()))
