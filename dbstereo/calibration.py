@@ -8,6 +8,7 @@ Torch-free: the service and ``dbstereo evaluate`` share it."""
 from __future__ import annotations
 
 import hashlib
+import io
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -155,7 +156,7 @@ def read_ros_pair(left_yaml: str | Path, right_yaml: str | Path) -> StereoCalibr
     import yaml
 
     def camera(path: str | Path) -> dict:
-        doc = yaml.safe_load(Path(path).read_text())
+        doc = yaml.safe_load(read_bounded(Path(path)))
         if not isinstance(doc, dict):
             raise ValueError(f"{Path(path).name}: not a camera_info YAML mapping")
 
@@ -183,13 +184,73 @@ def read_ros_pair(left_yaml: str | Path, right_yaml: str | Path) -> StereoCalibr
                                         "R": rotation, "T": translation})
 
 
+# A calibration file is a few kB; these bound what reading one may cost, whatever it holds.
+MAX_FILE_BYTES = 1 << 20
+
+
+def read_bounded(path: Path) -> str:
+    """A calibration file's text, checked before any parser sees it: at most ``MAX_FILE_BYTES``,
+    nested at most ``MAX_DEPTH`` deep, no YAML aliases (a 636-byte file with aliases expanded to
+    10^8 elements) and no XML entities or doctype. OpenCV's FileStorage parser recurses in C++
+    (a file nested 50,000 deep crashed the process), so it only reads what passed here."""
+    size = path.stat().st_size
+    if size > MAX_FILE_BYTES:
+        raise ValueError(f"{path.name}: {size} bytes; a calibration file has at most {MAX_FILE_BYTES}")
+    text = path.read_text(errors="replace")
+    suffix = path.suffix.lower()
+    if suffix == ".xml":
+        _check_xml(path.name, text)
+    elif suffix in (".yaml", ".yml"):
+        _check_yaml(path.name, text)
+    return text
+
+
+def _check_xml(name: str, text: str) -> None:
+    import xml.etree.ElementTree as ET
+
+    if "<!DOCTYPE" in text or "<!ENTITY" in text:
+        raise ValueError(f"{name}: XML with a doctype or entities is not a calibration")
+    depth = 0
+    try:
+        for event, _ in ET.iterparse(io.StringIO(text), events=("start", "end")):  # iterative: no recursion
+            depth += 1 if event == "start" else -1
+            if depth > MAX_DEPTH:
+                raise ValueError(f"{name}: XML nested deeper than {MAX_DEPTH} levels")
+    except ET.ParseError as e:
+        raise ValueError(f"{name}: not XML ({e})") from None
+
+
+def _check_yaml(name: str, text: str) -> None:
+    """Walk the YAML's events (PyYAML's parser, which keeps its own stack): aliases and nesting
+    past ``MAX_DEPTH`` are refused before anything is built. OpenCV's ``%YAML:1.0`` header line is
+    not YAML 1.1 and is skipped for the walk."""
+    import yaml
+
+    body = text.split("\n", 1)[1] if text.startswith("%YAML:") else text
+    depth = 0
+    try:
+        for event in yaml.parse(body, Loader=yaml.SafeLoader):
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None):
+                raise ValueError(f"{name}: YAML anchors and aliases are not allowed in a calibration")
+            if isinstance(event, yaml.CollectionStartEvent):
+                depth += 1
+                if depth > MAX_DEPTH:
+                    raise ValueError(f"{name}: YAML nested deeper than {MAX_DEPTH} levels")
+            elif isinstance(event, yaml.CollectionEndEvent):
+                depth -= 1
+    except yaml.YAMLError as e:
+        raise ValueError(f"{name}: not YAML ({str(e).splitlines()[0]})") from None
+
+
 def read_calibration(path: str | Path, image_size: tuple[int, int] | None = None) -> StereoCalibration:
     """JSON (the project's format) or OpenCV FileStorage YAML/XML (M1, D1, M2, D2, R, T; its
-    image size from ``image_size``/``imageSize`` or the argument)."""
+    image size from ``image_size``/``imageSize`` or the argument), read through ``read_bounded``."""
     path = Path(path)
+    text = read_bounded(path)
     if path.suffix.lower() == ".json":
-        return StereoCalibration.from_json(json.loads(path.read_text()))
-    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+        return parse_calibration(text)
+    fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY
+                         | (cv2.FILE_STORAGE_FORMAT_XML if path.suffix.lower() == ".xml" else cv2.FILE_STORAGE_FORMAT_YAML))
     try:
         nodes = {k: fs.getNode(k) for k in ("M1", "D1", "M2", "D2", "R", "T")}
         if any(n.empty() for n in nodes.values()):

@@ -70,6 +70,43 @@ def files(pair):
     return {"left": ("l.png", pair[0], "image/png"), "right": ("r.png", pair[1], "image/png")}
 
 
+def _opencv_file(path, cal: StereoCalibration) -> None:
+    fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
+    for key, value in (("M1", cal.k_left), ("D1", cal.d_left[None]), ("M2", cal.k_right), ("D2", cal.d_right[None]),
+                       ("R", cal.rotation), ("T", cal.translation[:, None]), ("image_size", np.array([[W, H]], np.float64))):
+        fs.write(key, value)
+    fs.release()
+
+
+def test_hostile_rig_files_are_reported_and_never_stop_the_server(tmp_path, settings_factory):
+    """Every rig file is checked before a parser sees it (size, nesting, YAML aliases, XML
+    entities): OpenCV's parser recursed in C++ on a file nested 50,000 deep and crashed the server,
+    and 636 bytes of YAML aliases expanded to 10^8 elements. Good files beside them still load."""
+    _opencv_file(tmp_path / "good-xml.xml", ROTATED)
+    _opencv_file(tmp_path / "good-yml.yml", ROTATED)
+    (tmp_path / "deep.yml").write_text("%YAML:1.0\nM1: " + "[" * 50_000 + "]" * 50_000 + "\n")
+    (tmp_path / "deep.xml").write_text("<?xml version='1.0'?><opencv_storage>" + "<a>" * 50_000 + "</a>" * 50_000
+                                       + "</opencv_storage>")
+    laughs = "a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"{c}: &{c} [{', '.join(['*' + p] * 10)}]\n" for p, c in zip("abcdefg", "bcdefgh", strict=True))
+    (tmp_path / "laughs.yaml").write_text(laughs)
+    (tmp_path / "entities.xml").write_text('<?xml version="1.0"?><!DOCTYPE x [<!ENTITY a "aaaa">]><opencv_storage>'
+                                           "&a;</opencv_storage>")
+    (tmp_path / "huge.json").write_text(json.dumps({**ROTATED.to_json(), "pad": "x" * (2 << 20)}))
+    ros = tmp_path / "ros-deep"
+    ros.mkdir()
+    (ros / "left.yaml").write_text("camera_matrix: " + "[" * 50_000 + "]" * 50_000)
+    (ros / "right.yaml").write_text("camera_matrix: {}")
+    with TestClient(create_app(settings_factory(rigs_dir=tmp_path))) as c:
+        body = c.get("/v1/rigs").json()
+        assert c.get("/healthz").status_code == 200
+    assert {r["name"] for r in body["rigs"]} == {"good-xml", "good-yml"}
+    bad = body["unavailable"]
+    assert set(bad) == {"deep", "laughs", "entities", "huge", "ros-deep"}, bad  # deep.yml and deep.xml share a name
+    assert "nested deeper" in bad["deep"] and "aliases" in bad["laughs"] and "entities" in bad["entities"]
+    assert "bytes" in bad["huge"] and "nested deeper" in bad["ros-deep"]
+
+
 def test_ros_camera_info_pair_gives_back_the_rig():
     import tempfile
     from pathlib import Path
