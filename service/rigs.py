@@ -65,9 +65,16 @@ def load_rigs(folder: Path | None) -> tuple[dict[str, StereoCalibration], dict[s
     return rigs, failures
 
 
+# Both views' remap tables (cv2.CV_16SC2: two int16 coordinates and a uint16 interpolation index
+# per pixel, 6 bytes, per view).
+MAP_BYTES_PER_PIXEL = 12
+
+
 class RectificationCache:
     """Rectification maps by calibration hash, least recently used out first, at most
-    ``max_bytes`` of maps (a 640x480 rig holds 2.5 MB). Used from the codec threads: locked."""
+    ``max_bytes`` of maps (a 640x480 rig holds 3.7 MB: ``MAP_BYTES_PER_PIXEL``). A calibration
+    whose maps alone exceed the bound is refused before they are built. Used from the codec
+    threads: locked."""
 
     def __init__(self, max_bytes: int) -> None:
         self.max_bytes = max_bytes
@@ -88,6 +95,11 @@ class RectificationCache:
                 self._maps.move_to_end(key)
                 self.hits += 1
                 return rect
+        need = cal.image_size[0] * cal.image_size[1] * MAP_BYTES_PER_PIXEL
+        if need > self.max_bytes:
+            raise Problem("invalid-calibration", f"the rectification maps of a {cal.image_size[0]}x{cal.image_size[1]} "
+                                                 f"rig take {need / 2**20:.1f} MiB; the cache holds at most "
+                                                 f"{self.max_bytes / 2**20:.1f} MiB (DBSTEREO_RECTIFY_CACHE_BYTES)")
         try:
             rect = rectification(cal)  # outside the lock: a few ms, other rigs need not wait
         except (ValueError, cv2.error) as e:

@@ -107,6 +107,21 @@ def test_hostile_rig_files_are_reported_and_never_stop_the_server(tmp_path, sett
     assert "bytes" in bad["huge"] and "nested deeper" in bad["ros-deep"]
 
 
+def test_the_cache_bound_holds_for_one_rig_too(settings_factory, rig_dir, board_pair):
+    """The maps' size is known before they are built (12 bytes a pixel, both views): a rig whose
+    maps alone exceed the bound is refused (a 12000x8000 rig held 1.15 GB against 64 MB)."""
+    from service.rigs import MAP_BYTES_PER_PIXEL, RectificationCache
+
+    assert rectification(ROTATED).nbytes == W * H * MAP_BYTES_PER_PIXEL
+    cache = RectificationCache(W * H * MAP_BYTES_PER_PIXEL)
+    cache.get(ROTATED)
+    assert cache.nbytes == W * H * MAP_BYTES_PER_PIXEL
+    with TestClient(create_app(settings_factory(rigs_dir=rig_dir, rectify_cache_bytes=W * H * MAP_BYTES_PER_PIXEL - 1))) as c:
+        r = c.post("/v1/rectify", files=files(board_pair), data={"rig": "front"})
+        assert "MiB" in assert_problem(r, 422, "invalid-calibration")["detail"]
+        assert c.get("/metrics").status_code == 200
+
+
 def test_ros_camera_info_pair_gives_back_the_rig():
     import tempfile
     from pathlib import Path
