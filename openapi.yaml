@@ -1204,6 +1204,8 @@ components:
           enum:
           - /problems/bad-request
           - /problems/invalid-image
+          - /problems/unauthorized
+          - /problems/forbidden
           - /problems/not-found
           - /problems/unknown-model
           - /problems/unknown-rig
@@ -1221,6 +1223,7 @@ components:
           - /problems/invalid-calibration
           - /problems/calibration-mismatch
           - /problems/confidence-unavailable
+          - /problems/too-many-requests
           - /problems/internal-error
           - /problems/not-ready
           - /problems/queue-full

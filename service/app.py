@@ -16,6 +16,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from dbstereo import __version__
 
+from .access import KeyRing
 from .engine import Engine
 from .guard import RequestGuard, UploadBudget
 from .metrics import Metrics
@@ -50,9 +51,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                     "Errors are RFC 9457 application/problem+json with a stable `type`.",
     )
     app.state.engine, app.state.settings, app.state.metrics = engine, settings, metrics
+    keyring = KeyRing(settings.api_keys_file)  # a bad keys file stops the start: never open by mistake
+    app.state.keyring = keyring
     app.add_middleware(RequestGuard, metrics=metrics, max_body_bytes=settings.max_body_bytes,
                        body_timeout_s=settings.body_timeout_s, upload_budget=UploadBudget(settings.max_upload_bytes),
-                       retry_after_s=settings.retry_after_s)
+                       retry_after_s=settings.retry_after_s, keyring=keyring)
     _install_error_handlers(app)
     for router in (inference.router, rigs.router, models.catalog, health.router, models.oip, open_inference.router, meta.router,
                    docs.router, page.router):

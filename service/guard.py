@@ -1,7 +1,8 @@
-"""ASGI middleware in front of everything: request IDs, request and rejection metrics, and the
-upload limits (body cap, body timeout, global upload budget) of every request that may carry a
-body (``BODY_METHODS``, any path), enforced from Content-Length before reading and while a
-chunked body streams in, before any multipart or JSON parsing."""
+"""ASGI middleware in front of everything: request IDs, API keys (access.py: who may call, and
+how much), request and rejection metrics, and the upload limits (body cap, body timeout, global
+upload budget) of every request that may carry a body (``BODY_METHODS``, any path), enforced
+from Content-Length before reading and while a chunked body streams in, before any multipart or
+JSON parsing."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ import uuid
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from .access import KeyRing
 from .metrics import Metrics
 from .problems import problem_response
 
@@ -113,9 +115,10 @@ class RequestGuard:
     problem type), and the upload limits: body cap, body timeout, global upload budget."""
 
     def __init__(self, app: ASGIApp, metrics: Metrics, max_body_bytes: int, body_timeout_s: float,
-                 upload_budget: UploadBudget, retry_after_s: int) -> None:
+                 upload_budget: UploadBudget, retry_after_s: int, keyring: KeyRing | None = None) -> None:
         self.app, self.metrics, self.max_body = app, metrics, max_body_bytes
         self.body_timeout, self.budget, self.retry_after = body_timeout_s, upload_budget, retry_after_s
+        self.keyring = keyring or KeyRing(None)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -139,6 +142,7 @@ class RequestGuard:
                 message["headers"] = [*message.get("headers", []), (b"x-request-id", rid.encode())]
             await send(message)
 
+        key = None
         try:
             framing = framing_error(scope["headers"])
             if framing:
@@ -147,6 +151,19 @@ class RequestGuard:
                 state["problem"] = "bad-request"
                 await problem_response("bad-request", framing, instance=path, headers={"Connection": "close"})(
                     scope, receive, send_wrapped)
+                return
+            decision = self.keyring.admit(path, headers)
+            key = decision.key if decision.slug is None else None  # only a let-in request holds a slot
+            if decision.key is not None:
+                state["api_key"] = decision.key.name
+            if decision.slug is not None:
+                state["problem"] = decision.slug
+                log.info("%s %s refused: %s (key %s)", scope["method"], route, decision.slug,
+                         decision.key.name if decision.key else "none")
+                # An unread body cannot stay on the connection: close it after the answer.
+                extra = {"Connection": "close"} if takes_body(scope["method"]) else {}
+                await problem_response(decision.slug, decision.detail, instance=path,
+                                       headers={**decision.headers, **extra})(scope, receive, send_wrapped)
                 return
             if takes_body(scope["method"]):
                 try:
@@ -179,6 +196,10 @@ class RequestGuard:
                 await problem_response("not-ready", "the service is shutting down", instance=path,
                                        headers={"Connection": "close", "Retry-After": "1"})(scope, receive, send_wrapped)
         finally:
+            if key is not None:
+                self.keyring.release(key)
+            if "api_key" in state:
+                self.metrics.key_requests.labels(state["api_key"], str(status_box["status"])).inc()
             self.budget.give(held[0])
             if state.get("problem"):
                 self.metrics.rejections.labels(state["problem"]).inc()

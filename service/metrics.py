@@ -27,6 +27,9 @@ class Metrics:
         self.provider = Gauge("dbstereo_provider_info", "1 for each execution provider a model runs on; "
                               "fallback=1 when a requested provider is not in use",
                               ["model", "provider", "fallback"], registry=r)
+        # Bounded labels: key names come from the keys file (access.MAX_KEYS), never from requests.
+        self.key_requests = Counter("dbstereo_key_requests_total", "Requests by API key name and status",
+                                    ["key", "status"], registry=r)
         self.ready = Gauge("dbstereo_ready", "1 when the service reports ready", registry=r)
         self.rectify_cache_bytes = Gauge("dbstereo_rectify_cache_bytes",
                                          "Bytes of rectification maps cached, all calibrations together", registry=r)

@@ -11,6 +11,8 @@ PROBLEM_MEDIA_TYPE = "application/problem+json"
 PROBLEMS: dict[str, tuple[int, str]] = {
     "bad-request": (400, "Malformed HTTP request"),
     "invalid-image": (400, "The image could not be decoded"),
+    "unauthorized": (401, "A valid API key is needed"),
+    "forbidden": (403, "This API key may not use this route"),
     "not-found": (404, "No such resource"),
     "unknown-model": (404, "No such model"),
     "unknown-rig": (404, "No such camera rig"),
@@ -28,6 +30,7 @@ PROBLEMS: dict[str, tuple[int, str]] = {
     "invalid-calibration": (422, "The calibration cannot be read or used"),
     "calibration-mismatch": (422, "The images are not the size the calibration is for"),
     "confidence-unavailable": (422, "The model has no confidence output"),
+    "too-many-requests": (429, "This API key is over its limit"),
     "internal-error": (500, "Internal error"),
     "not-ready": (503, "Service not ready"),
     "queue-full": (503, "Too many queued requests"),

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import os
+import signal
 import sys
 import threading
 from typing import Any, NoReturn
@@ -54,6 +55,8 @@ def serve(host: str | None = None, port: int | None = None, model_store: str | N
         log_level="info", http=protocol_class(settings.header_timeout_s, settings.max_connections),
     )
     server = DrainingServer(config, app.state.engine.start_draining, settings.drain_delay_s)
+    # SIGHUP re-reads the API keys file (access.py); without keys it does nothing.
+    signal.signal(signal.SIGHUP, lambda *_: app.state.keyring.reload())
     server.run()
     exit_now(0 if server.started else 3)  # 3: uvicorn's own code for a failed start (port taken, ...)
 

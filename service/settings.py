@@ -73,6 +73,9 @@ class Settings(BaseSettings):
     codec_threads: int = Field(2, ge=1, description="Threads decoding and encoding images beside inference")
     warmup_shapes: list[str] = Field(["480x640"], description="HxW shapes run once per model before ready")
 
+    api_keys_file: Path | None = Field(
+        None, description="API keys (service/access.py: names, sha256 hashes, limits); unset: no keys, every route "
+                          "open. Re-read when it changes or on SIGHUP")
     rigs_dir: Path | None = Field(
         None, description="Camera rigs loaded at startup: NAME.json, NAME.yaml/.xml (OpenCV M1, D1, M2, D2, R, T, "
                           "image_size) or NAME/left.yaml + NAME/right.yaml (ROS camera_info)")

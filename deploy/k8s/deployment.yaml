@@ -47,6 +47,8 @@ spec:
             # Camera rigs (NAME.json / NAME.yaml) from the ConfigMap below: every replica reads
             # the same files at startup, and requests write nothing, so replicas agree.
             - {name: DBSTEREO_RIGS_DIR, value: /etc/dbstereo/rigs}
+            # API keys (docs/deployment.md, Security): apply api-keys-secret.yaml, then uncomment.
+            # - {name: DBSTEREO_API_KEYS_FILE, value: /etc/dbstereo/keys/keys.json}
           # python -m bench.memory: peak RSS 3365 MiB with one 1280x960 pair (the largest inference
           # size, max_work_pixels) in each shipped model at once; 465 MiB once the arenas shrink.
           resources:
@@ -59,6 +61,7 @@ spec:
           volumeMounts:
             - {name: tmp, mountPath: /tmp}   # the only path the service writes (TensorRT cache on GPU)
             - {name: rigs, mountPath: /etc/dbstereo/rigs, readOnly: true}
+            - {name: api-keys, mountPath: /etc/dbstereo/keys, readOnly: true}
           # Warm-up (models loaded and run once per warm-up shape, the native stage compiled into
           # /tmp: about 40 s on 2 cores) happens before the port opens; give it up to 5 minutes
           # before liveness may restart the pod.
@@ -87,3 +90,7 @@ spec:
         # (optional: without it the service starts with no rigs).
         - name: rigs
           configMap: {name: dbstereo-rigs, optional: true}
+        # The keys' hashes (api-keys-secret.yaml); optional: without it, and without
+        # DBSTEREO_API_KEYS_FILE, every route is open.
+        - name: api-keys
+          secret: {secretName: dbstereo-api-keys, optional: true, defaultMode: 0440}
