@@ -360,12 +360,23 @@ paths:
       - rigs
       summary: Rectify a raw pair with a rig's calibration (no model runs)
       operationId: rectify_v1_rectify_post
+      parameters:
+      - name: X-Request-Timeout-Ms
+        in: header
+        required: false
+        schema:
+          anyOf:
+          - type: string
+          - type: 'null'
+          description: Shortens the request deadline (milliseconds)
+          title: X-Request-Timeout-Ms
+        description: Shortens the request deadline (milliseconds)
       requestBody:
+        required: true
         content:
           multipart/form-data:
             schema:
               $ref: '#/components/schemas/Body_rectify_v1_rectify_post'
-        required: true
       responses:
         '200':
           description: 'The rectified pair: NPZ (Accept: application/x-npz; left, right uint8, Q, P1,
@@ -380,47 +391,53 @@ paths:
                 type: string
                 format: binary
         '400':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
           description: Bad Request
-          content:
-            application/problem+json:
-              schema:
-                $ref: '#/components/schemas/Problem'
         '404':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
           description: Not Found
-          content:
-            application/problem+json:
-              schema:
-                $ref: '#/components/schemas/Problem'
         '406':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
           description: Not Acceptable
-          content:
-            application/problem+json:
-              schema:
-                $ref: '#/components/schemas/Problem'
         '413':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
           description: Request Entity Too Large
-          content:
-            application/problem+json:
-              schema:
-                $ref: '#/components/schemas/Problem'
         '415':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
           description: Unsupported Media Type
-          content:
-            application/problem+json:
-              schema:
-                $ref: '#/components/schemas/Problem'
         '422':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
           description: Unprocessable Entity
-          content:
-            application/problem+json:
-              schema:
-                $ref: '#/components/schemas/Problem'
         '503':
-          description: Service Unavailable
           content:
             application/problem+json:
               schema:
                 $ref: '#/components/schemas/Problem'
+          description: Service Unavailable
+        '504':
+          content:
+            application/problem+json:
+              schema:
+                $ref: '#/components/schemas/Problem'
+          description: Gateway Timeout
   /v1/models:
     get:
       tags:

@@ -36,6 +36,10 @@ class Engine:
         self.admission: dict[str, PixelBudget] = {}
         self._executors: dict[str, ThreadPoolExecutor] = {}
         self.codec_pool = ThreadPoolExecutor(settings.codec_threads, thread_name_prefix="codec")
+        # /v1/rectify (no model runs) has a thread and a pixel budget of its own: 24 concurrent
+        # 4096x3072 rectifications on the codec pool starved a 640x480 disparity into a 504.
+        self.rectify_pool = ThreadPoolExecutor(1, thread_name_prefix="rectify")
+        self.rectify_admission = PixelBudget("rectify", settings.max_queued_pixels, settings.retry_after_s)
         self.rigs = Rigs(settings.rigs_dir, settings.rectify_cache_bytes)
         metrics.rectify_cache_bytes.set_function(lambda: self.rigs.cache.nbytes)
         self.draining = False
@@ -133,3 +137,4 @@ class Engine:
         for ex in self._executors.values():
             ex.shutdown(wait=True)
         self.codec_pool.shutdown(wait=True)
+        self.rectify_pool.shutdown(wait=True)

@@ -122,6 +122,36 @@ def test_the_cache_bound_holds_for_one_rig_too(settings_factory, rig_dir, board_
         assert c.get("/metrics").status_code == 200
 
 
+def test_rectify_is_admitted_and_cut_at_its_deadline_like_inference(settings_factory, rig_dir, board_pair):
+    """/v1/rectify is charged by pixels before decoding (503 past the budget), cut at the
+    deadline (504), and runs on its own thread: a flood of rectifications leaves a disparity
+    request served."""
+    import asyncio
+
+    import httpx
+    from conftest import png_bytes, stereo_pair
+
+    app = create_app(settings_factory(rigs_dir=rig_dir, max_queued_pixels=W * H))
+    left, right = stereo_pair(64, 96)
+    pair = {"left": ("l.png", png_bytes(left), "image/png"), "right": ("r.png", png_bytes(right), "image/png")}
+
+    async def run():
+        async with app.router.lifespan_context(app):
+            async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://t") as c:
+                late = await c.post("/v1/rectify", files=files(board_pair), data={"rig": "front"},
+                                    headers={"X-Request-Timeout-Ms": "1"})
+                flood = [c.post("/v1/rectify", files=files(board_pair), data={"rig": "opencv"}) for _ in range(6)]
+                answers = await asyncio.gather(*flood, c.post("/v1/disparity", files=pair))
+        return late, answers
+
+    late, answers = asyncio.run(run())
+    assert_problem(late, 504, "deadline-exceeded")
+    codes = [a.status_code for a in answers[:-1]]
+    assert 200 in codes and 503 in codes and set(codes) <= {200, 503}, codes
+    r = answers[-1]
+    assert r.status_code == 200, r.text
+
+
 def test_ros_camera_info_pair_gives_back_the_rig():
     import tempfile
     from pathlib import Path

@@ -14,12 +14,13 @@ from fastapi.responses import Response
 
 from ..contract import reject_unknown_fields
 from ..deps import EngineDep, SettingsDep
+from ..inference import budget_ms, until
 from ..negotiation import choose_format
 from ..outputs import encode_npz
 from ..pipeline import check_calibration_size, decode_pair, plan_pair, rectify_pair
 from ..problems import Problem
 from ..schema import BINARY, PROBLEM
-from .inference import CalibrationField, RigField, calibration_of
+from .inference import CalibrationField, RigField, TimeoutHeader, calibration_of
 
 router = APIRouter(tags=["rigs"], dependencies=[Depends(reject_unknown_fields)])
 
@@ -44,7 +45,7 @@ RECTIFY_RESPONSES: dict = {
     200: {"description": "The rectified pair: NPZ (Accept: application/x-npz; left, right uint8, Q, P1, P2) or a "
                          "side-by-side PNG with horizontal guide lines (for a person)",
           "content": {"application/x-npz": BINARY, "image/png": BINARY}},
-    **{s: PROBLEM for s in (400, 404, 406, 413, 415, 422, 503)},
+    **{s: PROBLEM for s in (400, 404, 406, 413, 415, 422, 503, 504)},
 }
 
 
@@ -68,7 +69,8 @@ async def rectify(request: Request, engine: EngineDep, settings: SettingsDep,
                   left: Annotated[UploadFile, File(description="Raw left image")],
                   right: Annotated[UploadFile, File(description="Raw right image, same size")],
                   rig: RigField = None, calibration: CalibrationField = None,
-                  format: Annotated[str | None, Form(description="npz or png; overrides Accept")] = None) -> Response:
+                  format: Annotated[str | None, Form(description="npz or png; overrides Accept")] = None,
+                  timeout_ms: TimeoutHeader = None) -> Response:
     cal, headers = await calibration_of(request, engine, rig, calibration)
     if cal is None:
         raise Problem("missing-field", "give rig or calibration")
@@ -76,10 +78,14 @@ async def rectify(request: Request, engine: EngineDep, settings: SettingsDep,
         raise Problem("invalid-parameter", f"format is npz or png, not {format!r}")
     want = choose_format(format, request.headers.get("accept"), RECTIFIED, default="png")
     t0 = time.perf_counter()
+    deadline = request.state.arrived + budget_ms(settings.request_timeout_ms, timeout_ms) / 1000.0
     lb, rb = await left.read(), await right.read()
     plan = plan_pair(lb, rb, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit, divisor=1,
                      max_side=None, scale=None, max_work_pixels=1 << 62)
     check_calibration_size(plan.size, cal.image_size)  # from the headers, before decoding
+    # The same rules as inference: charged by pixels before decoding (503 past the budget), cut
+    # at the deadline (504), on a thread of its own.
+    reservation = engine.rectify_admission.reserve(plan.pixels)
 
     def work() -> tuple[bytes, float, float]:
         t1 = time.perf_counter()
@@ -95,7 +101,11 @@ async def rectify(request: Request, engine: EngineDep, settings: SettingsDep,
             body = side_by_side(rl, rr)
         return body, t2 - t1, t3 - t2
 
-    body, decode_s, rectify_s = await asyncio.get_running_loop().run_in_executor(engine.codec_pool, work)
+    try:
+        body, decode_s, rectify_s = await until(deadline, "rectifying",
+                                                asyncio.get_running_loop().run_in_executor(engine.rectify_pool, work))
+    finally:
+        reservation.release()
     total = time.perf_counter() - t0
     timing = f"decode;dur={decode_s * 1000:.1f}, rectify;dur={rectify_s * 1000:.1f}, total;dur={total * 1000:.1f}"
     return Response(body, media_type="application/x-npz" if want == "npz" else "image/png",
