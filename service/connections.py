@@ -1,5 +1,6 @@
 """Connection hygiene at the HTTP protocol layer, where the ASGI app cannot reach: a header
-timeout, a cap on open connections, and RFC 9457 bodies for the errors uvicorn answers itself.
+timeout, a cap on open connections, a write timeout and a bound on unread answers, and RFC 9457
+bodies for the errors uvicorn answers itself.
 
 Why: uvicorn closes idle keep-alive connections but has no header timeout, so a connection that
 sends nothing, or its headers a byte a second (slowloris), stays open for ever; and its own 400
@@ -10,11 +11,14 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 
 import h11
 from uvicorn.protocols.http.h11_impl import H11Protocol
 
 from .problems import PROBLEM_MEDIA_TYPE, PROBLEMS, problem_type
+
+log = logging.getLogger("dbstereo.service")
 
 
 def problem_bytes(slug: str, detail: str) -> bytes:
@@ -28,10 +32,13 @@ class GuardedH11Protocol(H11Protocol):
 
     header_timeout_s: float = 10.0
     max_connections: int = 256
+    write_timeout_s: float = 30.0
+    max_unsent_bytes: int = 256 * 1024 * 1024
 
     def connection_made(self, transport: asyncio.Transport) -> None:  # type: ignore[override]
         super().connection_made(transport)
         self._header_timer: asyncio.TimerHandle | None = None
+        self._write_timer: asyncio.TimerHandle | None = None
         self._last_active = self.loop.time()
         over = len(self.connections) - self.max_connections
         if over > 0:
@@ -82,7 +89,42 @@ class GuardedH11Protocol(H11Protocol):
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._disarm_header_timer()
+        self._disarm_write_timer()
         super().connection_lost(exc)
+
+    # -- answers the client does not read ------------------------------------------------------
+    # uvicorn writes a whole answer into the transport and then waits for the client to read it;
+    # a client that never reads held it for as long as it stayed connected (30 such clients with
+    # NPZ answers: 2.08 GB). Writing stalls past ``write_timeout_s`` abort the connection, and so
+    # does an answer that takes the bytes waiting in all connections' buffers past
+    # ``max_unsent_bytes``: its client was not reading, and the memory is the others'.
+
+    def pause_writing(self) -> None:
+        super().pause_writing()
+        unsent = sum(c.transport.get_write_buffer_size() for c in self.connections
+                     if getattr(c, "transport", None) is not None and not c.transport.is_closing())
+        if unsent > self.max_unsent_bytes:
+            self._abort(f"{unsent} bytes of answers wait for clients to read them (at most {self.max_unsent_bytes})")
+            return
+        if self._write_timer is None:
+            self._write_timer = self.loop.call_later(self.write_timeout_s, self._abort,
+                                                     f"the client read nothing for {self.write_timeout_s:g} s")
+
+    def resume_writing(self) -> None:
+        self._disarm_write_timer()
+        super().resume_writing()
+
+    def _disarm_write_timer(self) -> None:
+        timer = getattr(self, "_write_timer", None)
+        if timer is not None:
+            timer.cancel()
+            self._write_timer = None
+
+    def _abort(self, why: str) -> None:
+        self._write_timer = None
+        if not self.transport.is_closing():
+            log.warning("closing a connection with an unread answer: %s", why)
+        self.transport.abort()  # drops the buffered answer; the app's wait for it ends
 
     def _header_timeout(self) -> None:
         self._header_timer = None
@@ -109,6 +151,8 @@ class GuardedH11Protocol(H11Protocol):
         self.transport.close()
 
 
-def protocol_class(header_timeout_s: float, max_connections: int) -> type[GuardedH11Protocol]:
+def protocol_class(header_timeout_s: float, max_connections: int, write_timeout_s: float = 30.0,
+                   max_unsent_bytes: int = 256 * 1024 * 1024) -> type[GuardedH11Protocol]:
     return type("ConfiguredH11Protocol", (GuardedH11Protocol,),
-                {"header_timeout_s": header_timeout_s, "max_connections": max_connections})
+                {"header_timeout_s": header_timeout_s, "max_connections": max_connections,
+                 "write_timeout_s": write_timeout_s, "max_unsent_bytes": max_unsent_bytes})

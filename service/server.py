@@ -52,7 +52,8 @@ def serve(host: str | None = None, port: int | None = None, model_store: str | N
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, workers=1, lifespan="on",
         timeout_keep_alive=settings.keep_alive_s, timeout_graceful_shutdown=settings.graceful_timeout_s,
-        log_level="info", http=protocol_class(settings.header_timeout_s, settings.max_connections),
+        log_level="info", http=protocol_class(settings.header_timeout_s, settings.max_connections,
+                                                    settings.write_timeout_s, settings.max_unsent_bytes),
     )
     server = DrainingServer(config, app.state.engine.start_draining, settings.drain_delay_s)
     # SIGHUP re-reads the API keys file (access.py); without keys it does nothing.

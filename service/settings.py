@@ -53,6 +53,11 @@ class Settings(BaseSettings):
     max_connections: int = Field(
         256, ge=1, description="Open HTTP connections at once; beyond it new ones get 503 and are closed")
 
+    write_timeout_s: float = Field(
+        30.0, gt=0, description="A connection whose client reads nothing of its answer for this long is closed")
+    max_unsent_bytes: int = Field(
+        256 * 1024 * 1024, gt=0, description="Bytes of answers waiting for their clients to read them, all connections "
+                                             "together; the answer that would pass it closes its connection")
     max_oip_json_bytes: int = Field(
         4 * 1024 * 1024, gt=0, description="Largest JSON part of an Open Inference Protocol request (parsing it holds "
         "the interpreter: kept small enough to be instant); larger tensors go in the binary part")

@@ -5,6 +5,7 @@ answer. Each case is the hostile input itself, through the real code."""
 from __future__ import annotations
 
 import json
+import select
 import socket
 import struct
 import subprocess
@@ -199,6 +200,52 @@ def test_a_numeric_id_is_refused_and_a_string_id_is_echoed(client):
 
 
 # -- 3. connections that cannot be hoarded ----------------------------------------------------
+
+def _unread_answer(port: int, h: int = 960, w: int = 1280) -> tuple[int, int]:
+    """Ask for a big NPY answer on a socket with a tiny receive buffer, read nothing for 3 s after
+    it starts to arrive, then read what is left: (bytes received, the answer's full size from its
+    Content-Length)."""
+    left, right = stereo_pair(h, w, shift=6)
+    files = {n: (f"{n}.png", cv2.imencode(".png", v)[1].tobytes(), "image/png") for n, v in (("left", left),
+                                                                                            ("right", right))}
+    req = httpx.Request("POST", f"http://127.0.0.1:{port}/v1/disparity", data={"format": "npy"}, files=files)
+    payload = b"".join(req.stream)
+    head = (f"POST /v1/disparity HTTP/1.1\r\nHost: x\r\nContent-Type: {req.headers['content-type']}\r\n"
+            f"Content-Length: {len(payload)}\r\n\r\n").encode()
+    s = socket.socket()
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+    s.connect(("127.0.0.1", port))
+    s.sendall(head + payload)
+    select.select([s], [], [], 60)  # the answer has begun to arrive: it is written, the clock runs
+    time.sleep(3.0)  # past the 1 s write timeout, without reading
+    got = b""
+    s.settimeout(10)
+    try:
+        while chunk := s.recv(1 << 16):
+            got += chunk
+    except (ConnectionResetError, TimeoutError):
+        pass
+    s.close()
+    head_end = got.find(b"\r\n\r\n")
+    length = int(next(line.split(b":")[1] for line in got[:head_end].split(b"\r\n")
+                      if line.lower().startswith(b"content-length"))) if head_end > 0 else -1
+    return len(got) - head_end - 4, length
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("env", [{"DBSTEREO_WRITE_TIMEOUT_S": "1"}, {"DBSTEREO_MAX_UNSENT_BYTES": "1000000"}],
+                         ids=["write-timeout", "unsent-bound"])
+def test_an_answer_nobody_reads_is_not_held(server, env):
+    """A client that never reads its answer held it for as long as it stayed connected (30 of
+    them: 2.08 GB). Past the write timeout, or past the bound on bytes waiting in all
+    connections, the connection is closed and the answer dropped; the server serves on. (With
+    neither, the same client gets all 4,915,328 bytes after its wait.)"""
+    port, proc = server(DBSTEREO_MAX_WORK_PIXELS=str(1280 * 960), **env)
+    received, length = _unread_answer(port)
+    assert length == 960 * 1280 * 4 + 128 and 0 <= received < length, (received, length)
+    assert httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=5).status_code == 200
+    assert proc.poll() is None
+
 
 @pytest.mark.slow
 def test_idle_keep_alive_connections_make_room_for_a_new_client(server):
