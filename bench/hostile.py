@@ -230,6 +230,128 @@ def round_two(srv: Server, rows: dict[str, dict], ok_files: dict) -> None:
             sock.close()
 
 
+def _calibration(w: int, h: int, **change) -> dict:
+    """A plausible side-by-side rig's calibration at w x h, with ``change`` applied."""
+    k = [[0.8 * w, 0, w / 2], [0, 0.8 * w, h / 2], [0, 0, 1]]
+    cal = {"image_size": [w, h], "left": {"K": k, "D": [0, 0, 0, 0, 0]}, "right": {"K": k, "D": [0, 0, 0, 0, 0]},
+           "R": [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "T": [-0.1, 0, 0]}
+    cal.update(change)
+    return cal
+
+
+def round_three(srv: Server, rows: dict[str, dict], ok_files: dict, python: str, env: dict[str, str]) -> None:
+    """The third probe's cases, each with the /healthz probe running where it takes time."""
+    import json
+
+    pid, health = srv.proc.pid, srv.url("/healthz")
+    url = srv.url("/v1/disparity")
+    deep = "[" * 1000 + "]" * 1000
+    k = [[512, 0, 320], [0, 512, 240], [0, 0, 1]]
+    for label, cal in (("nested 1000 deep", deep), ("empty", ""),
+                       ("vertical rig", json.dumps(_calibration(640, 480, T=[-0.01, 0.1, 0]))),
+                       ("cx = 1e9", json.dumps(_calibration(640, 480, left={"K": [[512, 0, 1e9], [0, 512, 240],
+                                                                                  [0, 0, 1]], "D": [0] * 5}))),
+                       ("distortion 1e10", json.dumps(_calibration(640, 480, left={"K": k, "D": [1e10, 0, 0, 0, 0]}))),
+                       ("R at 90 degrees", json.dumps(_calibration(640, 480, R=[[0, 0, 1], [0, 1, 0], [-1, 0, 0]]))),
+                       ("z-dominant T", json.dumps(_calibration(640, 480, T=[-0.01, 0, 0.2]))),
+                       ("swapped cameras", json.dumps(_calibration(640, 480, T=[0.1, 0, 0]))),
+                       ("skew in K", json.dumps(_calibration(640, 480, left={"K": [[512, 3, 320], [0, 512, 240],
+                                                                                  [0, 0, 1]], "D": [0] * 5})))):
+        for route, extra in (("/v1/disparity", {}), ("/v1/depth", {}), ("/v1/pointcloud", {}), ("/v1/rectify", {})):
+            code, _, _ = timed_post(srv.url(route), ok_files, data={"calibration": cal, **extra})
+            rows[f"18 calibration {label} on {route}"] = {"status": code}
+    tiny = png(np.zeros((1, 1, 3), np.uint8))
+    code, _, _ = timed_post(url, {"left": ("t.png", tiny, "image/png"), "right": ("t.png", tiny, "image/png")})
+    rows["19 a 1x1 pair"] = {"status": code}
+    r = httpx.post(srv.url("/v2/models/dbstereo-tiny/infer"), content=oip_json([32, 32], outputs=[]),
+                   headers={"Content-Type": "application/json"}, timeout=30)
+    rows["19 OIP outputs: []"] = {"status": r.status_code}
+    smuggle = (b"POST /v1/disparity HTTP/1.1\r\nHost: x\r\nContent-Type: multipart/form-data; boundary=x\r\n"
+               b"Content-Length: 5\r\nTransfer-Encoding: chunked\r\n\r\n0\r\n\r\nGET /healthz HTTP/1.1\r\nHost: x\r\n\r\n")
+    got, _ = read_until_closed(srv.port, smuggle, 10)
+    rows["20 Content-Length and Transfer-Encoding, a request behind"] = {
+        "first": got.split(b"\r\n", 1)[0].decode() if got else "closed", "answers": got.count(b"HTTP/1.1 ")}
+    # 21. clients that never read their (50 MB NPY) answers: what the server holds meanwhile.
+    big = png(np.zeros((3072, 4096, 3), np.uint8))
+    body = httpx.Request("POST", url, data={"format": "npy"},
+                         files={"left": ("z.png", big, "image/png"), "right": ("z.png", big, "image/png")})
+    payload = b"".join(body.stream)
+    head = (f"POST /v1/disparity HTTP/1.1\r\nHost: x\r\nContent-Type: {body.headers['content-type']}\r\n"
+            f"Content-Length: {len(payload)}\r\n\r\n").encode()
+    rss0, socks = rss_mb(pid), []
+    with HealthProbe(health) as probe:
+        try:
+            for _ in range(12):
+                sock = socket.socket()
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4096)
+                sock.connect(("127.0.0.1", srv.port))
+                sock.sendall(head + payload)
+                socks.append(sock)
+            time.sleep(25)
+            held = rss_mb(pid) - rss0
+        finally:
+            for sock in socks:
+                sock.close()
+    rows["21 twelve clients that never read 50 MB answers"] = {"rss_growth_mb_while_connected": round(held),
+                                                              "healthz_worst_s": round(probe.worst, 2)}
+    # 22. 24 concurrent 4096x3072 rectifications and a 640x480 disparity sent meanwhile.
+    cal4k = json.dumps(_calibration(4096, 3072))
+    rect = {"left": ("z.png", big, "image/png"), "right": ("z.png", big, "image/png")}
+
+    async def flood() -> list:
+        loop = asyncio.get_running_loop()
+        jobs = [loop.run_in_executor(None, lambda: timed_post(srv.url("/v1/rectify"), rect,
+                                                              data={"calibration": cal4k, "format": "npz"}))
+                for _ in range(24)]
+        await asyncio.sleep(0.5)
+        jobs.append(loop.run_in_executor(None, lambda: timed_post(url, ok_files, headers={"X-Request-Timeout-Ms": "10000"})))
+        return await asyncio.gather(*jobs)
+
+    with HealthProbe(health) as probe:
+        res = asyncio.run(flood())
+    rows["22 24 concurrent 4096x3072 rectifications"] = {
+        "status_counts": {k: sum(1 for r in res[:-1] if str(r[0]) == k) for k in sorted({str(r[0]) for r in res[:-1]})},
+        "healthz_worst_s": round(probe.worst, 2)}
+    rows["22 640x480 disparity sent meanwhile, 10 s deadline"] = {"status": res[-1][0], "seconds": round(res[-1][1], 2)}
+    keyed_cases(python, env, rows, ok_files)
+
+
+def keyed_cases(python: str, env: dict[str, str], rows: dict[str, dict], ok_files: dict) -> None:
+    """23. A second server with API keys: no key, a wrong key, one key's flood and another key's
+    requests at the same moment, /metrics without the right."""
+    import hashlib
+    import json
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        keys = Path(tmp) / "keys.json"
+        rec = [{"name": n, "sha256": hashlib.sha256(k.encode()).hexdigest(), "rate_per_s": r, "burst": b}
+               for n, k, r, b in (("flood", "dbs_flood", 5, 5), ("steady", "dbs_steady", 50, 50))]
+        keys.write_text(json.dumps({"keys": rec}))
+        srv = Server(python, {**env, "DBSTEREO_API_KEYS_FILE": str(keys)})
+        try:
+            url = srv.url("/v1/disparity")
+            rows["23 keys: no key"] = {"status": timed_post(url, ok_files)[0]}
+            rows["23 keys: a wrong key"] = {"status": timed_post(url, ok_files, headers={"X-API-Key": "dbs_x"})[0]}
+            rows["23 keys: /metrics without the metrics right"] = {
+                "status": httpx.get(srv.url("/metrics"), headers={"X-API-Key": "dbs_steady"}).status_code}
+
+            async def both() -> tuple[list, list]:
+                async with httpx.AsyncClient(timeout=60) as c:
+                    flood = [c.get(srv.url("/v1/models"), headers={"X-API-Key": "dbs_flood"}) for _ in range(40)]
+                    steady = [c.get(srv.url("/v1/models"), headers={"X-API-Key": "dbs_steady"}) for _ in range(20)]
+                    got = await asyncio.gather(*flood, *steady)
+                return [r.status_code for r in got[:40]], [r.status_code for r in got[40:]]
+
+            flood, steady = asyncio.run(both())
+            rows["23 keys: 40 requests at once on a 5/s key"] = {"status_counts": {str(k): flood.count(k)
+                                                                                  for k in sorted(set(flood))}}
+            rows["23 keys: 20 requests at the same moment on another key"] = {
+                "status_counts": {str(k): steady.count(k) for k in sorted(set(steady))}}
+        finally:
+            srv.stop()
+
+
 def timed_post(url: str, files: dict, data: dict | None = None, headers: dict | None = None,
                timeout: float = 120) -> tuple[int | str, float, list[tuple[str, str]]]:
     t0 = time.monotonic()
@@ -339,6 +461,7 @@ def main() -> None:
                ("right", ("r.png", png(right), "image/png"))]
         rows["10 'left' sent twice"] = {"status": httpx.post(url, files=dup, timeout=60).status_code}
         round_two(srv, rows, ok_files)
+        round_three(srv, rows, ok_files, args.python, env)
         # 8. a request that expires while queued, counted how many times?
         timed_post(url, ok_files, headers={"X-Request-Timeout-Ms": "0.001"})
         text = httpx.get(srv.url("/metrics")).text
