@@ -325,8 +325,9 @@ def keyed_cases(python: str, env: dict[str, str], rows: dict[str, dict], ok_file
 
     with tempfile.TemporaryDirectory() as tmp:
         keys = Path(tmp) / "keys.json"
-        rec = [{"name": n, "sha256": hashlib.sha256(k.encode()).hexdigest(), "rate_per_s": r, "burst": b}
-               for n, k, r, b in (("flood", "dbs_flood", 5, 5), ("steady", "dbs_steady", 50, 50))]
+        rec = [{"name": n, "sha256": hashlib.sha256(k.encode()).hexdigest(), "rate_per_s": r, "burst": b,
+                "max_in_flight": f} for n, k, r, b, f in (("flood", "dbs_flood", 5, 5, 8),
+                                                          ("steady", "dbs_steady", 50, 50, 32))]
         keys.write_text(json.dumps({"keys": rec}))
         srv = Server(python, {**env, "DBSTEREO_API_KEYS_FILE": str(keys)})
         try:
@@ -369,8 +370,9 @@ def main() -> None:
     ap.add_argument("--label", default="this checkout")
     ap.add_argument("--out", default="hostile")
     args = ap.parse_args()
+    # A rectification cache that holds one 4096x3072 rig (151 MB of maps; the default 64 MB refuses it).
     env = {"DBSTEREO_MODEL_STORE": str(ROOT / "model_store"), "DBSTEREO_DRAIN_DELAY_S": "1",
-           "DBSTEREO_GRACEFUL_TIMEOUT_S": "10"}
+           "DBSTEREO_GRACEFUL_TIMEOUT_S": "10", "DBSTEREO_RECTIFY_CACHE_BYTES": str(256 * 1024 * 1024)}
     rows: dict[str, dict] = {}
     left, right = textured_pair(480, 640)
     ok_files = {"left": ("l.png", png(left), "image/png"), "right": ("r.png", png(right), "image/png")}
