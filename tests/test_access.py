@@ -149,3 +149,33 @@ def test_a_new_record_holds_only_the_hash():
     key, record = new_key_record("robot-7")
     assert key not in json.dumps(record) and record["sha256"] == hashlib.sha256(key.encode()).hexdigest()
     assert len(parse_keys(json.dumps({"keys": [record]}))) == 1
+
+
+@pytest.mark.slow
+def test_sighup_reloads_the_keys_and_logs_carry_names_never_keys(server, tmp_path):
+    """Through ``dbstereo serve``: the file is rewritten with the same size and mtime (so only the
+    signal can tell), SIGHUP makes the new key valid; the log names keys and never shows one."""
+    import signal
+
+    keys = tmp_path / "keys.json"
+    _write(keys, _record("first", "dbs_first-key-aaaa", rate_per_s=1, burst=1))
+    stamp = keys.stat()
+    port, proc = server(DBSTEREO_API_KEYS_FILE=str(keys))
+    url = f"http://127.0.0.1:{port}/v1/models"
+    assert httpx.get(url, headers={"X-API-Key": "dbs_first-key-aaaa"}).status_code == 200
+    assert httpx.get(url, headers={"X-API-Key": "dbs_first-key-aaaa"}).status_code == 429  # burst 1: logged
+    _write(keys, _record("secnd", "dbs_secnd-key-bbbb", rate_per_s=1, burst=1))
+    assert keys.stat().st_size == stamp.st_size
+    os.utime(keys, ns=(stamp.st_atime_ns, stamp.st_mtime_ns))
+    time.sleep(1.5)
+    assert httpx.get(url, headers={"X-API-Key": "dbs_secnd-key-bbbb"}).status_code == 401  # not seen yet
+    proc.send_signal(signal.SIGHUP)
+    deadline = time.monotonic() + 10
+    while httpx.get(url, headers={"X-API-Key": "dbs_secnd-key-bbbb"}).status_code != 200:
+        assert time.monotonic() < deadline, "SIGHUP did not reload the keys"
+        time.sleep(0.2)
+    assert httpx.get(f"http://127.0.0.1:{port}/healthz").status_code == 200
+    proc.terminate()
+    log = proc.communicate(timeout=60)[0]
+    assert "key first" in log and "API keys loaded: secnd" in log
+    assert "dbs_first-key-aaaa" not in log and "dbs_secnd-key-bbbb" not in log
