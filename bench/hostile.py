@@ -313,6 +313,17 @@ def round_three(srv: Server, rows: dict[str, dict], ok_files: dict, python: str,
         "status_counts": {k: sum(1 for r in res[:-1] if str(r[0]) == k) for k in sorted({str(r[0]) for r in res[:-1]})},
         "healthz_worst_s": round(probe.worst, 2)}
     rows["22 640x480 disparity sent meanwhile, 10 s deadline"] = {"status": res[-1][0], "seconds": round(res[-1][1], 2)}
+    cal640 = json.dumps(_calibration(640, 480))
+    dup = [("left", ok_files["left"]), ("left", ok_files["left"]), ("right", ok_files["right"])]
+    rows["26 rectify with 'left' twice"] = {"status": httpx.post(srv.url("/v1/rectify"), files=dup,
+                                                                  data={"calibration": cal640}).status_code}
+    for accept in ("application/x-npz;q=0", "image/jpeg"):
+        code, _, hdrs = timed_post(srv.url("/v1/rectify"), ok_files, data={"calibration": cal640},
+                                   headers={"Accept": accept})
+        rows[f"26 rectify with Accept: {accept}"] = {"status": code,
+                                                     "type": dict(hdrs).get("content-type", "")}
+    code, _, _ = timed_post(url, ok_files, data={"rig": ""})
+    rows["26 an empty rig= field"] = {"status": code}
     keyed_cases(python, env, rows, ok_files)
 
 
@@ -329,8 +340,29 @@ def keyed_cases(python: str, env: dict[str, str], rows: dict[str, dict], ok_file
                 "max_in_flight": f} for n, k, r, b, f in (("flood", "dbs_flood", 5, 5, 8),
                                                           ("steady", "dbs_steady", 50, 50, 32))]
         keys.write_text(json.dumps({"keys": rec}))
-        srv = Server(python, {**env, "DBSTEREO_API_KEYS_FILE": str(keys)})
+        # Hostile rig files beside a good one, and a numba cache directory that others can write.
+        rigs = Path(tmp) / "rigs"
+        rigs.mkdir()
+        (rigs / "good.json").write_text(json.dumps(_calibration(640, 480)))
+        (rigs / "huge.json").write_text(json.dumps(_calibration(12000, 8000)))
+        (rigs / "deep.yml").write_text("%YAML:1.0\nM1: " + "[" * 50_000 + "]" * 50_000 + "\n")
+        (rigs / "laughs.yaml").write_text("a: &a [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
+            f"{c}: &{c} [{', '.join(['*' + p] * 10)}]\n" for p, c in zip("abcdefg", "bcdefgh", strict=True)))
+        (rigs / "caméra.json").write_text(json.dumps(_calibration(640, 480)))
+        shared_tmp = Path(tmp) / "shared-tmp"
+        (shared_tmp / "dbstereo-numba").mkdir(parents=True)
+        (shared_tmp / "dbstereo-numba").chmod(0o777)
+        srv = Server(python, {**env, "DBSTEREO_API_KEYS_FILE": str(keys), "DBSTEREO_RIGS_DIR": str(rigs),
+                              "TMPDIR": str(shared_tmp)})
         try:
+            listed = httpx.get(srv.url("/v1/rigs"), headers={"X-API-Key": "dbs_steady"}).json()
+            rows["24 rig files: started with"] = {"rigs": [r["name"] for r in listed["rigs"]],
+                                                  "unavailable": sorted(listed["unavailable"])}
+            code, _, _ = timed_post(srv.url("/v1/rectify"), ok_files, data={"rig": "huge"},
+                                    headers={"X-API-Key": "dbs_steady"})
+            rows["24 rectify with a 12000x8000 rig (maps over the cache bound)"] = {"status": code}
+            used = sorted(p.name for p in shared_tmp.iterdir())
+            rows["25 numba cache dir writable by others"] = {"ready": True, "tmp_holds": used}
             url = srv.url("/v1/disparity")
             rows["23 keys: no key"] = {"status": timed_post(url, ok_files)[0]}
             rows["23 keys: a wrong key"] = {"status": timed_post(url, ok_files, headers={"X-API-Key": "dbs_x"})[0]}
