@@ -110,6 +110,7 @@ def test_in_flight_limit_per_key(tmp_path, settings_factory):
     assert other == [200, 200, 200], other
 
 
+@pytest.mark.slow
 def test_keys_are_reloaded_when_the_file_changes_without_a_restart(keyed):
     c, keys = keyed
     assert c.get("/v1/models", headers={"X-API-Key": OTHER}).status_code == 200

@@ -18,6 +18,9 @@ from conftest import ROOT, png_bytes, stereo_pair
 
 from dbstereo.client import AsyncStereoClient, StereoClient, StereoError
 
+# Real servers and client libraries, end to end: make test runs them, the fast loop does not.
+pytestmark = pytest.mark.slow
+
 SAMPLE = ROOT / "service" / "static"
 
 

@@ -163,8 +163,9 @@ async def calibration_of(request: Request, engine: Engine, rig: str | None, cali
     The form's own values: FastAPI reads an empty field as an absent one, and an empty
     ``calibration=`` would then answer a raw pair as if it were rectified."""
     form = await request.form()  # parsed already for the route's fields: no second read
-    rig = form.get("rig", rig) if isinstance(form.get("rig"), str) else rig
-    calibration = form.get("calibration", calibration) if isinstance(form.get("calibration"), str) else calibration
+    raw_rig, raw_cal = form.get("rig"), form.get("calibration")
+    rig = raw_rig if isinstance(raw_rig, str) else rig
+    calibration = raw_cal if isinstance(raw_cal, str) else calibration
     found = engine.rigs.resolve(rig, calibration)
     return (None, {}) if found is None else found
 
