@@ -495,7 +495,9 @@ def main() -> None:
                ("right", ("r.png", png(right), "image/png"))]
         rows["10 'left' sent twice"] = {"status": httpx.post(url, files=dup, timeout=60).status_code}
         round_two(srv, rows, ok_files)
-        round_three(srv, rows, ok_files, args.python, env)
+        with HealthProbe(srv.url("/healthz")) as whole:
+            round_three(srv, rows, ok_files, args.python, env)
+        rows["27 /healthz, worst answer throughout rows 18-26"] = {"seconds": round(whole.worst, 2)}
         # 8. a request that expires while queued, counted how many times?
         timed_post(url, ok_files, headers={"X-Request-Timeout-Ms": "0.001"})
         text = httpx.get(srv.url("/metrics")).text
