@@ -62,8 +62,8 @@ class StereoCalibration:
         t = mat(np.asarray(data["T"]).ravel(), (3,), "T")
         if w > 16384 or h > 16384:
             raise ValueError(f"calibration image_size {w}x{h} is larger than 16384 px a side")
-        for side in ("left", "right"):
-            k = mat(data[side]["K"], (3, 3), f"{side}.K")
+        ks = {side: mat(data[side]["K"], (3, 3), f"{side}.K") for side in ("left", "right")}
+        for side, k in ks.items():
             if not (k[0, 0] > 0 and k[1, 1] > 0 and np.allclose(k[2], [0, 0, 1]) and k[1, 0] == 0):
                 raise ValueError(f"calibration {side}.K is not a camera matrix (fx, fy > 0, last row 0 0 1)")
         rot = mat(data["R"], (3, 3), "R")
@@ -74,10 +74,8 @@ class StereoCalibration:
             raise ValueError(f"calibration units {units!r}: one of {sorted(UNITS)}")
         if not np.isfinite(t).all() or abs(t[0]) < 1e-12:
             raise ValueError("calibration T must be finite, with a horizontal baseline (T[0] != 0)")
-        check_geometry((w, h), [mat(data[s]["K"], (3, 3), f"{s}.K") for s in ("left", "right")],
-                       [dist["left"], dist["right"]], rot, t)
-        return cls((w, h), mat(data["left"]["K"], (3, 3), "left.K"), dist["left"],
-                   mat(data["right"]["K"], (3, 3), "right.K"), dist["right"], mat(data["R"], (3, 3), "R"), t, units)
+        check_geometry((w, h), [ks["left"], ks["right"]], [dist["left"], dist["right"]], rot, t)
+        return cls((w, h), ks["left"], dist["left"], ks["right"], dist["right"], rot, t, units)
 
 
 # What a side-by-side rig that the service can rectify looks like; outside these a calibration
