@@ -175,11 +175,15 @@ def upsampler_step() -> Step:
 
 
 def guided_stage_params(config: dict[str, Any]) -> dict[str, Any]:
-    """The guided stage's settings from a variant config (the ones the native kernels implement)."""
-    return {"steps": [int(s) for s in config["propagation_steps"]], "rounds": int(config["propagation_rounds"]),
-            "radius": int(config["search_radius"]), "prior_weight": float(config["guided_prior_weight"]),
-            "prior_cap": None if config.get("guided_prior_cap") is None else float(config["guided_prior_cap"]),
-            "switch_margin": float(config.get("guided_switch_margin", 0.0))}
+    """The guided stage's settings from a variant config (the ones the native kernels implement),
+    as a step's params: ``StageSettings.from_config``, the one reading of those fields."""
+    from dataclasses import asdict
+
+    from .guided_settings import StageSettings
+
+    params = asdict(StageSettings.from_config(config))
+    params["steps"] = list(params["steps"])
+    return params
 
 
 def guided_stage_step(config: dict[str, Any], rounds: int | None = None) -> Step:
