@@ -395,6 +395,23 @@ def render_summary() -> str:
     out += ["", "Aloe: Middlebury 2006, half size (SGBM's holes filled); rig: OpenCV's stereo calibration sample, "
                 "a chessboard 0.4-0.8 m from an 8 cm baseline (SGBM's holes count as errors); synthetic: the project's "
                 "test split, 200 pairs at 384x768. Commands beside every number: [benchmarks](docs/benchmarks.md)."]
+    stable = []
+    for man in cards:
+        for key, res in man.metrics.items():
+            if "frames" in res and _is_real(key.removeprefix("stability:")):
+                m, g = res["model"], res["sgbm"]
+                noise = m.get("noise_bad2", {})
+                text = (f"{man.name} on `{key.removeprefix('stability:').split(':')[0]}` "
+                        f"{up(m['flicker_textured_percent'], 2)} % (SGBM {down(g['flicker_textured_percent'], 2)} %)")
+                if noise:
+                    gn = g.get("noise_bad2", {})
+                    text += ", bad-2 at sigma 0 / 2 / 4 " + " / ".join(up(noise[k], 2) for k in sorted(noise, key=float))
+                    text += " % (SGBM " + " / ".join(down(gn[k], 2) for k in sorted(gn, key=float)) + " %)"
+                stable.append(text)
+    if stable:
+        out += ["", "Stability on a static scene with whole-pixel jitter and fresh sensor noise (sigma 2) every frame "
+                "(`dbstereo evaluate --data stability:SPEC --baseline sgbm`): textured pixels moving by more than 1 px "
+                "between frames, " + "; ".join(stable) + "."]
     lat = _result("latency")
     if lat:
         res = lat["results"]
