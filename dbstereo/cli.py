@@ -302,6 +302,15 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--consistency-weight", dest="consistency_weight", type=float, default=d.consistency_weight,
                    help="weight of the consistency between two renderings of each scene (moved by whole pixels, "
                         "own noise); needs an even --batch")
+    q.add_argument("--anchor", default=d.anchor,
+                   help="frozen reference model (checkpoint or model folder) that --anchor-weight holds the run to")
+    q.add_argument("--anchor-weight", dest="anchor_weight", type=float, default=d.anchor_weight,
+                   help="weight of the smooth L1 to the reference's answer on the same batch (0: none)")
+    q.add_argument("--as-shipped", dest="as_shipped", action="store_true",
+                   help="train the function that ships: BatchNorm on running statistics, the windowed regression")
+    q.add_argument("--distribution-consistency-weight", dest="distribution_consistency_weight", type=float,
+                   default=d.distribution_consistency_weight,
+                   help="weight of the consistency of the two renderings' 1/4 candidate distributions")
     q.add_argument("--floors", type=float, default=d.floors,
                    help="chance that a generated scene's background is a steep ground plane (training only)")
     q.add_argument("--hard", type=float, default=d.hard,

@@ -4,6 +4,7 @@ evaluation and preview."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -364,8 +365,10 @@ def test_init_from_a_model_folder_records_its_history(tmp_path, model_store):
         pytest.fail("model_store/dbstereo-tiny ships no weights.pt")
     cfg = TrainConfig(variant="tiny-lite0", data="synthetic", steps=1, batch=1, crop="64x128", max_disparity=192,
                       workers=0, threads=2, log_every=1, ckpt_every=1, out=str(tmp_path / "ft"), amp=False,
-                      init=str(folder), hard=0.5)
+                      init=str(folder), hard=0.5, anchor=str(folder), anchor_weight=1.0)
     train(cfg, progress=False)
+    logged = json.loads((tmp_path / "ft/log.jsonl").read_text().splitlines()[-1])
+    assert math.isfinite(logged["anchor"])  # the frozen reference's answer was held against
     phases = training_phases(tmp_path / "ft/checkpoint.pt")
     shipped = Manifest.read(folder / "model.json").training["phases"]
     assert len(phases) == len(shipped) + 1 and phases[-1]["steps"] == 1

@@ -5,9 +5,11 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from dbstereo.config import get_variant
 from dbstereo.data.camera import camera, shifted
 from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
-from dbstereo.net.loss import shift_consistency
+from dbstereo.net.loss import anchor, distribution_consistency, shift_consistency
+from dbstereo.net.model import DBStereo
 from dbstereo.stability import JITTER, back, evaluate_stability, format_stability, frame, noisy
 from dbstereo.training.config import parse_crop_schedule
 from dbstereo.training.trainer import TrainStream
@@ -51,6 +53,38 @@ def test_shift_consistency_is_zero_for_the_truth_and_positive_for_noise():
     assert shift_consistency(torch.stack([d, moved]), shift).item() == 0.0
     noisy_pred = torch.stack([d, moved + torch.randn_like(moved)])
     assert shift_consistency(noisy_pred, shift).item() > 0.1
+
+
+def test_anchor_is_zero_on_the_reference_and_skips_its_invalid_pixels():
+    ref = torch.tensor([[1.0, 2.0, float("nan")]])
+    assert anchor(torch.tensor([[1.0, 2.0, 50.0]]), ref).item() == 0.0
+    assert anchor(torch.tensor([[1.0, 4.0, 2.0]]), ref).item() > 0.5
+
+
+def test_distribution_consistency_follows_the_shift_and_sees_moved_mass():
+    g = torch.Generator().manual_seed(0)
+    first = 3 * torch.randn(1, 8, 10, 20, generator=g)
+    moved = torch.zeros_like(first)
+    moved[:, :, 1:, 2:] = first[:, :, :-1, :-2]  # one cell down, two right: (4, 8) full-resolution pixels
+    shift = torch.tensor([[0, 0], [4, 8]])
+    assert distribution_consistency(torch.cat([first, moved]), shift, 80).item() < 1e-6
+    other = 3 * torch.randn(1, 8, 10, 20, generator=g)
+    assert distribution_consistency(torch.cat([first, other]), shift, 80).item() > 0.5
+
+
+def test_training_as_shipped_computes_what_eval_mode_ships():
+    torch.manual_seed(0)
+    model = DBStereo(get_variant("tiny", max_disparity=64))
+    left, right = torch.rand(2, 3, 64, 128), torch.rand(2, 3, 64, 128)
+    with torch.no_grad():
+        model.eval()
+        shipped = model(left, right)["disp_up"]
+        model.train().train_as_shipped()
+        as_shipped = model(left, right)["disp_up"]
+        model.train()  # batch statistics (this forward also moves the running ones)
+        batch_stats = model(left, right)["disp_up"]
+    assert torch.allclose(as_shipped, shipped, atol=1e-5)
+    assert not torch.allclose(batch_stats, shipped, atol=1e-2)
 
 
 def test_training_pairs_share_a_scene_and_differ_by_shift_and_noise():

@@ -56,3 +56,42 @@ def shift_consistency(pred: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     if not terms:
         return pred.sum() * 0.0
     return torch.stack(terms).mean()
+
+
+def distribution_consistency(logits: torch.Tensor, shift: torch.Tensor, width: int) -> torch.Tensor:
+    """Total-variation distance between the two renderings' 1/4 candidate distributions.
+
+    logits: (B, D, h, w) with pairs (2k, 2k + 1) as in ``shift_consistency``; ``width`` the
+    full-resolution width. The second's distribution is resampled (bilinear) at the first's cell
+    centres moved by the shift / stride; cells whose sample falls outside, and the border, are
+    left out. A windowed regression follows the distribution's mode, which a disparity loss
+    cannot hold when noise moves mass between two modes: this loss sees the mass move.
+    """
+    _, d, h, w = logits.shape
+    stride = width / w
+    p = torch.softmax(logits, dim=1)
+    terms = []
+    for k in range(0, logits.shape[0] - 1, 2):
+        dy, dx = (float(v) / stride for v in shift[k + 1])
+        ys = torch.arange(h, dtype=p.dtype, device=p.device) + dy
+        xs = torch.arange(w, dtype=p.dtype, device=p.device) + dx
+        grid = torch.stack(torch.meshgrid((2 * ys + 1) / h - 1, (2 * xs + 1) / w - 1, indexing="ij")[::-1], dim=-1)
+        b = F.grid_sample(p[k + 1 : k + 2], grid.unsqueeze(0), mode="bilinear", align_corners=False)
+        tv = 0.5 * (p[k] - b[0]).abs().sum(dim=0)
+        inside = ((ys >= 0) & (ys <= h - 1)).view(h, 1) & ((xs >= 0) & (xs <= w - 1)).view(1, w)
+        inside[[0, -1], :] = False
+        inside[:, [0, -1]] = False
+        terms.append(tv[inside].mean())
+    if not terms:
+        return logits.sum() * 0.0
+    return torch.stack(terms).mean()
+
+
+def anchor(pred: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+    """Smooth L1 to a frozen reference model's answer on the same input (``--anchor``): a
+    fine-tuning run for one property (stability) keeps what the reference already does well,
+    instead of drifting off the real scenes that no training loss sees."""
+    finite = torch.isfinite(reference)
+    if not finite.any():
+        return pred.sum() * 0.0
+    return F.smooth_l1_loss(pred[finite], reference[finite], reduction="mean")

@@ -137,9 +137,20 @@ class DBStereo(nn.Module):
     def _regress(self, logits: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The 1/4 disparity and, in eval mode with a window, its window mass (or None)."""
         radius = self.cfg.inference_radius
-        if self.training or radius <= 0:
+        if (self.training and not self.regresses_as_shipped) or radius <= 0:
             return soft_argmin(logits), None
         return windowed_regression(logits, radius)
+
+    regresses_as_shipped = False
+
+    def train_as_shipped(self) -> DBStereo:
+        """Training mode that computes what eval mode ships: BatchNorm on its running statistics
+        and the windowed regression (the full-resolution stages stay off, as in all training)."""
+        self.regresses_as_shipped = True
+        for m in self.modules():
+            if isinstance(m, nn.modules.batchnorm._BatchNorm):
+                m.eval()
+        return self
 
     def volume_inputs(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """The first stage-free graph for the native runtime: what the cost volume correlates

@@ -31,6 +31,18 @@ class TrainConfig:
     # shift_consistency): samples come in pairs, the second moved by up to 2 whole pixels and
     # with its own sensor noise. 0: every sample its own scene.
     consistency_weight: float = 0.0
+    # A frozen reference model (checkpoint or model folder) whose answer on the same batch the
+    # shipped upsampler's output is held to, with this weight (net/loss.py's anchor). 0: none.
+    anchor: str = ""
+    anchor_weight: float = 0.0
+    # Train the function that ships: BatchNorm on its running statistics and the windowed
+    # regression (eval mode's), not their batch-statistics and full soft-argmin twins, so that a
+    # fine-tuning run's consistency and anchor act on what a user runs. The full-resolution
+    # stages stay off, as in every training run.
+    as_shipped: bool = False
+    # Weight of the consistency of the 1/4 candidate distributions between the two renderings
+    # (net/loss.py's distribution_consistency): a mode that flips with noise pays here.
+    distribution_consistency_weight: float = 0.0
     # Chance that a generated training scene's background is a steep ground plane (SceneSpec.floors).
     floors: float = 0.0
     # Chance that a generated training scene is a hard one (data/hard_scenes.py): a near

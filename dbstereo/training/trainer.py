@@ -24,7 +24,7 @@ from ..data.augment import realistic
 from ..data.camera import camera, shifted
 from ..data.datasets import SyntheticSplit, parse_spec, random_crop
 from ..data.synthetic import SceneSpec
-from ..net.loss import shift_consistency, valid_mask
+from ..net.loss import anchor, distribution_consistency, shift_consistency, valid_mask
 from ..net.model import DBStereo
 from .checkpoints import save_atomic
 from .config import TrainConfig, crop_at, parse_crop_schedule
@@ -182,7 +182,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         saved = state["train_config"]
         for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale", "backbone_lr_scale",
-                    "realistic_augment", "floors", "hard", "camera_augment", "consistency_weight"):
+                    "realistic_augment", "floors", "hard", "camera_augment", "consistency_weight",
+                    "anchor", "anchor_weight", "as_shipped", "distribution_consistency_weight"):
             was = saved.get(key, getattr(TrainConfig, key))
             if was != getattr(cfg, key):
                 raise ValueError(f"--resume with a different {key}: checkpoint has {was!r}")
@@ -195,6 +196,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         loaded = model.features.backbone.load_imagenet(cfg.imagenet or None)
         print(f"backbone: {loaded} ImageNet tensors loaded", flush=True)
     model.to(device)
+    reference = None
+    if cfg.anchor_weight > 0:
+        if not cfg.anchor:
+            raise ValueError("--anchor-weight needs --anchor (a checkpoint or model folder)")
+        reference = DBStereo(get_variant(cfg.variant, max_disparity=cfg.max_disparity))
+        load_init_weights(reference, init_state(cfg.anchor))
+        reference.to(device).eval().requires_grad_(False)
     ddp = model
     if world > 1:
         ddp = torch.nn.parallel.DistributedDataParallel(model, device_ids=[local_rank] if use_cuda else None)
@@ -219,10 +227,11 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         scaler.load_state_dict(state["scaler"])
         start = state["step"]
 
-    if cfg.consistency_weight > 0 and cfg.batch % 2:
-        raise ValueError("--consistency-weight needs an even --batch (samples come in pairs)")
+    pairs = cfg.consistency_weight > 0 or cfg.distribution_consistency_weight > 0
+    if pairs and cfg.batch % 2:
+        raise ValueError("the consistency weights need an even --batch (samples come in pairs)")
     stream = TrainStream(cfg.data, schedule, cfg.batch * world, cfg.max_disparity, cfg.seed, cfg.realistic_augment,
-                         cfg.floors, cfg.hard, camera=cfg.camera_augment, pairs=cfg.consistency_weight > 0)
+                         cfg.floors, cfg.hard, camera=cfg.camera_augment, pairs=pairs)
     loader = DataLoader(
         stream, batch_size=cfg.batch, sampler=StepSampler(start, cfg.steps, cfg.batch, rank, world),
         num_workers=cfg.workers, pin_memory=use_cuda, persistent_workers=False,
@@ -248,6 +257,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
             }, ckpt_path)
 
     model.train()
+    if cfg.as_shipped:
+        model.train_as_shipped()
     step, last = start, {}
     t_prev, wait = time.perf_counter(), 0.0
     elapsed0 = state.get("elapsed_s", 0.0) if state else 0.0
@@ -265,6 +276,16 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
             l_cons = shift_consistency(outputs["disp_up"], batch["shift"])  # what ships (no refinement)
             losses["loss"] = losses["loss"] + cfg.consistency_weight * l_cons
             losses["consistency"] = l_cons.detach()
+        if cfg.distribution_consistency_weight > 0:
+            l_dc = distribution_consistency(outputs["logits"], batch["shift"].to(device), left.shape[-1])
+            losses["loss"] = losses["loss"] + cfg.distribution_consistency_weight * l_dc
+            losses["distribution_consistency"] = l_dc.detach()
+        if reference is not None:
+            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
+                ref_up = reference(left, right)["disp_up"].float()
+            l_anchor = anchor(outputs["disp_up"], ref_up)
+            losses["loss"] = losses["loss"] + cfg.anchor_weight * l_anchor
+            losses["anchor"] = l_anchor.detach()
         opt.zero_grad(set_to_none=True)
         scaler.scale(losses["loss"]).backward()
         scaler.unscale_(opt)
@@ -280,7 +301,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
                 epe = (outputs["disp_final"] - gt).abs()[m].mean().item() if m.any() else math.nan
             last = {
                 "step": step, "loss": round(losses["loss"].item(), 5), "epe": round(epe, 4),
-                **({"consistency": round(losses["consistency"].item(), 5)} if "consistency" in losses else {}),
+                **{k: round(losses[k].item(), 5) for k in ("consistency", "distribution_consistency", "anchor")
+                   if k in losses},
                 "lr": sched.get_last_lr()[0], "grad_norm": round(float(gnorm), 4),
                 "crop": list(crop_at(schedule, step - 1)),
                 "elapsed_s": round(elapsed0 + t_prev - t_start, 1), "data_wait_s": round(wait, 2),
