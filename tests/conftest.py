@@ -11,19 +11,30 @@ ROOT = Path(__file__).resolve().parent.parent
 
 @pytest.fixture(scope="session")
 def tiny_export(tmp_path_factory):
-    """(torch model, model directory) of a random-init tiny export with spread weights."""
+    """(checkpoint path, torch model as exported, model directory): a random-init tiny network
+    with spread weights, saved as a training checkpoint and exported by the CLI as a user would
+    (``dbstereo export --checkpoint C --without-refinement --without-search``).
+
+    The network alone, as the shipped model.onnx is: the full-resolution stages have their own
+    graphs and tests (test_pipeline.py, test_native_stage.py). One export serves every test that
+    reads a graph written from a checkpoint (an export takes a minute on 2 cores)."""
     import torch
 
-    from dbstereo.net.export import build_manifest, export_onnx
+    from dbstereo.cli import main
+    from dbstereo.net.export import with_stage_settings, without_refinement
     from dbstereo.net.model import DBStereo
     from dbstereo.net.parity import spread_weights
 
     torch.manual_seed(0)
-    model = spread_weights(DBStereo("tiny"))
-    out = tmp_path_factory.mktemp("tiny-export")
-    export_onnx(model, out / "model.onnx")
-    build_manifest(model, out / "model.onnx", "dbstereo-test", "0.0.0").write(out / "model.json")
-    return model, out
+    model = spread_weights(DBStereo("tiny")).eval()
+    root = tmp_path_factory.mktemp("tiny-export")
+    ckpt = root / "checkpoint.pt"
+    torch.save({"model": model.state_dict(), "config": model.cfg.to_dict(), "step": 2, "elapsed_s": 1.0}, ckpt)
+    out = root / "model"
+    assert main(["export", "--checkpoint", str(ckpt), "--output", str(out), "--name", "dbstereo-test",
+                 "--version", "0.0.0", "--without-refinement", "--without-search"]) == 0
+    exported = with_stage_settings(without_refinement(model), search_radius=0, propagation_steps=()).eval()
+    return ckpt, exported, out
 
 
 def png_bytes(img) -> bytes:

@@ -215,28 +215,29 @@ def test_fine_tune_phase_is_recorded(tmp_path):
 
 
 @pytest.mark.slow
-def test_export_without_refinement_serves_the_upsampler_output(tmp_path):
+def test_export_without_refinement_serves_the_upsampler_output(tiny_export):
+    """``dbstereo export --checkpoint C --without-refinement`` (the conftest export): the graph is
+    the checkpoint's network up to its context upsampler, and the card says what was left out."""
     import onnx
     import onnxruntime as ort
 
-    from dbstereo.cli import main
     from dbstereo.training.checkpoints import load_model_from_checkpoint
 
-    train(_cfg(tmp_path / "run", steps=2), progress=False)
-    ckpt = tmp_path / "run/checkpoint.pt"
-    out = tmp_path / "model"
-    assert main(["export", "--checkpoint", str(ckpt), "--output", str(out), "--without-refinement"]) == 0
+    ckpt, _, out = tiny_export
     ops = {n.op_type for n in onnx.load(str(out / "model.onnx")).graph.node}
     assert "GridSample" not in ops  # the refinement's warp is gone
     card = json.loads((out / "model.json").read_text())
     assert card["config"]["refine_channels"] == 0 and "refinement" in card["training"]["exported_without"]
+    assert card["training"]["steps"] == 2
     model = load_model_from_checkpoint(ckpt).eval()
     assert model.refinement is not None
     g = torch.Generator().manual_seed(0)
     left = torch.rand(1, 3, 64, 128, generator=g)
     right = torch.roll(left, shifts=-5, dims=3)
     with torch.no_grad():
-        ref = model(left, right)["disp_up"].numpy()
+        out_ref = model(left, right)
+    ref = out_ref["disp_up"].numpy()
+    assert np.abs(out_ref["disp_final"].numpy() - ref).max() > 1e-3, "the refinement changes the answer"
     got = ort.InferenceSession(str(out / "model.onnx"), providers=["CPUExecutionProvider"]).run(
         None, {"left": left.numpy(), "right": right.numpy()})[0]
     assert np.abs(got - ref).max() < 1e-3

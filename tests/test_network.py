@@ -191,7 +191,7 @@ def test_a_refinement_of_another_shape_starts_fresh_with_its_own_learning_rate()
 
 @pytest.mark.slow
 def test_onnx_graph_is_clean_and_dynamic(tiny_export):
-    _, out = tiny_export
+    _, _, out = tiny_export
     graph = onnx.load(str(out / "model.onnx")).graph
     ops = {n.op_type for n in graph.node}
     assert not ops & {"ScatterND", "NonZero", "Loop", "TopK"}, ops
@@ -210,7 +210,7 @@ def test_onnx_graph_is_clean_and_dynamic(tiny_export):
 @pytest.mark.slow
 @pytest.mark.parametrize("hw", [(128, 256), (192, 320)])
 def test_onnx_parity(tiny_export, hw):
-    model, out = tiny_export
+    _, model, out = tiny_export
     sess = ort.InferenceSession(str(out / "model.onnx"), providers=["CPUExecutionProvider"])
     g = torch.Generator().manual_seed(hw[0])
     left = torch.rand(2, 3, *hw, generator=g)
@@ -230,14 +230,14 @@ def test_onnx_parity(tiny_export, hw):
 def test_manifest_matches_file(tiny_export):
     from dbstereo.manifest import Manifest, sha256_of
 
-    _, out = tiny_export
+    _, model, out = tiny_export
     m = Manifest.read(out / "model.json")
     assert m.sha256 == sha256_of(out / "model.onnx")
     assert m.divisor == 32 and m.max_disparity == 192 and m.opset == 18
     assert m.input_names == ["left", "right"] and m.output["unit"] == "pixel"
     assert m.output_names == ["disparity", "confidence"] and m.confidence_output["range"] == [0.0, 1.0]
     assert m.inputs[0]["value_range"] == [0.0, 1.0]
-    assert m.parameters == count_parameters(DBStereo("tiny"))
+    assert m.parameters == count_parameters(model) < count_parameters(DBStereo("tiny"))  # no refinement
 
 
 def test_export_refuses_random_weights_by_default(tmp_path, capsys):
@@ -529,6 +529,6 @@ def test_local_search_exports_to_plain_onnx_ops_with_parity(tmp_path):
 
 @pytest.mark.slow
 def test_the_exported_graph_has_no_softmax_node(tiny_export):
-    _, out = tiny_export
+    _, _, out = tiny_export
     ops = [n.op_type for n in onnx.load(str(out / "model.onnx")).graph.node]
     assert "Softmax" not in ops and ops.count("Exp") >= 2, "channel softmaxes are written out (exp / sum)"
