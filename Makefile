@@ -34,12 +34,15 @@ lint: $(STAMP)
 	$(PY) -m ruff check dbstereo service tests bench deploy
 	$(PY) -m mypy
 
+# Two pytest-xdist workers (tests/conftest.py orders them: slow first, one worker for the session export).
+TEST_WORKERS ?= 2
+
 test: $(STAMP) lint
-	$(PY) -m pytest
+	$(PY) -m pytest -n $(TEST_WORKERS) --dist loadgroup
 
 # The developer loop: everything but the slow tests (exports, venv installs, training), under a minute.
 test-fast: $(STAMP) lint
-	$(PY) -m pytest -m "not slow" -q
+	$(PY) -m pytest -m "not slow" -q -n $(TEST_WORKERS) --dist loadgroup
 
 openapi: $(STAMP)
 	$(PY) -m service.openapi > openapi.yaml

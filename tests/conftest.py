@@ -1,4 +1,5 @@
-"""Shared fixtures: a random-init tiny export with spread weights, built once per session."""
+"""Shared fixtures (a random-init tiny export with spread weights, built once per session; the
+shipped model's store) and the order ``make test`` runs in on its two pytest-xdist workers."""
 
 from __future__ import annotations
 
@@ -7,6 +8,16 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+
+
+def pytest_collection_modifyitems(config, items):
+    """Slow tests first, so that the minute-long ones (exports, installs) start while the short
+    ones fill the other worker, not at the end; every test of the session export shares one
+    xdist worker (``--dist loadgroup``), which builds it once."""
+    for item in items:
+        if "tiny_export" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("tiny_export"))
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
 
 
 @pytest.fixture(scope="session")

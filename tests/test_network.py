@@ -427,8 +427,10 @@ def test_propagation_exports_to_plain_onnx_ops_with_parity(tmp_path):
 def test_stage_settings_swap_the_full_resolution_stages_and_keep_the_weights():
     from dbstereo.config import GUIDED_MATCHING
     from dbstereo.net.export import with_stage_settings
+    from dbstereo.net.parity import spread_weights
 
-    zncc = DBStereo("tiny-lite0").eval()
+    torch.manual_seed(0)  # an answer that varies, for the stage to change (whatever ran before)
+    zncc = spread_weights(DBStereo("tiny-lite0")).eval()
     guided = with_stage_settings(zncc, **GUIDED_MATCHING)
     assert zncc.propagation is not None and zncc.search is not None and zncc.matching is None
     assert guided.propagation is None and guided.search is None and guided.matching is not None

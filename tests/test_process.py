@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -32,11 +33,18 @@ def files():
 
 
 @pytest.mark.slow
-def test_non_editable_install_runs_the_image_command(tmp_path, model_store):
+def test_non_editable_install_runs_the_image_command(tmp_path, tiny_export):
+    """The Dockerfile's command from a plain (non-editable) install of the package, serving the
+    session's network-only export: no native kernel to compile in this venv (the deploy test
+    runs the shipped model in the image itself)."""
+    _, _, folder = tiny_export
+    model_store = tmp_path / "store"
+    shutil.copytree(folder, model_store / "dbstereo-test")
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True)
     py = venv / "bin" / "python"
-    subprocess.run([str(py), "-m", "pip", "install", "-q", str(ROOT)], check=True, cwd=tmp_path)
+    # --no-compile: byte-compiling every dependency is a third of the install and not what this checks.
+    subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-compile", str(ROOT)], check=True, cwd=tmp_path)
     assert subprocess.run([str(py), "-c", "import torch"], capture_output=True).returncode != 0, \
         "the service install must not bring torch"
     where = subprocess.run([str(py), "-c", "import service, dbstereo; print(service.__file__)"], capture_output=True,
@@ -46,7 +54,8 @@ def test_non_editable_install_runs_the_image_command(tmp_path, model_store):
     assert entry[:2] == ["dbstereo", "serve"]
     port = free_port()
     env.update({"DBSTEREO_PORT": str(port), "DBSTEREO_HOST": "127.0.0.1", "DBSTEREO_MODEL_STORE": str(model_store),
-                "DBSTEREO_WARMUP_SHAPES": '["64x96"]', "PATH": f"{venv / 'bin'}:{os.environ['PATH']}"})
+                "DBSTEREO_DEFAULT_MODEL": "dbstereo-test", "DBSTEREO_WARMUP_SHAPES": '["64x96"]',
+                "PATH": f"{venv / 'bin'}:{os.environ['PATH']}"})
     proc = subprocess.Popen(entry, cwd=tmp_path, env={**os.environ, **env}, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
     try:

@@ -204,7 +204,7 @@ def with_stage_settings(model: DBStereo, **settings) -> DBStereo:
 
 
 STAGE_GRAPH_FILE = "model.bare.onnx"
-# The native runtime's second stage-free graph: from the cost volume on (export_stage_graph).
+# The native runtime's second stage-free graph: from the cost volume on (_stage_free_jobs).
 AGGREGATION_GRAPH_FILE = "model.aggregation.onnx"
 
 
@@ -216,33 +216,70 @@ def has_native_stage(model: DBStereo) -> bool:
     return supports(model.cfg.to_dict())
 
 
-def export_stage_graph(model: DBStereo, folder: Path) -> dict:
-    """Write the network without its full-resolution stage beside the full graph; returns the
-    manifest's ``stage_graph`` entry. Where the variant has a confidence, that network is two
-    graphs, up to the cost volume's inputs and from the volume to the context upsampler's
-    parameter-free part, with the 1/4 regression between them, all of which the native runtime
-    does (runtime/cost_volume.py, runtime/regression.py, runtime/context_upsampler.py): the entry
-    lists both graphs with their inputs and outputs."""
+# One graph to write: (model, path, part) as export_onnx takes them.
+GraphJob = tuple[DBStereo, Path, str]
+
+
+def _stage_free_jobs(model: DBStereo, folder: Path) -> list[GraphJob]:
+    """The network without its full-resolution stage, for the native runtime. Where the variant
+    has a confidence, that network is two graphs, up to the cost volume's inputs and from the
+    volume to the context upsampler's parameter-free part, with the 1/4 regression between them,
+    all of which the native runtime does (runtime/cost_volume.py, runtime/regression.py,
+    runtime/context_upsampler.py)."""
+    bare = with_stage_settings(model, search_radius=0, propagation_steps=())
+    if not has_confidence(model):
+        return [(bare, folder / STAGE_GRAPH_FILE, "full")]
+    return [(bare, folder / STAGE_GRAPH_FILE, "volume-inputs"), (bare, folder / AGGREGATION_GRAPH_FILE, "from-volume")]
+
+
+def _stage_free_entry(model: DBStereo, folder: Path) -> dict:
+    """The written stage-free graphs as a ``stage_graph`` entry (runtime/pipeline.py's
+    from_stage_graph turns it into the native network block)."""
     from ..runtime.cost_volume import AGGREGATION_INPUTS, VOLUME_INPUTS
     from ..runtime.regression import AGGREGATION_OUTPUTS
 
-    bare = with_stage_settings(model, search_radius=0, propagation_steps=())
     path = folder / STAGE_GRAPH_FILE
+    entry = {"file": path.name, "sha256": sha256_of(path), "stage": model.cfg.full_res_matching,
+             "implementation": "dbstereo.runtime.guided_stage"}
     if not has_confidence(model):
-        export_onnx(bare, path)
-        return {"file": path.name, "sha256": sha256_of(path), "stage": model.cfg.full_res_matching,
-                "implementation": "dbstereo.runtime.guided_stage"}
+        return entry
     second = folder / AGGREGATION_GRAPH_FILE
-    export_onnx(bare, path, part="volume-inputs")
-    export_onnx(bare, second, part="from-volume")
-    return {"file": path.name, "sha256": sha256_of(path), "stage": model.cfg.full_res_matching,
-            "implementation": "dbstereo.runtime.guided_stage", "outputs": list(VOLUME_INPUTS),
+    return {**entry, "outputs": list(VOLUME_INPUTS),
             "cost_volume": {"implementation": "dbstereo.runtime.cost_volume", "groups": model.cfg.groups,
                             "candidates": model.cfg.num_candidates},
             "aggregation": {"file": second.name, "sha256": sha256_of(second), "inputs": list(AGGREGATION_INPUTS),
                             "outputs": list(AGGREGATION_OUTPUTS)},
             "regression": {"implementation": "dbstereo.runtime.regression", "radius": model.cfg.inference_radius},
             "upsampler": "dbstereo.runtime.context_upsampler"}
+
+
+def _export_job(job: GraphJob) -> float:
+    torch.set_num_threads(1)  # tracing is single-threaded; the sibling exports have the other cores
+    model, path, part = job
+    return export_onnx(model, path, part=part)
+
+
+def export_graphs(jobs: list[GraphJob], workers: int | None = None) -> None:
+    """Write every graph, several at a time in worker processes where there are cores: an export
+    is single-threaded tracing (about a minute for the tiny network on 2 cores), so a pipeline's
+    five graphs on two cores take about as long as three. ``workers`` defaults to the cores this
+    process may use; 1 writes them here, one after the other."""
+    import os
+
+    if workers is None:
+        workers = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    workers = max(1, min(workers, len(jobs)))
+    if workers == 1:
+        for model, path, part in jobs:
+            export_onnx(model, path, part=part)
+        return
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    # Slowest first (the networks), so that the short stage graphs fill the gaps at the end.
+    ordered = sorted(jobs, key=lambda j: j[2] == "stage")
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        list(pool.map(_export_job, ordered))
 
 
 STAGE_FILE = "model.stage.onnx"
@@ -255,19 +292,19 @@ def network_only(model: DBStereo) -> DBStereo:
     return with_stage_settings(model, search_radius=0, propagation_steps=())
 
 
-def _stage_graph(model: DBStereo, path: Path) -> list[Step]:
-    export_onnx(model, path, part="stage")
+def _stage_step(path: Path) -> list[Step]:
     return [Step(name="stage", graph=path.name, sha256=sha256_of(path),
                  inputs={"disparity": "disparity", "left": "left", "right": "right"}, outputs={STAGE_OUTPUT: "disparity"})]
 
 
 def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.onnx",
-                    half_rounds: int | None = None) -> Pipeline:
-    """Every graph of the model's pipeline into ``folder``, and the pipeline (runtime/pipeline.py):
+                    half_rounds: int | None = None, workers: int | None = None) -> Pipeline:
+    """Every graph of the model's pipeline into ``folder`` (``export_graphs``, ``workers`` at a
+    time), and the pipeline (runtime/pipeline.py):
 
     - the network block's graph implementation, ``network_file`` (the network without its stage);
     - where the stage has a native implementation, the network's native implementation (the
-      stage-free graphs of ``export_stage_graph`` with the native kernels between them) and the
+      stage-free graphs of ``_stage_free_jobs`` with the native kernels between them) and the
       native stage;
     - where the model has a stage, its graph implementation (``StageOnly``, ``STAGE_FILE``);
     - with ``half_rounds``, a ``half_stage`` block: the same stage with that many propagation
@@ -275,21 +312,28 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
     """
     from ..runtime.pipeline import Block, from_stage_graph, guided_stage_step
 
-    net = network_only(model)
-    path = folder / network_file
-    export_onnx(net, path)
-    outputs = ["disparity", "confidence"] if has_confidence(model) else ["disparity"]
-    network_graph = [Step(name="network", graph=path.name, sha256=sha256_of(path), inputs={"left": "left", "right": "right"},
-                          outputs={n: n for n in outputs})]
     has_stage = any(s is not None for s in (model.propagation, model.search, model.matching))
     if half_rounds is not None and model.matching is None:
         raise ValueError("half_rounds: only the guided stage has propagation rounds")
-    stage_graph = _stage_graph(model, folder / STAGE_FILE) if has_stage else None
-    half_graph = (_stage_graph(with_stage_settings(model, propagation_rounds=half_rounds), folder / HALF_STAGE_FILE)
-                  if half_rounds is not None else None)
-    if has_native_stage(model):
+    path = folder / network_file
+    native_stage = has_native_stage(model)
+    jobs: list[GraphJob] = [(network_only(model), path, "full")]
+    if has_stage:
+        jobs.append((model, folder / STAGE_FILE, "stage"))
+    if half_rounds is not None:
+        jobs.append((with_stage_settings(model, propagation_rounds=half_rounds), folder / HALF_STAGE_FILE, "stage"))
+    if native_stage:
+        jobs += _stage_free_jobs(model, folder)
+    export_graphs(jobs, workers)
+
+    outputs = ["disparity", "confidence"] if has_confidence(model) else ["disparity"]
+    network_graph = [Step(name="network", graph=path.name, sha256=sha256_of(path), inputs={"left": "left", "right": "right"},
+                          outputs={n: n for n in outputs})]
+    stage_graph = _stage_step(folder / STAGE_FILE) if has_stage else None
+    half_graph = _stage_step(folder / HALF_STAGE_FILE) if half_rounds is not None else None
+    if native_stage:
         config = model.cfg.to_dict()
-        native = from_stage_graph(export_stage_graph(model, folder), config, path.name, sha256_of(path), outputs)
+        native = from_stage_graph(_stage_free_entry(model, folder), config, path.name, sha256_of(path), outputs)
         stage = Block(native=native.stage.native if native.stage else None, graph=stage_graph)
         half = (Block(native=[guided_stage_step(config, half_rounds)], graph=half_graph)
                 if half_rounds is not None else None)
