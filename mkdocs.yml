@@ -12,6 +12,7 @@ nav:
   - Models: models.md
   - Experiment log: experiments.md
   - Deployment: deployment.md
+  - Robotics: robotics.md
   - Development: development.md
   - Benchmarks: benchmarks.md
   - Changelog: changelog.md

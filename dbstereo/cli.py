@@ -394,8 +394,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
     from .remote_infer import add_parser as add_infer
+    from .rosbag.convert import add_parser as add_bag
 
     add_infer(sub)
+    add_bag(sub)
     return p
 
 

@@ -1,0 +1,1 @@
+"""Recorded ROS bags in, depth topics out (``dbstereo bag``), without a ROS installation. Torch-free."""
