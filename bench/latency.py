@@ -79,6 +79,83 @@ def through_service(store: Path, name: str, left: np.ndarray, right: np.ndarray,
     return asyncio.run(run())
 
 
+def service_policies(store: Path, name: str, left: np.ndarray, right: np.ndarray, threads: int, repeats: int,
+                     ) -> dict[str, float]:
+    """Median ms per request through two live apps with the service's default settings (warm-up
+    480x640), alternating request by request: the arena policy as shipped (a size that comes
+    back is adopted: arena_policy.py) against ``DBSTEREO_ARENA_ADOPT_AFTER=0`` (every run
+    larger than the warm-up gives its memory back and the next one allocates it again). The
+    first three requests of each are left out (the policy adopts the size at the third)."""
+    import asyncio
+    from contextlib import AsyncExitStack
+
+    import httpx
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    files = {"left": ("l.png", png(left), "image/png"), "right": ("r.png", png(right), "image/png")}
+    configs = {"adopting": 3, "always_giving_back": 0}
+
+    async def run() -> dict[str, float]:
+        async with AsyncExitStack() as stack:
+            clients = {}
+            for label, after in configs.items():
+                app = create_app(Settings(model_store=store, default_model=name, intra_op_threads=threads,
+                                          arena_adopt_after=after))
+                await stack.enter_async_context(app.router.lifespan_context(app))
+                clients[label] = await stack.enter_async_context(httpx.AsyncClient(
+                    transport=httpx.ASGITransport(app=app), base_url="http://bench", timeout=300))
+            walls: dict[str, list[float]] = {k: [] for k in configs}
+            for i in range(repeats + 3):
+                for label, client in clients.items():
+                    t0 = time.perf_counter()
+                    (await client.post("/v1/disparity", files=files)).raise_for_status()
+                    if i >= 3:
+                        walls[label].append(time.perf_counter() - t0)
+        return {f"{k}_ms": float(np.median(v) * 1000) for k, v in walls.items()}
+
+    return asyncio.run(run())
+
+
+def sizes_main(args) -> None:
+    """``--sizes``: every shipped model (raw, the whole pipeline) and SGBM 3-way at each camera
+    size, interleaved within each size; ms per megapixel beside SGBM's; and the default model
+    through the service at each size under both arena policies (``service_policies``)."""
+    store = Path(args.store)
+    shipped = {p.name: OnnxStereo(p, intra_threads=args.threads)
+               for p in sorted(p for p in store.iterdir() if (p / "model.json").exists())}
+    sizes = []
+    for text in args.sizes.split(","):
+        w, h = (int(v) for v in text.lower().split("x"))
+        sizes.append((h, w))
+    rows = []
+    print(f"onnxruntime CPU, {args.threads} threads, median of {args.repeats}; ms per pair and ms per megapixel")
+    for h, w in sizes:
+        left, right = textured_pair(h, w)
+        fns = [lambda a=left, b=right: sgbm_disparity(a, b, 192)]
+        fns += [(lambda r=r, a=left, b=right: r.predict(a, b)) for r in shipped.values()]
+        times = interleaved(fns, args.repeats)
+        mp = h * w / 1e6
+        row = {"size": [h, w], "megapixels": mp, "opencv-sgbm-3way": {"median_ms": float(np.median(times[0]) * 1000)}}
+        for name, t in zip(shipped, times[1:], strict=True):
+            ms = float(np.median(t) * 1000)
+            row[name] = {"median_ms": ms, "ratio_to_sgbm": ms / row["opencv-sgbm-3way"]["median_ms"]}
+        row["service"] = {"model": args.service_model,
+                          **service_policies(store, args.service_model, left, right, args.threads, args.repeats)}
+        rows.append(row)
+        sv = row["service"]
+        cells = "  ".join(f"{name} {r['median_ms']:.1f} ms ({r['median_ms'] / mp:.0f}/MP, {r['ratio_to_sgbm']:.2f}x)"
+                          for name, r in row.items() if name.startswith("dbstereo"))
+        print(f"{w}x{h}: SGBM {row['opencv-sgbm-3way']['median_ms']:.1f} ms "
+              f"({row['opencv-sgbm-3way']['median_ms'] / mp:.0f}/MP)  {cells}  service {args.service_model}: "
+              f"adopting {sv['adopting_ms']:.1f} ms, always giving back {sv['always_giving_back_ms']:.1f} ms")
+    path = write("latency_sizes", {"threads": args.threads, "repeats": args.repeats, "sgbm_num_disparities": 192,
+                                   "machine": machine(), "command": "python -m bench.latency --sizes " + args.sizes,
+                                   "results": rows}, args.record)
+    print(f"wrote {path}")
+
+
 # The manifest config fields that say which full-resolution stages a graph has.
 STAGE_KEYS = ("full_res_matching", "propagation_steps", "propagation_rounds", "search_radius")
 
@@ -97,8 +174,14 @@ def main() -> None:
     ap.add_argument("--compare", nargs="*", default=[], metavar="MODEL_DIR",
                     help="other graphs of a shipped model (its manifest name), timed raw beside the shipped one, "
                          "e.g. an earlier release's model.onnx + model.json taken out of git")
+    ap.add_argument("--sizes", help="WxH,WxH,...: camera sizes instead of the one-size table (ms per megapixel "
+                                    "beside SGBM, and the service's arena policies; bench/results/latency_sizes.json)")
+    ap.add_argument("--service-model", default="dbstereo-tiny", help="the model timed through the service (--sizes)")
     args = ap.parse_args()
     limit_heap_growth()  # the service's heap settings (dbstereo serve sets them first): service/heap.py
+    if args.sizes:
+        sizes_main(args)
+        return
     left, right = textured_pair(args.height, args.width)
     # Every raw timing in one interleaved loop (SGBM, the shipped models, the stage ablations and
     # the compared graphs, in turns of a few runs each): this shared machine's speed drifts by

@@ -3,8 +3,8 @@
 Starts ``dbstereo serve`` on loopback, waits until it is ready, then posts one pair at the largest
 size inference runs at (``max_work_pixels``: larger pairs are downscaled to it) to every shipped
 model at once, and reads the process's peak resident set (VmHWM) before and after. The arena of
-a run above the warm-up size is given back afterwards, so the resident set drops again: the peak
-is what the limit has to allow.
+a one-off run above the resident sizes is given back afterwards (service/arena_policy.py), so the
+resident set drops again: the peak is what the limit has to allow.
 
     python -m bench.memory [--width 1280 --height 960] [--record]
 """

@@ -18,6 +18,7 @@ from .batcher import MicroBatcher
 from .cpu import available_cpus
 from .metrics import Metrics
 from .model_store import LoadedModel, load_store
+from .arena_policy import ArenaPolicy
 from .rigs import Rigs
 from .settings import Settings
 
@@ -84,13 +85,21 @@ class Engine:
         self.started = True
         self.metrics.ready.set(int(self.ready))
 
+    def warmup_sizes(self) -> list[tuple[int, int]]:
+        """(H, W) run once per model before ready: the settings' shapes and every rig's image
+        size (its frames are what this service will be sent), each once."""
+        sizes = [parse_hw(text) for text in self.settings.warmup_shapes]
+        sizes += [(cal.image_size[1], cal.image_size[0]) for cal in self.rigs.by_name.values()]
+        return list(dict.fromkeys(sizes))
+
     def _warm_up(self, model: LoadedModel) -> None:
         d = model.manifest.divisor
-        shapes = [padded_size(*parse_hw(text), d) for text in self.settings.warmup_shapes]
-        model.warm_pixels = max(h * w for h, w in shapes)
+        shapes = list(dict.fromkeys(padded_size(h, w, d) for h, w in self.warmup_sizes()))
         for h, w in shapes:
             x = np.zeros((1, 3, h, w), np.float32)
             model.run(x, x)
+        most = padded_size(*parse_hw(self.settings.arena_adopt_max_shape), d)
+        model.arena = ArenaPolicy(max(h * w for h, w in shapes), self.settings.arena_adopt_after, most[0] * most[1])
 
     def _observer(self, name: str):
         def observe(size: int, seconds: float, waits: list[float]) -> None:

@@ -12,6 +12,8 @@ import numpy as np
 from dbstereo.manifest import Manifest
 from dbstereo.runtime.executor import StereoRuntime
 
+from .arena_policy import ArenaPolicy
+
 log = logging.getLogger("dbstereo.service")
 
 
@@ -22,8 +24,9 @@ class LoadedModel:
     providers_requested: list[str]
     providers_active: list[str]
     warmed: bool = False
-    # Largest padded batch (pixels) seen in warm-up: runs above it give their arena memory back.
-    warm_pixels: int = 0
+    # Which runs give their arena memory back (arena_policy.py); set by the warm-up. None: all
+    # runs keep it (nothing was warmed up yet).
+    arena: ArenaPolicy | None = None
     extra: dict = field(default_factory=dict)
 
     @property
@@ -40,14 +43,15 @@ class LoadedModel:
         it (K = len(manifest.output_names)). Called from the inference thread.
 
         ``control`` (an onnxruntime RunOptions from ``new_run_options``) lets another thread stop
-        the run. A batch bigger than anything seen in warm-up shrinks the memory arena afterwards,
-        so one large request does not leave the process gigabytes bigger for good. On the CPU
+        the run. A batch bigger than the sizes the arena policy keeps resident shrinks the memory
+        arena afterwards, so one large request does not leave the process gigabytes bigger for
+        good, while a camera's own size keeps its memory (arena_policy.py). On the CPU
         provider each pair runs alone (``runtime.sessions.batch_splits``): its answer is the same
         whatever shares its batch."""
         import onnxruntime as ort
 
         opts = control if isinstance(control, ort.RunOptions) else None
-        if left.shape[0] * left.shape[2] * left.shape[3] > self.warm_pixels:
+        if self.arena is not None and self.arena.shrink_after(left.shape[0] * left.shape[2] * left.shape[3]):
             opts = opts or ort.RunOptions()
             opts.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
         return np.stack(self.runtime.run(left, right, opts), axis=1)

@@ -76,7 +76,12 @@ class Settings(BaseSettings):
     retry_after_s: int = Field(1, ge=1, description="Retry-After on 503 queue-full")
     request_timeout_ms: float = Field(30000, gt=0, description="Default deadline; X-Request-Timeout-Ms may shorten it")
     codec_threads: int = Field(2, ge=1, description="Threads decoding and encoding images beside inference")
-    warmup_shapes: list[str] = Field(["480x640"], description="HxW shapes run once per model before ready")
+    warmup_shapes: list[str] = Field(["480x640"], description="HxW shapes run once per model before ready (the "
+                                                              "rigs' image sizes are warmed up too)")
+    arena_adopt_after: int = Field(3, ge=0, description="A padded size larger than the warmed-up ones keeps its "
+                                                        "memory once it came back this often in the last 64 runs "
+                                                        "(0: never; other large runs give their memory back)")
+    arena_adopt_max_shape: str = Field("800x1280", description="HxW: the largest size that may be adopted")
 
     api_keys_file: Path | None = Field(
         None, description="API keys (service/access.py: names, sha256 hashes, limits); unset: no keys, every route "
@@ -96,6 +101,12 @@ class Settings(BaseSettings):
     def _shapes(cls, v: list[str]) -> list[str]:
         for s in v:
             parse_hw(s)
+        return v
+
+    @field_validator("arena_adopt_max_shape")
+    @classmethod
+    def _shape(cls, v: str) -> str:
+        parse_hw(v)
         return v
 
 

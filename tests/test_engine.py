@@ -152,3 +152,49 @@ def test_thread_count_from_affinity_and_quota():
     assert available_cpus(affinity={5}, quota=8.0, use_system=False) == 1
     assert available_cpus(affinity={0, 1, 2, 3, 4, 5, 6, 7}, quota=0.2, use_system=False) == 1
     assert available_cpus() >= 1
+
+
+def test_the_arena_policy_keeps_sizes_that_come_back_and_gives_back_one_off_large_runs():
+    from service.arena_policy import ArenaPolicy
+
+    policy = ArenaPolicy(resident_pixels=480 * 640, adopt_after=3, adopt_max_pixels=800 * 1280, window=8)
+    assert not policy.shrink_after(480 * 640) and not policy.shrink_after(100)  # resident: kept
+    camera = 512 * 768
+    assert [policy.shrink_after(camera) for _ in range(4)] == [True, True, False, False]  # adopted the third time
+    assert policy.adopted == [camera] and policy.resident_pixels == camera
+    assert policy.shrink_after(2000 * 3000) and policy.shrink_after(2000 * 3000)  # one huge request: memory back
+    assert policy.shrink_after(2000 * 3000), "a size above adopt_max_pixels is never adopted"
+    never = ArenaPolicy(480 * 640, adopt_after=0, adopt_max_pixels=800 * 1280)
+    assert all(never.shrink_after(camera) for _ in range(5))
+    window = ArenaPolicy(480 * 640, adopt_after=3, adopt_max_pixels=800 * 1280, window=4)
+    for size in (camera, 1, 2, 3, camera, 4, 5, 6, camera):  # never 3 times within 4 runs
+        window.shrink_after(size + 480 * 640)
+    assert window.adopted == []
+
+
+@pytest.mark.anyio
+async def test_rig_sizes_are_warmed_up_and_a_repeated_camera_size_is_adopted(settings_factory, tmp_path):
+    import json
+
+    from dbstereo.calibration import StereoCalibration
+
+    k = [[100.0, 0, 48], [0, 100.0, 40], [0, 0, 1]]
+    cal = StereoCalibration.from_json({"image_size": [96, 80], "left": {"K": k, "D": [0] * 5},
+                                       "right": {"K": k, "D": [0] * 5}, "R": np.eye(3).tolist(), "T": [-0.1, 0, 0]})
+    rigs = tmp_path / "rigs"
+    rigs.mkdir()
+    (rigs / "front.json").write_text(json.dumps(cal.to_json()))
+    left, right = stereo_pair(128, 160, shift=4)
+
+    async def run(app, client):
+        engine = app.state.engine
+        model = engine.models["dbstereo-tiny"]
+        warmed = (engine.warmup_sizes(), model.arena.resident_pixels)
+        for _ in range(3):
+            r = await client.post("/v1/disparity", files=files_for(left, right), data={"format": "npy"})
+            assert r.status_code == 200, r.text
+        return warmed, list(model.arena.adopted)
+
+    (sizes, resident), adopted = await _with_app(settings_factory(rigs_dir=rigs, warmup_shapes=["64x96"]), run)
+    assert sizes == [(64, 96), (80, 96)] and resident == 96 * 96  # the rig's 80 rows pad to 96
+    assert adopted == [128 * 160]
