@@ -121,7 +121,8 @@ def _cmd_set_wide_range(args: argparse.Namespace) -> int:
 
     path = Path(args.model) / "model.json"
     manifest = Manifest.read(path)
-    manifest.wide_range = None if args.off else WideRange.for_max_disparity(manifest.max_disparity).to_manifest()
+    manifest.wide_range = None if args.off else WideRange.for_max_disparity(manifest.max_disparity,
+                                                                            gated=not args.always).to_manifest()
     manifest.write(path)
     print(json.dumps({"model": manifest.name, "wide_range": manifest.wide_range}))
     return 0
@@ -390,6 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
                                               "resolution for near surfaces) on or off in its manifest")
     q.add_argument("--model", required=True, help="model folder (model.json)")
     q.add_argument("--off", action="store_true", help="remove it: one pass at full resolution")
+    q.add_argument("--always", action="store_true",
+                   help="run it on every pair (default: only where the full pass shows near evidence: "
+                        "runtime/wide_range.py's gate)")
     q.set_defaults(func=_cmd_set_wide_range)
 
 

@@ -72,6 +72,29 @@ def test_it_reaches_past_the_networks_range_and_leaves_far_scenes_alone():
     assert np.all(b[1] <= a[1] + 1e-6)  # the product of two confidences in [0, 1]
 
 
+def test_the_gate_skips_the_half_pass_where_the_full_pass_sees_nothing_near():
+    import dataclasses
+
+    gated, one = OnnxStereo(TINY, intra_threads=2), OnnxStereo(TINY, intra_threads=2, wide_range=False)
+    max_disparity = gated.manifest.max_disparity
+    gated.wide_range = dataclasses.replace(gated.wide_range, gate_px=max_disparity / 2 - 16, gate_share=0.005)
+    far_left, far_right = stereo_pair(192, 320, shift=11, seed=6)
+    assert np.array_equal(gated.predict(far_left, far_right), one.predict(far_left, far_right))
+    assert not gated.last_half_pass
+    # Beyond the cost volume's reach the full pass cannot say the disparity, but it shows near evidence.
+    small = stereo_pair(96, 320, shift=int(0.6 * max_disparity), seed=5)
+    left, right = (cv2.resize(v, (640, 192), interpolation=cv2.INTER_CUBIC) for v in small)
+    inner = (slice(16, -16), slice(260, -16))
+    assert np.median(np.abs(gated.predict(left, right)[inner] - 1.2 * max_disparity)) < 2.0
+    assert gated.last_half_pass
+    always = dataclasses.replace(gated.wide_range, gate_px=None)
+    assert always.wanted(np.zeros((1, 4, 4), np.float32))
+    assert not gated.wide_range.wanted(np.full((2, 10, 20), 79.0, np.float32))
+    near_one = np.full((2, 10, 20), 10.0, np.float32)
+    near_one[1, :, :2] = 150.0  # 10 % of the second pair: the batch runs it
+    assert gated.wide_range.wanted(near_one)
+
+
 def test_where_the_half_pass_takes_over_the_answer_is_refined_at_full_resolution():
     """A near surface (140 px, fine texture): the half pass finds it but only to its own
     precision; the native stage, run on the merged map, brings it to the full resolution's."""

@@ -122,6 +122,7 @@ class StereoRuntime:
         # The manifest's wide-range pass (wide_range.py), unless the caller turns it off.
         self.wide_range = (WideRange.from_manifest(manifest.wide_range)
                            if wide_range and manifest.wide_range is not None else None)
+        self.last_half_pass = False  # whether the last run ran the wide-range pass (its gate)
 
     @property
     def implementation(self) -> str:
@@ -156,10 +157,12 @@ class StereoRuntime:
 
     def run(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool | None = None) -> list[np.ndarray]:
         """(B, 3, H, W) float32 padded views -> [disparity, confidence?], each (B, H, W) float32:
-        the network, the wide-range pass merged in where the manifest has one, then the stage."""
+        the network, the wide-range pass merged in where the manifest has one and its gate lets
+        it run (``last_half_pass`` says whether it did), then the stage."""
         split = batch_splits(self.providers) if split is None else split
         outs = self.network(left, right, run_options, split)
-        if self.wide_range is not None:
+        self.last_half_pass = self.wide_range is not None and self.wide_range.wanted(outs[0])
+        if self.last_half_pass:
             h, w = left.shape[2] // 2, left.shape[3] // 2
             ph, pw = padded_size(h, w, self.manifest.divisor)
             small = [np.stack([pad_to(v, ph, pw) for v in downsample_views(views)]) for views in (left, right)]

@@ -40,6 +40,8 @@ import numpy as np
 
 # The pass runs at 1/SCALE of the request's working resolution in each direction.
 SCALE = 2
+# The gate's margin below trust_full_below_px (WideRange.wanted): 80 px for a 192 px network.
+GATE_MARGIN_PX = 16.0
 
 
 @dataclass(frozen=True)
@@ -53,10 +55,27 @@ class WideRange:
     # With the native stage: whether the half pass's answer is refined by the stage at half
     # resolution before the merge (the merged map is refined at full resolution either way).
     refine_half: bool = True
+    # The gate (``wanted``): the half pass runs only where at least ``gate_share`` of a pair's
+    # full-pass pixels lie at ``gate_px`` or beyond. None: it runs on every pair.
+    gate_px: float | None = None
+    gate_share: float = 0.005
 
     @classmethod
-    def for_max_disparity(cls, max_disparity: float) -> WideRange:
-        return cls(trust_full_below_px=float(max_disparity) / 2)
+    def for_max_disparity(cls, max_disparity: float, gated: bool = True) -> WideRange:
+        trust = float(max_disparity) / 2
+        return cls(trust_full_below_px=trust, gate_px=trust - GATE_MARGIN_PX if gated else None)
+
+    def wanted(self, full_disparity: np.ndarray) -> bool:
+        """Whether the half pass may change this batch's answer ((B, H, W) full-pass disparity).
+        The merge replaces only pixels the half pass puts at ``trust_full_below_px`` or beyond;
+        a pair whose full pass has (almost) nothing within ``GATE_MARGIN_PX`` of that has no near
+        surface to find. A near surface the full pass got wrong still shows there: on the real
+        rig's 13 pairs (boards at 100-180 px) 19-46 % of the full pass's pixels lie at 96 px or
+        more, on Aloe (nothing beyond 96 px) none do (``python -m bench.wide_range_gate``)."""
+        if self.gate_px is None:
+            return True
+        flat = full_disparity.reshape(full_disparity.shape[0], -1)
+        return bool(((flat >= np.float32(self.gate_px)).mean(axis=1) >= self.gate_share).any())
 
     @classmethod
     def from_manifest(cls, entry: dict) -> WideRange:
