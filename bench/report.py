@@ -226,6 +226,47 @@ def latency_section() -> list[str]:
     return out + [""]
 
 
+def sizes_section() -> list[str]:
+    d = _result("latency_sizes")
+    if d is None:
+        return []
+    models = [k for k in d["results"][0] if k.startswith("dbstereo")]
+    out = [f"Latency at camera sizes, `{d['command']}` (onnxruntime CPU, {d['threads']} threads, median of "
+           f"{d['repeats']}, each size's timings interleaved; {d['machine']['cores_usable']} usable cores): raw, the "
+           "whole pipeline (wide-range gate included), ms per pair and per megapixel, beside SGBM 3-way with 192 "
+           "disparities. Service: the default model through the real app with the default settings (warm-up "
+           "480x640), the arena policy as shipped (a size that comes back is kept resident) against giving "
+           "the memory back after every run larger than the warm-up (`DBSTEREO_ARENA_ADOPT_AFTER=0`), requests "
+           "alternating between the two:", "",
+           "| size | SGBM ms (ms/MP) | " + " | ".join(f"{m} ms (ms/MP, x SGBM)" for m in models)
+           + " | service, adopting ms | service, giving back ms |",
+           "| --- | --- | " + " | ".join("---" for _ in models) + " | --- | --- |"]
+    for r in d["results"]:
+        h, w = r["size"]
+        mp = r["megapixels"]
+        sg = r["opencv-sgbm-3way"]["median_ms"]
+        cells = " | ".join(f"{up(r[m]['median_ms'], 1)} ({up(r[m]['median_ms'] / mp, 0)}, {up(r[m]['ratio_to_sgbm'], 2)})"
+                           for m in models)
+        sv = r["service"]
+        out.append(f"| {w}x{h} | {down(sg, 1)} ({down(sg / mp, 0)}) | {cells} | {up(sv['adopting_ms'], 1)} | "
+                   f"{up(sv['always_giving_back_ms'], 1)} |")
+    return out + [""]
+
+
+def gate_section() -> list[str]:
+    d = _result("wide_range_gate")
+    if d is None:
+        return []
+    s = d["summary"]
+    return [f"The wide-range pass's gate, `{d['command']}` ({d['model']}, {d['threads']} threads): the rig's "
+            f"{s['rig_pairs']} pairs run the half pass {s['rig_pairs_with_half_pass']} times; {s['skipped_pairs']} of "
+            f"{s['pairs']} pairs (the rig's, Aloe, synthetic test pairs) skip it; at most "
+            f"{up(s['worst_differ_percent'], 3)} % of a pair's pixels differ by more than 0.5 px from always running "
+            f"it; synthetic EPE {up(s['synthetic_epe_always'], 4)} px always, {up(s['synthetic_epe_gated'], 4)} px "
+            f"gated; on the skipped pairs {down(s['skipped_always_ms'], 1)} ms per pair always, "
+            f"{up(s['skipped_gated_ms'], 1)} ms gated.", ""]
+
+
 def service_section() -> list[str]:
     d = _result("service")
     if d is None:
@@ -332,7 +373,8 @@ def render() -> str:
     body = ["# Benchmarks", "", "Measured on the 2-core development machine; every number below is read from the "
             "file the quoted command wrote (`python -m bench.report --write` renders this page), rounded against us: "
             "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
-    body += accuracy_section() + latency_section() + quantization_section() + service_section() + peers_section()
+    body += accuracy_section() + latency_section() + sizes_section() + gate_section()
+    body += quantization_section() + service_section() + peers_section()
     body += soak_section()
     body += deploy_section()
     body += _figures()
@@ -421,6 +463,17 @@ def render_summary() -> str:
         if parts and sg:
             out += ["", "Latency per pair at 640x480 on 2 CPU threads (`python -m bench.latency`, one interleaved run): "
                     + ", ".join(parts) + f"; OpenCV SGBM 3-way {down(sg, 1)} ms."]
+    sizes = _result("latency_sizes")
+    if sizes:
+        rows = {tuple(r["size"]): r for r in sizes["results"]}
+        picked = [rows[k] for k in ((480, 752), (720, 1280)) if k in rows] or sizes["results"][:2]
+        cells = []
+        for r in picked:
+            h, w = r["size"]
+            models = [f"{k} {up(v['median_ms'], 1)} ms ({up(v['ratio_to_sgbm'], 2)}x)" for k, v in r.items()
+                      if k.startswith("dbstereo")]
+            cells.append(f"at {w}x{h} " + ", ".join(models) + f", SGBM {down(r['opencv-sgbm-3way']['median_ms'], 1)} ms")
+        out += ["", f"At camera sizes (`{sizes['command']}`, one interleaved run per size): " + "; ".join(cells) + "."]
     return "\n".join([SUMMARY_START, *out, SUMMARY_END])
 
 

@@ -45,7 +45,7 @@ def main() -> None:
     gated = OnnxStereo(args.model, intra_threads=args.threads)
     max_d = gated.manifest.max_disparity
     always.wide_range = dataclasses.replace(always.wide_range, gate_px=None)
-    gated.wide_range = dataclasses.replace(WideRange.for_max_disparity(max_d), **{
+    gated.wide_range = dataclasses.replace(WideRange.for_max_disparity(max_d, gated=True), **{
         k: v for k, v in dataclasses.asdict(always.wide_range).items() if k not in ("gate_px", "gate_share")})
     pairs = [(name, left, right, None) for name, left, right in real_pairs()]
     for i in range(args.synthetic):

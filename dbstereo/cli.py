@@ -122,7 +122,7 @@ def _cmd_set_wide_range(args: argparse.Namespace) -> int:
     path = Path(args.model) / "model.json"
     manifest = Manifest.read(path)
     manifest.wide_range = None if args.off else WideRange.for_max_disparity(manifest.max_disparity,
-                                                                            gated=not args.always).to_manifest()
+                                                                            gated=args.gated).to_manifest()
     manifest.write(path)
     print(json.dumps({"model": manifest.name, "wide_range": manifest.wide_range}))
     return 0
@@ -391,9 +391,9 @@ def build_parser() -> argparse.ArgumentParser:
                                               "resolution for near surfaces) on or off in its manifest")
     q.add_argument("--model", required=True, help="model folder (model.json)")
     q.add_argument("--off", action="store_true", help="remove it: one pass at full resolution")
-    q.add_argument("--always", action="store_true",
-                   help="run it on every pair (default: only where the full pass shows near evidence: "
-                        "runtime/wide_range.py's gate)")
+    q.add_argument("--gated", action="store_true",
+                   help="run it only where the full pass shows near evidence (runtime/wide_range.py's gate; the "
+                        "confidence of a skipped pair is the full pass's alone); default: on every pair")
     q.set_defaults(func=_cmd_set_wide_range)
 
 

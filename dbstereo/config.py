@@ -70,6 +70,10 @@ class VariantConfig:
     # the pixel's own to replace it (hysteresis; 0: plain argmin), so near ties, which float
     # rounding or sensor noise decide, keep the answer the pixel has.
     guided_switch_margin: float = 0.0
+    # Inference only ("guided"): the stage scores its hypotheses on views smoothed by a Gaussian
+    # of this sigma (px; 0: the views as they are), so that sensor noise does not decide between
+    # near-equal hypotheses (runtime/view_smoothing.py; bench.flicker_sources).
+    guided_view_sigma: float = 0.0
     extra: dict = field(default_factory=dict)
 
     @property

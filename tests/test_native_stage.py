@@ -199,3 +199,39 @@ def test_the_stage_threads_wait_passively():
         assert out.returncode == 0, out.stderr[-2000:]
         layer, policy = out.stdout.split()
         assert policy == expected, (given, policy)
+
+
+def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
+    """``guided_view_sigma``: the native stage smooths its views with the kernel the torch stage
+    convolves with (runtime/view_smoothing.py), and the two agree but for near-tie flips; the
+    smoothing changes the answer, and a constant image stays constant."""
+    import torch
+
+    from dbstereo.config import GUIDED_MATCHING, get_variant
+    from dbstereo.net.model import DBStereo
+    from dbstereo.runtime.guided_settings import StageSettings
+    from dbstereo.runtime.guided_stage import GuidedStage
+    from dbstereo.runtime.view_smoothing import gaussian_kernel, smooth_views
+
+    k = gaussian_kernel(0.7)
+    assert k.size == 7 and abs(float(k.sum()) - 1.0) < 1e-6 and k[3] == k.max()
+    flat = np.full((3, 20, 30), 0.25, np.float32)
+    np.testing.assert_allclose(smooth_views(flat, 0.7), flat, atol=1e-6)
+
+    cfg = get_variant("tiny", **GUIDED_MATCHING, guided_view_sigma=0.7)
+    matching = DBStereo(cfg).matching.eval()
+    rng = np.random.default_rng(2)
+    left, right = stereo_pair(96, 160, shift=9, seed=3)
+    noisy = [np.clip(v + rng.normal(0, 2, v.shape), 0, 255).astype(np.uint8) for v in (left, right)]
+    lt, rt = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in noisy)
+    prior = np.full((96, 160), 8.0, np.float32) + rng.normal(0, 0.7, (96, 160)).astype(np.float32)
+    with torch.no_grad():
+        want = matching(torch.from_numpy(prior)[None, None], torch.from_numpy(lt)[None],
+                        torch.from_numpy(rt)[None])[0, 0].numpy()
+    settings = StageSettings.from_config(cfg.to_dict())
+    assert settings.view_sigma == 0.7
+    got = GuidedStage(settings)(prior, lt, rt)
+    diff = np.abs(got - want)
+    assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
+    plain = GuidedStage(StageSettings.from_config(get_variant("tiny", **GUIDED_MATCHING).to_dict()))(prior, lt, rt)
+    assert (np.abs(plain - got) > 0.01).mean() > 0.05, "the smoothing is what the stage scores on"

@@ -41,6 +41,19 @@ def contrast_normalize(gray: torch.Tensor, window: int, eps: float) -> torch.Ten
     return (gray - mean) / (window_variance(gray, window, mean).sqrt() + eps)
 
 
+def smooth(views: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(B, C, H, W) smoothed by runtime/view_smoothing.py's Gaussian: two fixed depthwise
+    convolutions (1 x k, then k x 1) on reflected borders, plain Conv and Pad in the graph."""
+    from ..runtime.view_smoothing import gaussian_kernel
+
+    k = torch.from_numpy(gaussian_kernel(sigma)).to(views.dtype)
+    c, r = views.shape[1], (k.numel() - 1) // 2
+    row = k.view(1, 1, 1, -1).repeat(c, 1, 1, 1)
+    col = k.view(1, 1, -1, 1).repeat(c, 1, 1, 1)
+    out = F.conv2d(F.pad(views, (r, r, 0, 0), mode="reflect"), row, groups=c)
+    return F.conv2d(F.pad(out, (0, 0, r, r), mode="reflect"), col, groups=c)
+
+
 def gradient_x(planes: torch.Tensor) -> torch.Tensor:
     """Forward difference along x of each of K planes, ``x[c + 1] - x[c]``, and ``-x[W - 1]`` in
     the last column (the zero column beyond it minus itself): one depthwise 1x2 Conv with its
@@ -105,7 +118,7 @@ class GuidedMatching(nn.Module):
                  max_intensity: float = 1.0, max_gradient: float = 0.3, normalize_window: int = 15,
                  normalize_eps: float = 0.02, prior_weight: float = 0.002, prior_cap: float | None = 8.0,
                  min_texture: float = 0.02, filter_subsample: int = 1, filter_upsample: str = "coefficients",
-                 switch_margin: float = 0.0) -> None:
+                 switch_margin: float = 0.0, view_sigma: float = 0.0) -> None:
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
@@ -120,6 +133,7 @@ class GuidedMatching(nn.Module):
         self.prior_weight, self.prior_cap = prior_weight, prior_cap
         self.min_texture = min_texture
         self.switch_margin = switch_margin
+        self.view_sigma = view_sigma
 
     def cost(self, warped: torch.Tensor, gray_left: torch.Tensor, guide_stats: tuple,
              norm_left: torch.Tensor) -> torch.Tensor:
@@ -140,7 +154,10 @@ class GuidedMatching(nn.Module):
 
     def views(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple]:
         """Once per pair: the left gray guide with its filter statistics, and both views
-        contrast-normalised and scaled by 1 - w (the intensity term's weight)."""
+        contrast-normalised and scaled by 1 - w (the intensity term's weight); with a
+        ``view_sigma``, all of it from the smoothed views (runtime/view_smoothing.py)."""
+        if self.view_sigma > 0:
+            left, right = smooth(left, self.view_sigma), smooth(right, self.view_sigma)
         gl, gr = left.mean(dim=1, keepdim=True), right.mean(dim=1, keepdim=True)
         scale = 1.0 - self.gradient_weight
         nl = scale * contrast_normalize(gl, self.normalize_window, self.normalize_eps)

@@ -37,6 +37,7 @@ from .guided_settings import (
     StageSettings,
 )
 from .native import RUN_LOCK, numba_module
+from .view_smoothing import smooth_views
 
 
 def kernels() -> ModuleType:
@@ -70,6 +71,8 @@ class GuidedStage:
         k, s = self.k, self.s
         left = np.ascontiguousarray(left, dtype=np.float32)  # one compiled signature
         right = np.ascontiguousarray(right, dtype=np.float32)
+        if s.view_sigma > 0:
+            left, right = smooth_views(left, s.view_sigma), smooth_views(right, s.view_sigma)
         scale = np.float32(1.0 - GRADIENT_WEIGHT)
         gl, nl, nrp, usable = k.prepare(left, right, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale,
                                         TEXTURE_WINDOW, np.float32(MIN_TEXTURE))

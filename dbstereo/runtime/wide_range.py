@@ -61,7 +61,7 @@ class WideRange:
     gate_share: float = 0.005
 
     @classmethod
-    def for_max_disparity(cls, max_disparity: float, gated: bool = True) -> WideRange:
+    def for_max_disparity(cls, max_disparity: float, gated: bool = False) -> WideRange:
         trust = float(max_disparity) / 2
         return cls(trust_full_below_px=trust, gate_px=trust - GATE_MARGIN_PX if gated else None)
 
