@@ -233,7 +233,7 @@ def sizes_section() -> list[str]:
     models = [k for k in d["results"][0] if k.startswith("dbstereo")]
     out = [f"Latency at camera sizes, `{d['command']}` (onnxruntime CPU, {d['threads']} threads, median of "
            f"{d['repeats']}, each size's timings interleaved; {d['machine']['cores_usable']} usable cores): raw, the "
-           "whole pipeline (wide-range gate included), ms per pair and per megapixel, beside SGBM 3-way with 192 "
+           "whole pipeline (with the wide-range pass), ms per pair and per megapixel, beside SGBM 3-way with 192 "
            "disparities. Service: the default model through the real app with the default settings (warm-up "
            "480x640), the arena policy as shipped (a size that comes back is kept resident) against giving "
            "the memory back after every run larger than the warm-up (`DBSTEREO_ARENA_ADOPT_AFTER=0`), requests "

@@ -151,7 +151,8 @@ VARIANTS["s-lite0"] = replace(VARIANTS["s"], name="s-lite0", backbone="lite0", f
 # apply to a checkpoint: chosen on the synthetic val split and the real validation pair together.
 GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (4, 8, 16, 32, 64), "propagation_rounds": 2,
                    "search_radius": 3, "guided_filter_subsample": 2,
-                   "guided_filter_upsample": "output", "guided_prior_weight": 0.001, "guided_prior_cap": None}
+                   "guided_filter_upsample": "output", "guided_prior_weight": 0.001, "guided_prior_cap": None,
+                   "guided_view_sigma": 0.7}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "s-lite0": 2.57e6, "m": 30.2e6, "l": 68.49e6}

@@ -14,11 +14,11 @@ from dbstereo.runtime.views import padded_size
 from dbstereo.shapes import parse_hw
 
 from .admission import PixelBudget
+from .arena_policy import ArenaPolicy
 from .batcher import MicroBatcher
 from .cpu import available_cpus
 from .metrics import Metrics
 from .model_store import LoadedModel, load_store
-from .arena_policy import ArenaPolicy
 from .rigs import Rigs
 from .settings import Settings
 

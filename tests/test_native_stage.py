@@ -218,7 +218,8 @@ def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
     flat = np.full((3, 20, 30), 0.25, np.float32)
     np.testing.assert_allclose(smooth_views(flat, 0.7), flat, atol=1e-6)
 
-    cfg = get_variant("tiny", **GUIDED_MATCHING, guided_view_sigma=0.7)
+    assert GUIDED_MATCHING["guided_view_sigma"] == 0.7, "what the shipped folders run"
+    cfg = get_variant("tiny", **GUIDED_MATCHING)
     matching = DBStereo(cfg).matching.eval()
     rng = np.random.default_rng(2)
     left, right = stereo_pair(96, 160, shift=9, seed=3)
@@ -233,5 +234,6 @@ def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
     got = GuidedStage(settings)(prior, lt, rt)
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
-    plain = GuidedStage(StageSettings.from_config(get_variant("tiny", **GUIDED_MATCHING).to_dict()))(prior, lt, rt)
+    unsmoothed = get_variant("tiny", **{**GUIDED_MATCHING, "guided_view_sigma": 0.0})
+    plain = GuidedStage(StageSettings.from_config(unsmoothed.to_dict()))(prior, lt, rt)
     assert (np.abs(plain - got) > 0.01).mean() > 0.05, "the smoothing is what the stage scores on"

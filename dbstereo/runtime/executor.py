@@ -161,15 +161,16 @@ class StereoRuntime:
         it run (``last_half_pass`` says whether it did), then the stage."""
         split = batch_splits(self.providers) if split is None else split
         outs = self.network(left, right, run_options, split)
-        self.last_half_pass = self.wide_range is not None and self.wide_range.wanted(outs[0])
-        if self.last_half_pass:
+        wide = self.wide_range
+        self.last_half_pass = wide is not None and wide.wanted(outs[0])
+        if wide is not None and self.last_half_pass:
             h, w = left.shape[2] // 2, left.shape[3] // 2
             ph, pw = padded_size(h, w, self.manifest.divisor)
             small = [np.stack([pad_to(v, ph, pw) for v in downsample_views(views)]) for views in (left, right)]
             half = self.network(small[0], small[1], run_options, split)
-            if self.wide_range.refine_half:
+            if wide.refine_half:
                 half[0] = self.refine(half[0], small[0], small[1], run_options, split, block="half_stage")
-            outs = merge(outs, [o[:, :h, :w] for o in half], self.wide_range)
+            outs = merge(outs, [o[:, :h, :w] for o in half], wide)
         outs[0] = self.refine(outs[0], left, right, run_options, split)
         return outs
 

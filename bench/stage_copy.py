@@ -1,0 +1,46 @@
+"""A copy of a model folder with stage settings changed, to measure a setting with the card
+commands before shipping it: the card's config and its pipeline's native guided_stage params
+(what ``dbstereo export-pipeline`` would write; the stage graphs are left as they are, so only
+the native path, the CPU's, runs the new setting).
+
+    python -m bench.stage_copy model_store/dbstereo-tiny /tmp/tiny-s05 --set guided_view_sigma=0.5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+from pathlib import Path
+
+# Config keys of the guided stage and the native step's params they become (guided_settings.py).
+PARAMS = {"guided_view_sigma": "view_sigma", "guided_switch_margin": "switch_margin",
+          "guided_prior_weight": "prior_weight"}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("source")
+    ap.add_argument("copy")
+    ap.add_argument("--set", action="append", required=True, metavar="KEY=VALUE",
+                    help=f"a stage setting: {', '.join(PARAMS)}")
+    args = ap.parse_args()
+    src, dst = Path(args.source), Path(args.copy)
+    shutil.rmtree(dst, ignore_errors=True)
+    shutil.copytree(src, dst)
+    card = json.loads((dst / "model.json").read_text())
+    for item in args.set:
+        key, _, value = item.partition("=")
+        if key not in PARAMS:
+            raise SystemExit(f"--set {key}: one of {', '.join(PARAMS)}")
+        card["config"][key] = float(value)
+        for block in ("stage", "half_stage"):
+            for step in (card.get("pipeline") or {}).get(block, {}).get("native") or []:
+                if step.get("native") == "guided_stage":
+                    step["params"][PARAMS[key]] = float(value)
+    (dst / "model.json").write_text(json.dumps(card, indent=2) + "\n")
+    print(f"{dst}: {', '.join(args.set)}")
+
+
+if __name__ == "__main__":
+    main()
