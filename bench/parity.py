@@ -7,24 +7,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import cv2
 import numpy as np
 
-from dbstereo.rig_corners import rectified_pairs
+from dbstereo.realval import real_pairs
 from dbstereo.runtime.executor import OnnxStereo, plan
 
 ROOT = Path(__file__).resolve().parent.parent
-REALVAL = ROOT.parent / "shared" / "realval"
-
-
-def real_pairs() -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """(name, left, right) RGB: the rig's 13 rectified pairs, then Aloe."""
-    names, rectified, *_ = rectified_pairs(REALVAL / "rig")
-    out = [(f"rig {name}", cv2.cvtColor(rl, cv2.COLOR_GRAY2RGB), cv2.cvtColor(rr, cv2.COLOR_GRAY2RGB))
-           for (name, _, _), (rl, rr) in zip(names, rectified, strict=True)]
-    aloe = REALVAL / "middlebury" / "aloe-half"
-    views = [cv2.cvtColor(cv2.imread(str(aloe / f)), cv2.COLOR_BGR2RGB) for f in ("im0.png", "im1.png")]
-    return out + [("aloe-half", *views)]
 
 
 def main() -> None:

@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 
 from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
+from dbstereo.realval import real_pairs
 from dbstereo.runtime.executor import OnnxStereo
 from dbstereo.runtime.wide_range import WideRange
 
 from .common import add_record_flag, machine, write
-from .parity import real_pairs
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -5,39 +5,20 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 from conftest import ROOT
 from pydantic import ValidationError
 
 from dbstereo.manifest import Manifest
+from dbstereo.realval import real_pairs, rig_folder
 from dbstereo.runtime.executor import OnnxStereo, StereoRuntime, plan
 from dbstereo.runtime.pipeline import Pipeline, Step
 
 SHIPPED = sorted(p for p in (ROOT / "model_store").iterdir() if (p / "model.json").exists())
 TINY = ROOT / "model_store" / "dbstereo-tiny"
-RIG = next((p for p in (ROOT.parent / "shared" / "realval" / "rig", Path("/usr/share/doc/opencv-doc/examples/data"))
-            if (p / "left01.jpg").exists()), None)
-ALOE = [p for p in (ROOT.parent / "shared" / "realval" / "middlebury" / "aloe-half" / "im0.png",
-                    Path("/usr/share/doc/opencv-doc/examples/data/aloeL.jpg")) if p.exists()]
-
-
-def _rig_pairs():
-    from dbstereo.rig_corners import rectified_pairs
-
-    _, rectified, *_ = rectified_pairs(RIG)
-    return [(cv2.cvtColor(rl, cv2.COLOR_GRAY2RGB), cv2.cvtColor(rr, cv2.COLOR_GRAY2RGB)) for rl, rr in rectified]
-
-
-def _aloe_pairs():
-    out = []
-    for left in ALOE[:1]:
-        right = left.with_name("im1.png") if left.name == "im0.png" else left.with_name("aloeR.jpg")
-        out.append(tuple(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in (left, right)))
-    return out
+RIG = rig_folder()
 
 
 @pytest.mark.parametrize("folder", SHIPPED, ids=[p.name for p in SHIPPED])
@@ -74,7 +55,7 @@ def test_the_gpu_providers_function_is_the_cpus_on_real_pairs(folder):
     assert cpu.implementations == {"network": "native", "stage": "native", "half_stage": "native"}
     assert gpu.implementations == {"network": "graph", "stage": "native", "half_stage": "native"}
     worst = []
-    for left, right in _rig_pairs() + _aloe_pairs():
+    for _, left, right in real_pairs():
         a, ca = cpu.predict_all(left, right)
         b, cb = gpu.predict_all(left, right)
         worst.append(float((np.abs(a - b) > 0.5).mean() * 100))

@@ -6,24 +6,22 @@ from __future__ import annotations
 
 import io
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
-from conftest import ROOT
 from fastapi.testclient import TestClient
 from test_rigs import write_ros_pair
 from test_service import assert_problem
 
 from dbstereo.calibration import calibrate_chessboard_pairs, find_corners
+from dbstereo.realval import rig_folder
 from dbstereo.rig_corners import corner_truth, rig_pairs
 from dbstereo.rig_corners import sample as sample_at
 from service.app import create_app
 
 # The sample: the project's validation copy, or Debian's opencv-doc (.ci/run installs it).
-SOURCES = (ROOT.parent / "shared" / "realval" / "rig", Path("/usr/share/doc/opencv-doc/examples/data"))
-FOLDER = next((p for p in SOURCES if (p / "left01.jpg").exists() and (p / "right01.jpg").exists()), None)
+FOLDER = rig_folder()
 pytestmark = pytest.mark.skipif(FOLDER is None, reason="OpenCV's stereo sample is not installed (opencv-doc)")
 PATTERN = (9, 6)
 
