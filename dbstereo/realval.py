@@ -41,5 +41,7 @@ def real_pairs() -> list[tuple[str, np.ndarray, np.ndarray]]:
                 for (name, _, _), (rl, rr) in zip(names, rectified, strict=True)]
     aloe = aloe_views()
     if aloe is not None:
-        out.append(("aloe", *(cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB) for p in aloe)))
+        left, right = (cv2.imread(str(p)) for p in aloe)
+        if left is not None and right is not None:
+            out.append(("aloe", cv2.cvtColor(left, cv2.COLOR_BGR2RGB), cv2.cvtColor(right, cv2.COLOR_BGR2RGB)))
     return out
