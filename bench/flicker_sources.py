@@ -2,12 +2,14 @@
 stability measurement (dbstereo/stability.py) on Aloe with sensor noise alone (no shift) and
 with jitter and noise, for the network's own outputs (no stage: ``disp_init``, ``disp_up``;
 the windowed regression and the full soft-argmin) and for the shipped stage under other
-settings. ``python -m bench.flicker_sources [--checkpoint PT] [--data SPEC] [--stage-settings]``."""
+settings, or with the network's input smoothed too. ``python -m bench.flicker_sources
+[--checkpoint PT] [--data SPEC] [--stage-settings] [--input-sigma S]``."""
 
 from __future__ import annotations
 
 import argparse
 
+import cv2
 import torch
 
 from dbstereo import stability
@@ -20,8 +22,10 @@ from dbstereo.training.checkpoints import load_model_from_checkpoint
 NO_STAGE = {"search_radius": 0, "propagation_steps": ()}
 
 
-def predictor(model, output: str):
+def predictor(model, output: str, input_sigma: float = 0.0):
     def predict(left, right):
+        if input_sigma > 0:
+            left, right = (cv2.GaussianBlur(v, (0, 0), input_sigma) for v in (left, right))
         lt, rt, (h, w) = prepare_views(left, right, DIVISOR)
         with torch.no_grad():
             out = model(torch.from_numpy(lt)[None], torch.from_numpy(rt)[None])
@@ -34,6 +38,8 @@ def main() -> None:
     ap.add_argument("--checkpoint", default="model_store/dbstereo-tiny/weights.pt")
     ap.add_argument("--data", default="middlebury:../shared/realval/middlebury")
     ap.add_argument("--stage-settings", action="store_true", help="also the stage under other settings")
+    ap.add_argument("--input-sigma", type=float, default=0.0,
+                    help="also the shipped pipeline with both views smoothed by this Gaussian before the network")
     args = ap.parse_args()
     torch.set_num_threads(1)
     base = without_refinement(load_model_from_checkpoint(args.checkpoint).eval())
@@ -44,24 +50,27 @@ def main() -> None:
             setattr(m.matching, k, v)
         return m
 
-    rows = [("shipped: window regression + guided stage", variant(**GUIDED_MATCHING), "disp_final"),
-            ("no stage, window regression, upsampled", variant(**NO_STAGE), "disp_up"),
-            ("no stage, window regression, bilinear", variant(**NO_STAGE), "disp_init"),
-            ("no stage, full soft-argmin, upsampled", variant(**NO_STAGE, inference_radius=0), "disp_up")]
+    rows = [("shipped: window regression + guided stage", variant(**GUIDED_MATCHING), "disp_final", 0.0),
+            ("no stage, window regression, upsampled", variant(**NO_STAGE), "disp_up", 0.0),
+            ("no stage, window regression, bilinear", variant(**NO_STAGE), "disp_init", 0.0),
+            ("no stage, full soft-argmin, upsampled", variant(**NO_STAGE, inference_radius=0), "disp_up", 0.0)]
+    if args.input_sigma > 0:
+        rows.append((f"shipped, input smoothed (sigma {args.input_sigma:g})", variant(**GUIDED_MATCHING), "disp_final",
+                     args.input_sigma))
     if args.stage_settings:
         for attrs, settings in (({"normalize_eps": 0.05}, {}), ({"normalize_eps": 0.1}, {}),
                                 ({}, {"guided_prior_weight": 0.005}), ({}, {"guided_prior_weight": 0.02}),
                                 ({"min_texture": 0.05}, {}), ({}, {"propagation_rounds": 1})):
             rows.append((f"stage with {attrs or settings}", variant(attrs, **{**GUIDED_MATCHING, **settings}),
-                         "disp_final"))
+                         "disp_final", 0.0))
     still = ((0, 0),) * len(stability.JITTER)
     jitter = stability.JITTER
     print(f"{'variant':58s}{'noise alone':>12}{'jitter+noise':>14}   bad-2 at sigma 0 / 2 / 4 (%)")
-    for label, model, output in rows:
+    for label, model, output, input_sigma in rows:
         shares = []
         for frames in (still, jitter):
             stability.JITTER = frames
-            s = stability.evaluate_stability(predictor(model, output), args.data)["summary"]
+            s = stability.evaluate_stability(predictor(model, output, input_sigma), args.data)["summary"]
             shares.append(s["model"]["flicker_textured_percent"])
         stability.JITTER = jitter
         bad2 = " / ".join(f"{v:.2f}" for v in s["model"].get("noise_bad2", {}).values())
