@@ -60,7 +60,8 @@ def main() -> None:
     if args.stage_settings:
         for attrs, settings in (({"normalize_eps": 0.05}, {}), ({"normalize_eps": 0.1}, {}),
                                 ({}, {"guided_prior_weight": 0.005}), ({}, {"guided_prior_weight": 0.02}),
-                                ({"min_texture": 0.05}, {}), ({}, {"propagation_rounds": 1})):
+                                ({"min_texture": 0.05}, {}), ({}, {"propagation_rounds": 1}),
+                                ({}, {"propagation_rounds": 3}), ({}, {"search_radius": 5})):
             rows.append((f"stage with {attrs or settings}", variant(attrs, **{**GUIDED_MATCHING, **settings}),
                          "disp_final", 0.0))
     still = ((0, 0),) * len(stability.JITTER)

@@ -15,7 +15,9 @@ from pathlib import Path
 
 # Config keys of the guided stage and the native step's params they become (guided_settings.py).
 PARAMS = {"guided_view_sigma": "view_sigma", "guided_switch_margin": "switch_margin",
-          "guided_prior_weight": "prior_weight"}
+          "guided_prior_weight": "prior_weight", "propagation_rounds": "rounds"}
+# Keys that belong to the full-resolution stage block only (the half_stage keeps its own rounds).
+STAGE_ONLY = {"propagation_rounds"}
 
 
 def main() -> None:
@@ -33,11 +35,11 @@ def main() -> None:
         key, _, value = item.partition("=")
         if key not in PARAMS:
             raise SystemExit(f"--set {key}: one of {', '.join(PARAMS)}")
-        card["config"][key] = float(value)
-        for block in ("stage", "half_stage"):
+        card["config"][key] = int(value) if key in STAGE_ONLY else float(value)
+        for block in ("stage",) if key in STAGE_ONLY else ("stage", "half_stage"):
             for step in (card.get("pipeline") or {}).get(block, {}).get("native") or []:
                 if step.get("native") == "guided_stage":
-                    step["params"][PARAMS[key]] = float(value)
+                    step["params"][PARAMS[key]] = card["config"][key]
     (dst / "model.json").write_text(json.dumps(card, indent=2) + "\n")
     print(f"{dst}: {', '.join(args.set)}")
 
