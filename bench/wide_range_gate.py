@@ -45,8 +45,8 @@ def main() -> None:
     gated = OnnxStereo(args.model, intra_threads=args.threads)
     max_d = gated.manifest.max_disparity
     always.wide_range = dataclasses.replace(always.wide_range, gate_px=None)
-    gated.wide_range = dataclasses.replace(WideRange.for_max_disparity(max_d, gated=True), **{
-        k: v for k, v in dataclasses.asdict(always.wide_range).items() if k not in ("gate_px", "gate_share")})
+    gate = WideRange.for_max_disparity(max_d, gated=True)  # the folder's merge settings, the default gate
+    gated.wide_range = dataclasses.replace(always.wide_range, gate_px=gate.gate_px, gate_share=gate.gate_share)
     pairs = [(name, left, right, None) for name, left, right in real_pairs()]
     for i in range(args.synthetic):
         p = generate_pair(pair_rng("test", i), SceneSpec(384, 768, max_d))

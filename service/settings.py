@@ -96,17 +96,11 @@ class Settings(BaseSettings):
     drain_delay_s: float = Field(2.0, ge=0, description="After SIGTERM: readiness 503 this long before closing")
     graceful_timeout_s: int = Field(30, ge=1, description="After SIGTERM: most time to finish in-flight requests")
 
-    @field_validator("warmup_shapes")
+    @field_validator("warmup_shapes", "arena_adopt_max_shape")
     @classmethod
-    def _shapes(cls, v: list[str]) -> list[str]:
-        for s in v:
+    def _shapes(cls, v: list[str] | str) -> list[str] | str:
+        for s in [v] if isinstance(v, str) else v:
             parse_hw(s)
-        return v
-
-    @field_validator("arena_adopt_max_shape")
-    @classmethod
-    def _shape(cls, v: str) -> str:
-        parse_hw(v)
         return v
 
 

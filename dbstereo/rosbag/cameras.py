@@ -22,10 +22,6 @@ class StereoCameras:
     maps: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None  # None: already rectified
 
     @property
-    def size(self) -> tuple[int, int]:
-        return self.left.size
-
-    @property
     def f(self) -> float:
         """The rectified focal length in pixels."""
         return float(self.left.p[0, 0])

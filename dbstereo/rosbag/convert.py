@@ -35,11 +35,11 @@ from .messages import (
     depth_m,
     disparity_message,
     field,
-    header,
     image_message,
     mono16_bits,
     points_message,
     raw_array,
+    ros2_header,
     stamp_ns,
 )
 from .pairing import pair_by_time
@@ -150,9 +150,7 @@ class RemoteBackend:
 
 def _ros2_copy(ts2, msg: Any, msgtype: str):
     """A ROS 1 stereo message (Image, CompressedImage, CameraInfo) as its ROS 2 twin."""
-    hdr = header(ts2, ts2.types["builtin_interfaces/msg/Time"](sec=int(msg.header.stamp.sec),
-                                                                 nanosec=stamp_ns(msg) % 1_000_000_000),
-                 str(msg.header.frame_id))
+    hdr = ros2_header(ts2, msg)
     if msgtype == IMAGE:
         return ts2.types[IMAGE](header=hdr, height=msg.height, width=msg.width, encoding=msg.encoding,
                                 is_bigendian=msg.is_bigendian, step=msg.step, data=msg.data)
@@ -270,12 +268,9 @@ def _second_pass(reader, writer, ts2, topics: Topics, conns, cameras: StereoCame
     in_flight: deque = deque()
 
     def finish(item) -> None:
-        _, fut, msg, left = item
+        fut, msg, left = item
         disparity, confidence = fut.result()
-        hdr = msg.header
-        hdr2 = header(ts2, ts2.types["builtin_interfaces/msg/Time"](sec=int(hdr.stamp.sec),
-                                                                      nanosec=stamp_ns(msg) % 1_000_000_000),
-                      str(hdr.frame_id))
+        hdr2 = ros2_header(ts2, msg)
         t_ns = stamp_ns(msg)
         max_d = max(backend.max_disparity, float(np.nanmax(disparity)) if np.isfinite(disparity).any() else 0.0)
         messages = {"disparity": disparity_message(ts2, hdr2, disparity, cameras.f, cameras.t, max_d)}
@@ -313,7 +308,7 @@ def _second_pass(reader, writer, ts2, topics: Topics, conns, cameras: StereoCame
         if limg.ndim != rimg.ndim:
             raise BagError(f"the left frames are {'grey' if limg.ndim == 2 else 'colour'}, the right ones are not")
         left, right = cameras.rectify(limg, rimg)
-        in_flight.append((k, backend.submit(left, right), lmsg, left))
+        in_flight.append((backend.submit(left, right), lmsg, left))
         while len(in_flight) > max_in_flight:
             finish(in_flight.popleft())
     while in_flight:
@@ -351,7 +346,7 @@ def run(args: argparse.Namespace) -> int:
 def add_parser(sub) -> None:
     q = sub.add_parser("bag", help="a recorded stereo camera (rosbag2 MCAP/sqlite3 or ROS 1 bag) to an MCAP bag of "
                                    "disparity, depth and points")
-    q.add_argument("input", help="rosbag2 folder (or its .mcap / .db3 file), or a ROS 1 .bag")
+    q.add_argument("input", help="rosbag2 folder (or its .mcap file), or a ROS 1 .bag")
     q.add_argument("--out", required=True, help="the MCAP bag to write (a new folder)")
     q.add_argument("--left-topic", help="left Image or CompressedImage topic (found by name where the bag has one pair)")
     q.add_argument("--right-topic")

@@ -110,8 +110,11 @@ def _to_8bit(img: np.ndarray, shift: int | None) -> np.ndarray:
     return np.clip(img >> (8 if shift is None else shift), 0, 255).astype(np.uint8)
 
 
-def header(typestore, stamp: Any, frame_id: str):
-    return typestore.types["std_msgs/msg/Header"](stamp=stamp, frame_id=frame_id)
+def ros2_header(typestore, msg: Any):
+    """A ROS 2 std_msgs/Header with ``msg``'s stamp and frame_id (``msg`` of ROS 1 or ROS 2)."""
+    t = stamp_ns(msg)
+    stamp = typestore.types["builtin_interfaces/msg/Time"](sec=t // 1_000_000_000, nanosec=t % 1_000_000_000)
+    return typestore.types["std_msgs/msg/Header"](stamp=stamp, frame_id=str(msg.header.frame_id))
 
 
 def image_message(typestore, hdr, array: np.ndarray, encoding: str):
