@@ -41,12 +41,17 @@ def rig_pairs(folder: Path) -> list[tuple[str, Path, Path]]:
 
 def rig_calibration(folder: Path, pairs: list[tuple[np.ndarray, np.ndarray]], pattern: tuple[int, int],
                     square: float) -> tuple[StereoCalibration, str]:
-    """The folder's calibration file if it has one, else one calibrated from its pairs."""
+    """The folder's stereo calibration file if it has one, else one calibrated from its pairs.
+    Other FileStorage files beside the images (opencv-doc's data folder holds homographies such as
+    H1to3p.xml) are passed over."""
     h, w = pairs[0][0].shape[:2]
     for path in sorted(folder.iterdir()):
         if path.name == "calibration.json" or path.suffix.lower() in (".yml", ".yaml") or (
                 path.suffix.lower() == ".xml" and "imagelist" not in path.read_text(errors="ignore")[:500]):
-            return read_calibration(path, (w, h)), path.name
+            try:
+                return read_calibration(path, (w, h)), path.name
+            except ValueError:
+                continue
     cal, rms = calibrate_chessboard_pairs(pairs, pattern, square)
     return cal, f"calibrated from the {len(pairs)} pairs (stereo RMS {rms:.3f} px)"
 
