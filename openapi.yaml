@@ -59,6 +59,13 @@ paths:
             X-Model-Version:
               schema:
                 type: string
+            X-Quality:
+              schema:
+                type: string
+                enum:
+                - fast
+                - balanced
+                - best
         '400':
           content:
             application/problem+json:
@@ -95,6 +102,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing-field / invalid-parameter / unknown-field / shape-mismatch / confidence-unavailable
+            / quality-unavailable
         '503':
           content:
             application/problem+json:
@@ -161,6 +169,13 @@ paths:
             X-Model-Version:
               schema:
                 type: string
+            X-Quality:
+              schema:
+                type: string
+                enum:
+                - fast
+                - balanced
+                - best
         '400':
           content:
             application/problem+json:
@@ -197,6 +212,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing-field / invalid-parameter / unknown-field / shape-mismatch / confidence-unavailable
+            / quality-unavailable
         '503':
           content:
             application/problem+json:
@@ -254,6 +270,13 @@ paths:
             X-Model-Version:
               schema:
                 type: string
+            X-Quality:
+              schema:
+                type: string
+                enum:
+                - fast
+                - balanced
+                - best
             X-Point-Count:
               schema:
                 type: integer
@@ -293,6 +316,7 @@ paths:
               schema:
                 $ref: '#/components/schemas/Problem'
           description: missing-field / invalid-parameter / unknown-field / shape-mismatch / confidence-unavailable
+            / quality-unavailable
         '503':
           content:
             application/problem+json:
@@ -748,6 +772,12 @@ paths:
                   properties:
                     binary_data_output:
                       type: boolean
+                    quality:
+                      type: string
+                      enum:
+                      - fast
+                      - balanced
+                      - best
           application/octet-stream:
             schema:
               type: string
@@ -926,6 +956,17 @@ components:
           title: Calibration
           description: 'A rig''s calibration, inline (JSON: image_size, left/right K and D, R, T, units);
             as rig, without a name'
+        quality:
+          anyOf:
+          - type: string
+            enum:
+            - fast
+            - balanced
+            - best
+          - type: 'null'
+          title: Quality
+          description: Quality profile (GET /v1/models lists each model's, with its measured time and
+            accuracy); default DBSTEREO_DEFAULT_QUALITY, balanced
       type: object
       required:
       - left
@@ -1013,6 +1054,17 @@ components:
           title: Calibration
           description: 'A rig''s calibration, inline (JSON: image_size, left/right K and D, R, T, units);
             as rig, without a name'
+        quality:
+          anyOf:
+          - type: string
+            enum:
+            - fast
+            - balanced
+            - best
+          - type: 'null'
+          title: Quality
+          description: Quality profile (GET /v1/models lists each model's, with its measured time and
+            accuracy); default DBSTEREO_DEFAULT_QUALITY, balanced
       type: object
       required:
       - left
@@ -1129,6 +1181,17 @@ components:
           title: Calibration
           description: 'A rig''s calibration, inline (JSON: image_size, left/right K and D, R, T, units);
             as rig, without a name'
+        quality:
+          anyOf:
+          - type: string
+            enum:
+            - fast
+            - balanced
+            - best
+          - type: 'null'
+          title: Quality
+          description: Quality profile (GET /v1/models lists each model's, with its measured time and
+            accuracy); default DBSTEREO_DEFAULT_QUALITY, balanced
       type: object
       required:
       - left
@@ -1240,6 +1303,7 @@ components:
           - /problems/invalid-calibration
           - /problems/calibration-mismatch
           - /problems/confidence-unavailable
+          - /problems/quality-unavailable
           - /problems/too-many-requests
           - /problems/internal-error
           - /problems/not-ready

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from .config import VARIANTS
+from .runtime.profiles import QUALITIES
 
 
 def _cmd_params(args: argparse.Namespace) -> int:
@@ -32,6 +33,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from .config import GUIDED_MATCHING
     from .net.export import build_manifest, export_pipeline, with_stage_settings, without_refinement
     from .net.model import DBStereo
+    from .runtime.profiles import profiles_for
     from .training.checkpoints import load_model_from_checkpoint, training_phases
 
     if args.from_store:
@@ -69,11 +71,13 @@ def _cmd_export(args: argparse.Namespace) -> int:
     onnx_path = out / "model.onnx"
     t0 = time.perf_counter()
     half_rounds = args.half_rounds if args.wide_range and model.matching is not None else None
-    pipeline = export_pipeline(model, out, half_rounds=half_rounds)
+    deep_rounds = args.deep_rounds if model.matching is not None and args.deep_rounds else None
+    pipeline = export_pipeline(model, out, half_rounds=half_rounds, deep_rounds=deep_rounds)
     seconds = time.perf_counter() - t0
     name = args.name or f"dbstereo-{model.cfg.name}"
     manifest = build_manifest(model, onnx_path, name, args.version, training=training, metrics=card.get("metrics", {}))
     manifest.pipeline = pipeline
+    manifest.profiles = profiles_for(pipeline)
     if args.wide_range:
         from .runtime.wide_range import WideRange
 
@@ -93,6 +97,7 @@ def _export_from_store(args: argparse.Namespace) -> int:
     name, version, training and metrics: the same model under a new sha256."""
     from .manifest import Manifest
     from .net.export import build_manifest, export_pipeline
+    from .runtime.profiles import profiles_for
     from .training.store_weights import load_store_weights
 
     src = Path(args.from_store)
@@ -101,11 +106,12 @@ def _export_from_store(args: argparse.Namespace) -> int:
     out = Path(args.output)
     onnx_path = out / "model.onnx"
     t0 = time.perf_counter()
-    pipeline = export_pipeline(model, out, half_rounds=_half_rounds(shipped))
+    pipeline = export_pipeline(model, out, half_rounds=_half_rounds(shipped), deep_rounds=_deep_rounds(shipped))
     seconds = time.perf_counter() - t0
     manifest = build_manifest(model, onnx_path, args.name or shipped.name, shipped.version,
                               training=shipped.training, metrics=shipped.metrics)
     manifest.pipeline = pipeline
+    manifest.profiles = profiles_for(pipeline, shipped.profiles)
     manifest.wide_range = shipped.wide_range
     manifest.write(out / "model.json")
     print(json.dumps({"onnx": str(onnx_path), "from": str(src), "export_seconds": round(seconds, 1),
@@ -130,6 +136,9 @@ def _cmd_set_wide_range(args: argparse.Namespace) -> int:
 
 # The guided stage's propagation rounds on the wide-range pass (runtime/pipeline.py, half_stage).
 HALF_ROUNDS = 1
+# ... and in the best profile's deep_stage (runtime/profiles.py): three rounds gained on every
+# validation set over the default two (docs/experiments.md).
+DEEP_ROUNDS = 3
 
 
 def _half_rounds(manifest) -> int | None:
@@ -138,21 +147,32 @@ def _half_rounds(manifest) -> int | None:
     return int(half.native[0].params["rounds"]) if half is not None and half.native else None
 
 
+def _deep_rounds(manifest) -> int | None:
+    """A folder's deep_stage rounds, None where its pipeline has none."""
+    deep = manifest.pipeline.deep_stage if manifest.pipeline is not None else None
+    return int(deep.native[0].params["rounds"]) if deep is not None and deep.native else None
+
+
 def _cmd_export_pipeline(args: argparse.Namespace) -> int:
     """A shipped folder's graphs again from its weights.pt, with its pipeline (every block's
     implementations); name, version, card and wide-range settings are kept."""
     from .manifest import Manifest
     from .net.export import export_pipeline
+    from .runtime.profiles import profiles_for
     from .training.store_weights import load_store_weights
 
     folder = Path(args.model)
     model = load_store_weights(folder)
     manifest = Manifest.read(folder / "model.json")
     half_rounds = args.half_rounds if args.half_rounds is not None else _half_rounds(manifest)
-    pipeline = export_pipeline(model, folder, manifest.file, half_rounds)
+    deep_rounds = args.deep_rounds if args.deep_rounds is not None else _deep_rounds(manifest)
+    if deep_rounds is None and model.matching is not None:
+        deep_rounds = DEEP_ROUNDS
+    pipeline = export_pipeline(model, folder, manifest.file, half_rounds, deep_rounds=deep_rounds or None)
     from .manifest import sha256_of
 
     manifest.pipeline, manifest.stage_graph = pipeline, None
+    manifest.profiles = profiles_for(pipeline, manifest.profiles)
     manifest.sha256 = sha256_of(folder / manifest.file)
     manifest.write(folder / "model.json")
     print(json.dumps({"model": manifest.name, "graphs": pipeline.graph_files()}))
@@ -218,7 +238,7 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         return 2
     result = evaluate(args.model, args.data, args.baseline, args.count, args.height, args.width,
                       args.max_disparity, args.threads, args.split, wide_range=args.wide_range,
-                      as_shipped=args.as_shipped)
+                      as_shipped=args.as_shipped, quality=args.quality)
     print(format_table(result["summary"]))
     if args.json:
         write_json(result, args.json)
@@ -227,8 +247,9 @@ def _cmd_evaluate(args: argparse.Namespace) -> int:
         shape = (f" --split {args.split} --count {args.count} --height {args.height} --width {args.width}"
                  if is_generated(args.data.removeprefix("stability:")) else "")
         command = (f"dbstereo evaluate --model {args.model} --data {args.data}{shape} --max-disparity {args.max_disparity}"
-                   + (f" --baseline {args.baseline}" if args.baseline else "") + f" --threads {args.threads} --card")
-        record_in_card(args.model, result["summary"], command)
+                   + (f" --baseline {args.baseline}" if args.baseline else "")
+                   + (f" --quality {args.quality}" if args.quality else "") + f" --threads {args.threads} --card")
+        record_in_card(args.model, result["summary"], command, args.quality)
     return 0
 
 
@@ -278,6 +299,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--half-rounds", type=int, default=HALF_ROUNDS,
                    help="propagation rounds of the guided stage on the wide-range pass's half-resolution answer "
                         f"(a half_stage block; default {HALF_ROUNDS}, what the shipped models run)")
+    q.add_argument("--deep-rounds", type=int, default=DEEP_ROUNDS,
+                   help="propagation rounds of the guided stage in the best profile (a deep_stage block, "
+                        f"runtime/profiles.py; default {DEEP_ROUNDS}; 0: no best profile)")
     q.set_defaults(func=_cmd_export)
 
     d = TrainConfig()
@@ -342,7 +366,12 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("--width", type=int, default=768)
         q.add_argument("--max-disparity", dest="max_disparity", type=int, default=192)
         if name == "evaluate":
-            q.add_argument("--baseline", choices=["sgbm"])
+            q.add_argument("--baseline", choices=["sgbm", "sgbm-192"],
+                           help="OpenCV SGBM 3-way beside the model: its range set from the ground truth (sgbm), "
+                                "or 192 disparities, what a user without ground truth sets (sgbm-192)")
+            q.add_argument("--quality", choices=list(QUALITIES),
+                           help="ONNX models: run this profile of the folder (runtime/profiles.py; default balanced); "
+                                "--card records it under the profile")
             q.add_argument("--threads", type=int, default=0)
             q.add_argument("--json", help="write summary + per-image results here")
             q.add_argument("--card", action="store_true", help="record the results in the model's manifest")
@@ -385,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--half-rounds", type=int, default=None,
                    help="propagation rounds of the stage on the wide-range pass's half-resolution answer "
                         "(a half_stage block; default: the folder's own, else the stage's)")
+    q.add_argument("--deep-rounds", type=int, default=None,
+                   help="propagation rounds of the stage in the best profile (a deep_stage block; default: the "
+                        f"folder's own, else {DEEP_ROUNDS}; 0: none)")
     q.set_defaults(func=_cmd_export_pipeline)
 
     q = sub.add_parser("set-wide-range", help="turn a model folder's wide-range pass (a second pass at half "

@@ -9,6 +9,9 @@ any other error raises :class:`StereoError` carrying the RFC 9457 problem type.
         disp = c.disparity("left.png", "right.png")             # (H, W) float32 pixels, NaN = invalid
         disp, conf = c.disparity_and_confidence(left, right)     # numpy images work too
         xyz, rgb = c.pointcloud(left, right, fx=700, cx=320, cy=240, baseline=0.12)
+        disp = c.disparity(left, right, quality="fast")          # a profile (GET /v1/models lists them)
+
+``StereoClient(url, quality="fast")`` sends that quality with every pair it does not name one for.
 """
 
 from __future__ import annotations
@@ -122,13 +125,16 @@ def calibration_text(calibration: Any) -> str | None:
 class _Calls:
     """The service's operations as :class:`Call` objects."""
 
-    def __init__(self, model: str | None, rig: str | None = None, calibration: Any = None) -> None:
-        self.model = model
+    def __init__(self, model: str | None, rig: str | None = None, calibration: Any = None,
+                 quality: str | None = None) -> None:
+        self.model, self.quality = model, quality
         # Every pair the client sends is raw from this rig (rectified by the service) when given.
         self.rig, self.calibration = rig, calibration_text(calibration)
 
     def _pair(self, path: str, left: Image, right: Image, parse: Callable, **kw: Any) -> Call:
         kw.setdefault("model", self.model)
+        if path != "/v1/rectify":  # no model runs there
+            kw.setdefault("quality", self.quality)
         if "calibration" in kw:
             kw["calibration"] = calibration_text(kw["calibration"])
         if "rig" not in kw and "calibration" not in kw:
@@ -203,10 +209,10 @@ class StereoClient:
     """Synchronous client; thread-safe (one httpx pool), usable as a context manager."""
 
     def __init__(self, url: str = "http://127.0.0.1:8000", *, model: str | None = None, timeout: float = 30.0,
-                 retries: int = 3, max_retry_wait: float = 10.0, rig: str | None = None, calibration: Any = None
-                 ) -> None:
+                 retries: int = 3, max_retry_wait: float = 10.0, rig: str | None = None, calibration: Any = None,
+                 quality: str | None = None) -> None:
         self._policy = _Policy(timeout, retries, max_retry_wait)
-        self._calls = _Calls(model, rig, calibration)
+        self._calls = _Calls(model, rig, calibration, quality)
         self._http = httpx.Client(base_url=url, timeout=timeout + 5.0, headers=self._policy.headers())
 
     def _send(self, call: Call) -> Any:
@@ -263,10 +269,10 @@ class AsyncStereoClient:
     """The same operations for asyncio; one pool, as a context manager (``async with``)."""
 
     def __init__(self, url: str = "http://127.0.0.1:8000", *, model: str | None = None, timeout: float = 30.0,
-                 retries: int = 3, max_retry_wait: float = 10.0, rig: str | None = None, calibration: Any = None
-                 ) -> None:
+                 retries: int = 3, max_retry_wait: float = 10.0, rig: str | None = None, calibration: Any = None,
+                 quality: str | None = None) -> None:
         self._policy = _Policy(timeout, retries, max_retry_wait)
-        self._calls = _Calls(model, rig, calibration)
+        self._calls = _Calls(model, rig, calibration, quality)
         self._http = httpx.AsyncClient(base_url=url, timeout=timeout + 5.0, headers=self._policy.headers())
 
     async def _send(self, call: Call) -> Any:

@@ -12,6 +12,7 @@ import numpy as np
 from .data.datasets import is_generated, parse_spec
 from .metrics import METRIC_NAMES, gt_valid, mean_metrics, mean_sparsification, sparsification, stereo_metrics
 from .runtime.executor import OnnxStereo
+from .runtime.profiles import DEFAULT_QUALITY
 from .runtime.views import prepare_views
 from .sgbm import fill_holes, sgbm_disparity
 
@@ -25,17 +26,21 @@ Predictor = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | No
 
 
 def load_predictor(path: str | Path, threads: int = 0, wide_range: bool = True,
-                   as_shipped: bool = False) -> tuple[Predictor, str]:
+                   as_shipped: bool = False, quality: str | None = None) -> tuple[Predictor, str]:
     """An ONNX file/model directory runs through onnxruntime (as served: with the manifest's
     wide-range pass unless ``wide_range`` is False); a .pt checkpoint runs through PyTorch with
     the same padding (the network alone; with ``as_shipped``, as ``dbstereo export --matching
     guided --without-refinement`` would ship it: refinement out, the guided stage's settings,
-    one pass)."""
+    one pass). ``quality``: an ONNX folder's profile (runtime/profiles.py)."""
     path = Path(path)
     if path.suffix == ".onnx" or (path.is_dir() and (path / "model.json").exists()):
         runner = OnnxStereo(path, intra_threads=threads, wide_range=wide_range)
+        runner.profile(quality)  # an unknown quality fails here, before any pair
         one_pass = runner.manifest.wide_range is not None and runner.wide_range is None
-        return runner.predict_all, f"{runner.manifest.name} (onnx{', one pass' if one_pass else ''})"
+        label = f"{runner.manifest.name} (onnx{', one pass' if one_pass else ''}{f', {quality}' if quality else ''})"
+        return (lambda left, right: runner.predict_all(left, right, quality)), label
+    if quality is not None:
+        raise ValueError("--quality runs a profile of an exported folder; a checkpoint has none")
     import torch
 
     from .net.model import DIVISOR
@@ -62,14 +67,19 @@ def load_predictor(path: str | Path, threads: int = 0, wide_range: bool = True,
     return predict, f"{path.name} (checkpoint{', as shipped' if as_shipped else ''})"
 
 
-def _predictor(model: str | Path | Predictor | None, threads: int, wide_range: bool = True, as_shipped: bool = False
-               ) -> tuple[Predictor | None, str | None]:
+def _predictor(model: str | Path | Predictor | None, threads: int, wide_range: bool = True, as_shipped: bool = False,
+               quality: str | None = None) -> tuple[Predictor | None, str | None]:
     """A model path through ``load_predictor``, or a predictor as it is (the GPU session's)."""
     if model is None or model == "":
         return None, None
     if callable(model):
         return model, "model"
-    return load_predictor(model, threads, wide_range, as_shipped)
+    return load_predictor(model, threads, wide_range, as_shipped, quality)
+
+
+def sgbm_range(baseline: str | None, fitted: int) -> int:
+    """SGBM's disparity count: ``fitted`` (from the ground truth) for ``sgbm``, 192 for ``sgbm-192``."""
+    return 192 if baseline == "sgbm-192" else fitted
 
 
 def evaluate(
@@ -84,11 +94,12 @@ def evaluate(
     split: str = "test",
     wide_range: bool = True,
     as_shipped: bool = False,
+    quality: str | None = None,
 ) -> dict:
     if data.startswith(STABILITY):
         from .stability import evaluate_stability
 
-        predict, label = _predictor(model, threads, wide_range, as_shipped)
+        predict, label = _predictor(model, threads, wide_range, as_shipped, quality)
         result = evaluate_stability(predict, data.removeprefix(STABILITY), count, height, width, max_disparity, split)
         if label:
             result["summary"]["model_name"] = label
@@ -96,13 +107,13 @@ def evaluate(
     if data.startswith(RIG_CORNERS):
         from .rig_corners import evaluate_rig_corners
 
-        predict, label = _predictor(model, threads, wide_range, as_shipped)
+        predict, label = _predictor(model, threads, wide_range, as_shipped, quality)
         result = evaluate_rig_corners(predict, data.removeprefix(RIG_CORNERS), baseline)
         if label:
             result["summary"]["model_corners"]["name"] = label
         return result
     sources = parse_spec(data, split=split, count=count, height=height, width=width, max_disparity=max_disparity)
-    predict, label = _predictor(model, threads, wide_range, as_shipped)
+    predict, label = _predictor(model, threads, wide_range, as_shipped, quality)
     rows: list[dict] = []
     t_model = t_sgbm = 0.0
     for src in sources:
@@ -117,9 +128,9 @@ def evaluate(
                 row["model"] = stereo_metrics(pred, gt, max_disparity, valid)
                 if conf is not None:
                     row["sparsification"] = sparsification(pred, conf, gt, max_disparity, valid)
-            if baseline == "sgbm":
+            if baseline in ("sgbm", "sgbm-192"):
                 ok = gt_valid(gt, max_disparity, valid)
-                nd = int(np.ceil(gt[ok].max() / 16) * 16) if ok.any() else 64
+                nd = sgbm_range(baseline, int(np.ceil(gt[ok].max() / 16) * 16) if ok.any() else 64)
                 t0 = time.perf_counter()
                 raw = sgbm_disparity(s["left"], s["right"], nd)
                 t_sgbm += time.perf_counter() - t0
@@ -135,7 +146,8 @@ def evaluate(
         if curves:
             # bad-2 (%) of the most confident kept_percent of the pixels; oracle: of the most accurate.
             summary["model"]["sparsification_bad2"] = mean_sparsification(curves)
-    if baseline == "sgbm":
+    if baseline in ("sgbm", "sgbm-192"):
+        summary["sgbm_range"] = "192 disparities" if baseline == "sgbm-192" else "range from the ground truth"
         summary["sgbm_holes"] = mean_metrics(r["sgbm_holes"] for r in rows)
         summary["sgbm_filled"] = mean_metrics(r["sgbm_filled"] for r in rows)
         summary["sgbm_density_percent"] = float(np.mean([r["sgbm_density"] for r in rows]))
@@ -175,9 +187,10 @@ def write_json(result: dict, path: str | Path) -> None:
     Path(path).write_text(json.dumps(result, indent=1) + "\n")
 
 
-def record_in_card(model_dir: str, summary: dict, command: str) -> None:
-    """Write evaluation results into the model's manifest (its model card). The ONNX file is
-    untouched, so its sha256 stays valid."""
+def record_in_card(model_dir: str, summary: dict, command: str, quality: str | None = None) -> None:
+    """Write evaluation results into the model's manifest (its model card): a profile other than
+    balanced under that profile's ``metrics``. The ONNX file is untouched, so its sha256 stays
+    valid."""
     import platform
 
     from .manifest import Manifest
@@ -191,10 +204,19 @@ def record_in_card(model_dir: str, summary: dict, command: str) -> None:
            if is_generated(data) else summary["data"])
     if is_generated(data) and summary["data"].startswith(STABILITY):
         key += f"-{summary['pairs']}"
-    manifest.metrics[key] = {
+    if quality not in (None, DEFAULT_QUALITY):
+        if manifest.profiles is None:
+            manifest.profiles = manifest.resolved_profiles()
+        target = manifest.profiles[quality].metrics
+    else:
+        target = manifest.metrics
+    if summary.get("sgbm_range") == "192 disparities":
+        key += " (sgbm-192)"
+    target[key] = {
         "command": command, "pairs": summary["pairs"], "machine": f"{platform.machine()}, {os_cpus()} CPUs",
         **{k: summary[k] for k in ("model", "sgbm_holes", "sgbm_filled", "sgbm_density_percent", "model_corners",
-                                   "sgbm_corners", "calibration", "focal_px", "baseline", "sgbm", "frames", "sigma")
+                                   "sgbm_corners", "calibration", "focal_px", "baseline", "sgbm", "sgbm_range", "frames",
+                                   "sigma")
            if k in summary},
     }
     manifest.write(path / "model.json")

@@ -10,9 +10,10 @@ import json
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from .runtime.pipeline import Pipeline, from_full_graph, from_stage_graph
+from .runtime.profiles import QUALITIES, Profile, standard_profiles
 
 MANIFEST_SCHEMA = 1
 
@@ -57,6 +58,19 @@ class Manifest(BaseModel):
     # pair at half resolution, merged where the full pass fails on near surfaces;
     # {"trust_full_below_px", "tolerance_px", "scale"}. None: one pass at full resolution.
     wide_range: dict[str, Any] | None = None
+    # The qualities a request may ask for (runtime/profiles.py), each a way to run ``pipeline``
+    # with what it measured. None in folders written before profiles: ``resolved_profiles``
+    # derives theirs.
+    profiles: dict[str, Profile] | None = None
+
+    @model_validator(mode="after")
+    def _profiles_named(self) -> Manifest:
+        unknown = sorted(set(self.profiles or {}) - set(QUALITIES))
+        if unknown:
+            raise ValueError(f"profiles {unknown}: the qualities are {list(QUALITIES)}")
+        if self.profiles is not None and "balanced" not in self.profiles:
+            raise ValueError("profiles: a folder offers at least 'balanced'")
+        return self
 
     @property
     def input_names(self) -> list[str]:
@@ -84,6 +98,14 @@ class Manifest(BaseModel):
             if self.stage_graph.get("stage") == "guided" and supports(self.config):
                 return from_stage_graph(self.stage_graph, self.config, self.file, self.sha256, self.output_names)
         return from_full_graph(self.file, self.sha256, self.output_names)
+
+    def resolved_profiles(self) -> dict[str, Profile]:
+        """The folder's profiles, each checked against its pipeline: its own, or the standard ones."""
+        pipeline = self.resolved_pipeline()
+        profiles = self.profiles if self.profiles is not None else standard_profiles(pipeline)
+        for name, profile in profiles.items():
+            profile.check(name, pipeline)
+        return profiles
 
     def write(self, path: Path) -> None:
         path.write_text(json.dumps(self.model_dump(), indent=2) + "\n")

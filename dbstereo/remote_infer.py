@@ -59,7 +59,7 @@ def _fields(args: argparse.Namespace) -> dict:
     from .client import calibration_text
 
     return {k: v for k, v in {"format": args.format, "model": args.model, "min_confidence": args.min_confidence,
-                              "max_side": args.max_side, "rig": args.rig,
+                              "max_side": args.max_side, "rig": args.rig, "quality": args.quality,
                               "calibration": calibration_text(args.calibration)}.items() if v is not None}
 
 
@@ -114,6 +114,8 @@ def add_parser(sub) -> None:
     q.add_argument("--model")
     q.add_argument("--min-confidence", dest="min_confidence", type=float)
     q.add_argument("--max-side", dest="max_side", type=int)
+    q.add_argument("--quality", choices=("fast", "balanced", "best"),
+                   help="quality profile (GET /v1/models lists each model's); default: the service's")
     q.add_argument("--rig", help="raw frames of a rig the service loaded (GET /v1/rigs): rectified first")
     q.add_argument("--calibration", help="raw frames, with this calibration (JSON, or OpenCV FileStorage YAML/XML)")
     q.add_argument("--jobs", type=int, default=2, help="pairs in flight at once (--pairs)")

@@ -128,8 +128,8 @@ def evaluate_rig_corners(predict: Predictor | None, folder: str | Path, baseline
             if conf is not None:
                 model_conf.append(sample(conf, pts))
             row["model_median_px"] = float(np.median(err))
-        if len(disp) and baseline == "sgbm":
-            nd = int(np.ceil(max(MAX_TRUTH, float(disp.max())) / 16 + 1) * 16)
+        if len(disp) and baseline in ("sgbm", "sgbm-192"):
+            nd = 192 if baseline == "sgbm-192" else int(np.ceil(max(MAX_TRUTH, float(disp.max())) / 16 + 1) * 16)
             raw = sgbm_disparity(rl, rr, nd)
             err = np.abs(sample(np.nan_to_num(raw, nan=-1e6), pts) - disp)
             sgbm_err.append(err)
@@ -143,6 +143,8 @@ def evaluate_rig_corners(predict: Predictor | None, folder: str | Path, baseline
         summary["model_corners"] = corner_summary(np.concatenate(model_err), conf)
     if sgbm_err:
         summary["sgbm_corners"] = corner_summary(np.concatenate(sgbm_err))
+        if baseline == "sgbm-192":
+            summary["sgbm_range"] = "192 disparities"
     return {"summary": summary, "per_image": rows}
 
 

@@ -1,7 +1,8 @@
 """Micro-batching policy, one batcher per model.
 
-Requests queue by padded shape. When the engine has a free slot the batcher takes the shape
-whose oldest request waited longest, with every queued request of that shape up to
+Requests queue by padded shape and quality profile (a batch runs one profile). When the engine
+has a free slot the batcher takes the queue whose oldest request waited longest, with every
+queued request of that queue up to
 ``max_batch`` pairs and ``max_batch_pixels``: on an idle engine that is at once; while another
 batch runs (``engine_slots`` > 1) it waits at most ``max_wait_ms`` for the batch to fill. The
 queue is bounded (full -> QueueFull).
@@ -49,6 +50,7 @@ class Job:
     infer_seconds: float = 0.0
     batch: list[Job] | None = None  # set when the job's batch starts
     control: Any = None  # that batch's run control (``terminate`` stops it)
+    quality: str | None = None  # the profile it runs (runtime/profiles.py); None: the model's default
 
     @property
     def abandoned(self) -> bool:
@@ -59,10 +61,17 @@ class Job:
     def shape(self) -> tuple[int, int]:
         return self.left.shape[1], self.left.shape[2]
 
+    @property
+    def key(self) -> QueueKey:
+        """The queue it waits in: jobs batch together only with the same shape and profile."""
+        return self.shape, self.quality
 
-# (left, right, control) -> disparity; ``control`` is what ``new_control`` made for the batch
-# (an onnxruntime RunOptions in the engine): setting ``control.terminate = True`` stops the run.
-RunBatch = Callable[[np.ndarray, np.ndarray, Any], np.ndarray]
+
+# (left, right, control, quality) -> disparity; ``control`` is what ``new_control`` made for the
+# batch (an onnxruntime RunOptions in the engine): setting ``control.terminate = True`` stops the
+# run; ``quality`` is the batch's profile.
+RunBatch = Callable[[np.ndarray, np.ndarray, Any, str | None], np.ndarray]
+QueueKey = tuple[tuple[int, int], str | None]
 
 
 class _Control:
@@ -81,7 +90,7 @@ class MicroBatcher:
         self.max_wait = max_wait_ms / 1000.0
         self.queue_size, self.slots = queue_size, slots
         self._on_batch, self._on_depth = on_batch, on_depth
-        self._queues: dict[tuple[int, int], deque[Job]] = {}
+        self._queues: dict[QueueKey, deque[Job]] = {}
         self._count = 0
         self._in_flight = 0
         self._wakeup: asyncio.Event | None = None
@@ -128,7 +137,7 @@ class MicroBatcher:
     def submit(self, job: Job) -> asyncio.Future:
         if self._count >= self.queue_size:
             raise QueueFull(f"{self._count} pairs already queued for {self.name}")
-        self._queues.setdefault(job.shape, deque()).append(job)
+        self._queues.setdefault(job.key, deque()).append(job)
         self._set_count(self._count + 1)
         assert self._wakeup is not None, "batcher not started"
         self._wakeup.set()
@@ -146,19 +155,21 @@ class MicroBatcher:
             self._on_depth(n)
 
     # -- policy ----------------------------------------------------------------------------
-    def _oldest_shape(self) -> tuple[int, int] | None:
-        heads = [(q[0].enqueued, shape) for shape, q in self._queues.items() if q]
-        return min(heads)[1] if heads else None
+    def _oldest_key(self) -> QueueKey | None:
+        heads = [(q[0].enqueued, key) for key, q in self._queues.items() if q]
+        return min(heads, key=lambda head: head[0])[1] if heads else None
 
-    def _full(self, shape: tuple[int, int]) -> bool:
-        q = self._queues.get(shape, ())
-        return len(q) >= self.max_batch or len(q) * shape[0] * shape[1] >= self.max_batch_pixels
+    def _full(self, key: QueueKey) -> bool:
+        q = self._queues.get(key, ())
+        (h, w), _ = key
+        return len(q) >= self.max_batch or len(q) * h * w >= self.max_batch_pixels
 
     def _take(self) -> list[Job]:
-        shape = self._oldest_shape()
-        if shape is None:
+        key = self._oldest_key()
+        if key is None:
             return []
-        q = self._queues[shape]
+        shape = key[0]
+        q = self._queues[key]
         now = time.monotonic()
         batch: list[Job] = []
         taken = 0
@@ -175,7 +186,7 @@ class MicroBatcher:
             batch.append(q.popleft())
             taken += 1
         if not q:
-            del self._queues[shape]
+            del self._queues[key]
         self._set_count(self._count - taken)
         return batch
 
@@ -188,9 +199,9 @@ class MicroBatcher:
                     self._wakeup.clear()
                     await self._wakeup.wait()
                 if self._in_flight > 0 and self.max_wait > 0:
-                    shape = self._oldest_shape()
-                    until = self._queues[shape][0].enqueued + self.max_wait if shape else 0
-                    while shape and not self._full(shape) and (left := until - time.monotonic()) > 0:
+                    key = self._oldest_key()
+                    until = self._queues[key][0].enqueued + self.max_wait if key else 0
+                    while key and not self._full(key) and (left := until - time.monotonic()) > 0:
                         self._wakeup.clear()
                         try:
                             await asyncio.wait_for(self._wakeup.wait(), left)
@@ -252,5 +263,5 @@ class MicroBatcher:
         left = np.stack([j.left for j in batch])
         right = np.stack([j.right for j in batch])
         t0 = time.perf_counter()
-        out = self._run_batch(left, right, batch[0].control)
+        out = self._run_batch(left, right, batch[0].control, batch[0].quality)
         return out, time.perf_counter() - t0

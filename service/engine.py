@@ -9,6 +9,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
+from dbstereo.runtime.profiles import DEFAULT_QUALITY
 from dbstereo.runtime.sessions import batch_splits
 from dbstereo.runtime.views import padded_size
 from dbstereo.shapes import parse_hw
@@ -98,6 +99,11 @@ class Engine:
         for h, w in shapes:
             x = np.zeros((1, 3, h, w), np.float32)
             model.run(x, x)
+        # Every other profile once, at the first size: its first request pays no first-run cost.
+        first = np.zeros((1, 3, *shapes[0]), np.float32)
+        for quality in model.runtime.profiles:
+            if quality != DEFAULT_QUALITY:
+                model.run(first, first, quality=quality)
         most = padded_size(*parse_hw(self.settings.arena_adopt_max_shape), d)
         model.arena = ArenaPolicy(max(h * w for h, w in shapes), self.settings.arena_adopt_after, most[0] * most[1])
 

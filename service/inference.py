@@ -14,6 +14,7 @@ import numpy as np
 from fastapi import Request, UploadFile
 
 from dbstereo.calibration import Rectification, StereoCalibration
+from dbstereo.runtime.profiles import DEFAULT_QUALITY
 
 from .batcher import DeadlineExceeded, Job, MicroBatcher, QueueFull, ShuttingDown
 from .engine import Engine
@@ -50,6 +51,7 @@ class PairRequest:
     keep_left: bool = False  # hand the decoded left view back with the result
     # The request's rig or calibration (rigs.Rigs.resolve): the pair is rectified before inference.
     calibration: StereoCalibration | None = None
+    quality: str | None = None  # the profile asked for (runtime/profiles.py); None: the settings' default
 
 
 @dataclass
@@ -58,6 +60,7 @@ class InferenceResult:
     disparity: np.ndarray  # (H, W) float32 pixels at the request's resolution
     confidence: np.ndarray | None  # (H, W) float32 in [0, 1], None if the model has no confidence output
     timings: dict[str, float]  # seconds: decode, queue, infer
+    quality: str  # the profile that ran
     started: float  # perf_counter() when the route began
     deadline: float  # time.monotonic() seconds
     left_image: np.ndarray | None = None  # the decoded left view, where the request asked to keep it
@@ -78,10 +81,22 @@ def resolve_model(engine: Engine, settings: Settings, name: str | None, needs_co
     return model
 
 
+def resolve_quality(model: LoadedModel, settings: Settings, asked: str | None) -> str:
+    """The profile a request runs: the one it asks for, refused before any work where the model
+    does not offer it; else the settings' default where the model offers that, else balanced."""
+    offered = model.runtime.profiles
+    if asked is not None:
+        if asked not in offered:
+            raise Problem("quality-unavailable", f"model {model.name!r} offers quality {sorted(offered)}, not {asked!r}")
+        return asked
+    return settings.default_quality if settings.default_quality in offered else DEFAULT_QUALITY
+
+
 async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settings: Settings) -> InferenceResult:
     """An encoded pair from a multipart form."""
     started = time.perf_counter()
     model = resolve_model(engine, settings, pair.model, pair.needs_confidence)
+    quality = resolve_quality(model, settings, pair.quality)
     request.state.model = model.name
     deadline = request.state.arrived + budget_ms(settings.request_timeout_ms, pair.timeout_ms) / 1000.0
     left_bytes, right_bytes = await pair.left.read(), await pair.right.read()
@@ -98,15 +113,16 @@ async def infer_pair(request: Request, pair: PairRequest, engine: Engine, settin
     return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare(
         left_bytes, right_bytes, plan, max_pixels=settings.max_pixels, max_side_limit=settings.max_side_limit,
         max_jpeg_scans=settings.max_jpeg_scans, divisor=m.divisor, value_range=m.value_range,
-        keep_left=pair.keep_left, rectifier=rectifier))
+        keep_left=pair.keep_left, rectifier=rectifier), quality)
 
 
 async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, model: LoadedModel,
                        engine: Engine, settings: Settings, timeout_ms: str | None = None,
-                       calibration: StereoCalibration | None = None) -> InferenceResult:
+                       calibration: StereoCalibration | None = None, quality: str = DEFAULT_QUALITY
+                       ) -> InferenceResult:
     """A decoded pair ((H, W) or (H, W, 3) uint8), as the Open Inference Protocol sends it, for a
-    model the caller resolved (``resolve_model``) before reading the body, and sizes it checked
-    before building the arrays (oip.parse_request)."""
+    model and quality the caller resolved (``resolve_model``, ``resolve_quality``) before reading
+    the body, and sizes it checked before building the arrays (oip.parse_request)."""
     started = time.perf_counter()
     request.state.model = model.name
     deadline = request.state.arrived + budget_ms(settings.request_timeout_ms, timeout_ms) / 1000.0
@@ -115,7 +131,7 @@ async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, mo
                        max_work_pixels=settings.max_work_pixels)
     if calibration is None:
         return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare_arrays(
-            left, right, plan, divisor=m.divisor, value_range=m.value_range))
+            left, right, plan, divisor=m.divisor, value_range=m.value_range), quality)
     cal = calibration
 
     def rectified() -> Prepared:
@@ -126,18 +142,18 @@ async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, mo
         prep.rectify_s, prep.rectification = rectify_s, rect
         return prep
 
-    return await run_planned(request, engine, model, plan, deadline, started, rectified)
+    return await run_planned(request, engine, model, plan, deadline, started, rectified, quality)
 
 
 async def run_planned(request: Request, engine: Engine, model: LoadedModel, plan: Plan, deadline: float,
-                      started: float, make_inputs: Callable[[], Prepared]) -> InferenceResult:
+                      started: float, make_inputs: Callable[[], Prepared], quality: str) -> InferenceResult:
     """Admit by the plan's cost, make the inputs on the codec pool, queue, wait, restore."""
     loop = asyncio.get_running_loop()
     name = model.name
     reservation = engine.admission[name].reserve(plan.pixels)
     try:
         prep = await until(deadline, "decoding", loop.run_in_executor(engine.codec_pool, make_inputs))
-        job = Job(prep.left, prep.right, deadline, loop.create_future())
+        job = Job(prep.left, prep.right, deadline, loop.create_future(), quality=quality)
         batcher = engine.batchers[name]
         try:
             batcher.submit(job)
@@ -151,7 +167,8 @@ async def run_planned(request: Request, engine: Engine, model: LoadedModel, plan
         reservation.release()
     timings = {"decode": prep.decode_s, **({"rectify": prep.rectify_s} if prep.rectify_s is not None else {}),
                "queue": (job.started or job.enqueued) - job.enqueued, "infer": job.infer_seconds}
-    return InferenceResult(model, disp, conf, timings, started, deadline, prep.left_image, prep.rectification)
+    return InferenceResult(model, disp, conf, timings, quality, started, deadline, prep.left_image,
+                           prep.rectification)
 
 
 def budget_ms(default_ms: float, header: str | None) -> float:

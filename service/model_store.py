@@ -38,7 +38,8 @@ class LoadedModel:
         """A requested accelerator is not what runs (onnxruntime falls back to CPU silently)."""
         return self.providers_active[:1] != self.providers_requested[:1]
 
-    def run(self, left: np.ndarray, right: np.ndarray, control: object = None) -> np.ndarray:
+    def run(self, left: np.ndarray, right: np.ndarray, control: object = None, quality: str | None = None
+            ) -> np.ndarray:
         """(B, 3, H, W) float32 pairs -> (B, K, H, W): disparity, then confidence where the model has
         it (K = len(manifest.output_names)). Called from the inference thread.
 
@@ -47,14 +48,14 @@ class LoadedModel:
         arena afterwards, so one large request does not leave the process gigabytes bigger for
         good, while a camera's own size keeps its memory (arena_policy.py). On the CPU
         provider each pair runs alone (``runtime.sessions.batch_splits``): its answer is the same
-        whatever shares its batch."""
+        whatever shares its batch. ``quality``: the profile to run (None: balanced)."""
         import onnxruntime as ort
 
         opts = control if isinstance(control, ort.RunOptions) else None
         if self.arena is not None and self.arena.shrink_after(left.shape[0] * left.shape[2] * left.shape[3]):
             opts = opts or ort.RunOptions()
             opts.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
-        return np.stack(self.runtime.run(left, right, opts), axis=1)
+        return np.stack(self.runtime.run(left, right, opts, quality=quality), axis=1)
 
     @staticmethod
     def new_run_options() -> object:
@@ -74,6 +75,8 @@ class LoadedModel:
             "implementations": self.runtime.implementations,
             "wide_range": self.runtime.wide_range.to_manifest() if self.runtime.wide_range else None,
             "training": m.training,
+            # The qualities a request may ask for (runtime/profiles.py): how each runs, what it measured.
+            "profiles": {name: p.model_dump() for name, p in self.runtime.profiles.items()},
         }
 
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dbstereo.calibration import check_depth
+from dbstereo.runtime.profiles import QUALITIES
 
 INPUTS = ("left", "right")
 HEADER_LENGTH = "inference-header-content-length"
@@ -42,6 +43,8 @@ class InferRequest:
     # parameters.calibration: a rig's calibration (the /v1 field's JSON, as text or an object): the
     # raw pair is rectified first, as with /v1's ``calibration``.
     calibration: str | None = None
+    # parameters.quality: the profile, as /v1's ``quality`` (runtime/profiles.py); None: the default.
+    quality: str | None = None
 
 
 class TooLarge(ProtocolError):
@@ -210,6 +213,9 @@ def parse_request(body: bytes, header_length: str | None, available_outputs: lis
         except ValueError as e:
             raise ProtocolError(f"parameters.{e}") from None
         calibration = json.dumps(calibration)
+    quality = params.get("quality")
+    if quality is not None and quality not in QUALITIES:
+        raise ProtocolError(f"parameters.quality must be one of {list(QUALITIES)}, not {json.dumps(quality)[:40]}")
     default_binary = _flag(params, "binary_data_output", False, "parameters")
     requested = doc.get("outputs")
     if requested is None:
@@ -236,7 +242,7 @@ def parse_request(body: bytes, header_length: str | None, available_outputs: lis
     rid = doc.get("id")
     if rid is not None and not isinstance(rid, str):
         raise ProtocolError(f"'id' must be a string (it is echoed as given), not {json.dumps(rid)[:40]}")
-    return InferRequest(rid, arrays["left"], arrays["right"], outputs, binary, calibration)
+    return InferRequest(rid, arrays["left"], arrays["right"], outputs, binary, calibration, quality)
 
 
 _PLACEHOLDER = "\x00data-%d\x00"  # cannot occur in a model name, a version or an id
@@ -252,9 +258,10 @@ def _json_numbers(flat: np.ndarray) -> str:
     return "[" + ",".join(p for p in parts if p) + "]"
 
 
-def write_response(req: InferRequest, model: str, version: str, tensors: dict[str, np.ndarray]
-                   ) -> tuple[bytes, dict[str, str], str]:
-    """(body, headers, media type) of the answer: FP32 tensors, binary where asked."""
+def write_response(req: InferRequest, model: str, version: str, tensors: dict[str, np.ndarray],
+                   quality: str | None = None) -> tuple[bytes, dict[str, str], str]:
+    """(body, headers, media type) of the answer: FP32 tensors, binary where asked; the profile
+    that ran as ``parameters.quality``."""
     outs: list[dict] = []
     blobs: list[bytes] = []
     texts: list[str] = []
@@ -270,6 +277,8 @@ def write_response(req: InferRequest, model: str, version: str, tensors: dict[st
             texts.append(_json_numbers(arr.reshape(-1)))
         outs.append(entry)
     doc: dict = {"model_name": model, "model_version": version, "outputs": outs}
+    if quality is not None:
+        doc["parameters"] = {"quality": quality}
     if req.id is not None:
         doc["id"] = req.id
     text = json.dumps(doc, separators=(",", ":"))

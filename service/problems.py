@@ -30,6 +30,7 @@ PROBLEMS: dict[str, tuple[int, str]] = {
     "invalid-calibration": (422, "The calibration cannot be read or used"),
     "calibration-mismatch": (422, "The images are not the size the calibration is for"),
     "confidence-unavailable": (422, "The model has no confidence output"),
+    "quality-unavailable": (422, "The model does not offer this quality profile"),
     "too-many-requests": (429, "This API key is over its limit"),
     "internal-error": (500, "Internal error"),
     "not-ready": (503, "Service not ready"),

@@ -16,11 +16,13 @@ INFER_RESPONSES: dict[int | str, dict[str, Any]] = {
           "headers": {"Server-Timing": {"schema": {"type": "string"}},
                       "X-Request-ID": {"schema": {"type": "string"}},
                       "X-Model-Name": {"schema": {"type": "string"}},
-                      "X-Model-Version": {"schema": {"type": "string"}}}},
+                      "X-Model-Version": {"schema": {"type": "string"}},
+                      "X-Quality": {"schema": {"type": "string", "enum": ["fast", "balanced", "best"]}}}},
     **{status: {**PROBLEM, "description": title} for status, title in
        ((400, "invalid-image"), (404, "unknown-model"), (406, "not-acceptable"),
         (413, "payload-too-large / image-too-large"), (415, "unsupported-media-type"),
-        (422, "missing-field / invalid-parameter / unknown-field / shape-mismatch / confidence-unavailable"),
+        (422, "missing-field / invalid-parameter / unknown-field / shape-mismatch / confidence-unavailable / "
+              "quality-unavailable"),
         (503, "not-ready / queue-full"),
         (504, "deadline-exceeded"))},
 }

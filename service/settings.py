@@ -4,6 +4,7 @@ generated from this class's fields: one source of truth."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 from pydantic import Field, field_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -18,6 +19,9 @@ class Settings(BaseSettings):
 
     model_store: Path = Field(DEFAULT_STORE, description="Folder of models: NAME/model.onnx + NAME/model.json")
     default_model: str = Field("dbstereo-tiny", description="Model used when a request names none")
+    default_quality: Literal["fast", "balanced", "best"] = Field(
+        "balanced", description="Quality profile used when a request names none (GET /v1/models lists each model's); "
+        "a model that does not offer it runs balanced")
     providers: list[str] = Field(
         ["CPUExecutionProvider"],
         description="onnxruntime execution providers in order of preference (JSON list), e.g. "

@@ -186,7 +186,7 @@ def strip_confidence(src: Path, dst: Path) -> Path:
     onnx.save(model, str(dst / "model.onnx"))
     man = Manifest.read(src / "model.json")
     man.confidence_output = None
-    man.stage_graph = man.pipeline = None  # as exported before either existed: model.onnx alone
+    man.stage_graph = man.pipeline = man.profiles = None  # as exported before any existed: model.onnx alone
     man.sha256 = sha256_of(dst / "model.onnx")
     man.write(dst / "model.json")
     return dst

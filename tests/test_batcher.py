@@ -19,20 +19,22 @@ def anyio_backend():
 
 
 class FakeRun:
-    """Records each batch's size and shape; the answer for a pair is its left view's mean."""
+    """Records each batch's size and shape (and profile); the answer for a pair is its left view's mean."""
 
     def __init__(self, seconds: float = 0.01) -> None:
-        self.seconds, self.batches = seconds, []
+        self.seconds, self.batches, self.qualities, self.values = seconds, [], [], []
 
-    def __call__(self, left, right, control):
+    def __call__(self, left, right, control, quality=None):
         self.batches.append((len(left), left.shape[2:]))
+        self.qualities.append(quality)
+        self.values.append([float(v) for v in left[:, 0, 0, 0]])
         time.sleep(self.seconds)
         return left.mean(axis=1)
 
 
-def job(loop, h: int, w: int, value: float, deadline_s: float = 10.0) -> Job:
+def job(loop, h: int, w: int, value: float, deadline_s: float = 10.0, quality: str | None = None) -> Job:
     x = np.full((3, h, w), value, np.float32)
-    return Job(x, x, time.monotonic() + deadline_s, loop.create_future())
+    return Job(x, x, time.monotonic() + deadline_s, loop.create_future(), quality=quality)
 
 
 async def run_jobs(run: FakeRun, jobs_spec, **kw):
@@ -60,6 +62,20 @@ async def test_same_shapes_share_batches_up_to_max_batch_and_answers_go_to_their
     assert sum(size for size, _ in run.batches) == 9
     assert all(shape in ((8, 8), (16, 8)) for _, shape in run.batches)
     assert len(run.batches) < 9, "queued same-shape pairs should have been batched"
+
+
+@pytest.mark.anyio
+async def test_profiles_never_share_a_batch_and_each_batch_runs_its_own():
+    run = FakeRun(seconds=0.05)
+    specs = [(8, 8, float(i), 10.0, ("fast", None, "best")[i % 3]) for i in range(9)]
+    jobs, results, _ = await run_jobs(run, specs)
+    for (_, _, value, _, _), res in zip(specs, results, strict=True):
+        assert float(res.mean()) == value
+    # Every batch holds the jobs of one profile, and runs that profile.
+    profile_of = {float(i): specs[i][4] for i in range(9)}
+    for values, quality in zip(run.values, run.qualities, strict=True):
+        assert {profile_of[v] for v in values} == {quality}
+    assert len(run.batches) < 9, "queued same-profile pairs should have been batched"
 
 
 @pytest.mark.anyio

@@ -100,7 +100,8 @@ def test_the_native_regression_is_the_networks():
 def test_the_service_says_where_the_stage_runs(client):
     models = {m["name"]: m for m in client.get("/v1/models").json()["models"]}
     assert models["dbstereo-tiny"]["stage"] == "native"
-    assert models["dbstereo-tiny"]["implementations"] == {"network": "native", "stage": "native", "half_stage": "native"}
+    assert models["dbstereo-tiny"]["implementations"] == {"network": "native", "stage": "native", "half_stage": "native",
+                                                          "deep_stage": "native"}
 
 
 @pytest.mark.slow

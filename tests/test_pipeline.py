@@ -29,18 +29,21 @@ def test_shipped_folders_have_both_implementations_of_every_block(folder):
     assert pipe.stage is not None and set(pipe.stage.implementations()) == {"native", "graph"}
     assert pipe.half_stage is not None and set(pipe.half_stage.implementations()) == {"native", "graph"}
     assert pipe.half_stage.native[0].params["rounds"] < pipe.stage.native[0].params["rounds"]
+    assert pipe.deep_stage is not None and set(pipe.deep_stage.implementations()) == {"native", "graph"}
+    assert pipe.deep_stage.native[0].params["rounds"] > pipe.stage.native[0].params["rounds"]
     assert [s.name for s in pipe.network.native or []] == ["features", "cost_volume", "aggregation", "regression",
                                                            "upsampler"]
 
 
 def test_each_provider_runs_the_stage_natively_and_gpus_the_network_graph():
     pipe = Manifest.read(TINY / "model.json").resolved_pipeline()
-    native = {"stage": "native", "half_stage": "native"}
+    native = {"stage": "native", "half_stage": "native", "deep_stage": "native"}
     assert plan(pipe, None) == {"network": "native", **native}
     assert plan(pipe, ["CPUExecutionProvider"]) == {"network": "native", **native}
     assert plan(pipe, ["CUDAExecutionProvider", "CPUExecutionProvider"]) == {"network": "graph", **native}
     assert plan(pipe, [("TensorrtExecutionProvider", {}), "CPUExecutionProvider"])["network"] == "graph"
-    assert plan(pipe, None, native=False) == {"network": "graph", "stage": "graph", "half_stage": "graph"}
+    assert plan(pipe, None, native=False) == {"network": "graph", "stage": "graph", "half_stage": "graph",
+                                              "deep_stage": "graph"}
 
 
 @pytest.mark.slow
@@ -52,8 +55,9 @@ def test_the_gpu_providers_function_is_the_cpus_on_real_pairs(folder):
     and Middlebury pair, at most 0.5 % of pixels differ by more than 0.5 px."""
     cpu = OnnxStereo(folder, intra_threads=2)
     gpu = OnnxStereo(folder, intra_threads=2, implementations=plan(cpu.pipeline, ["CUDAExecutionProvider"]))
-    assert cpu.implementations == {"network": "native", "stage": "native", "half_stage": "native"}
-    assert gpu.implementations == {"network": "graph", "stage": "native", "half_stage": "native"}
+    stages = {"stage": "native", "half_stage": "native", "deep_stage": "native"}
+    assert cpu.implementations == {"network": "native", **stages}
+    assert gpu.implementations == {"network": "graph", **stages}
     worst = []
     for _, left, right in real_pairs():
         a, ca = cpu.predict_all(left, right)
@@ -62,7 +66,7 @@ def test_the_gpu_providers_function_is_the_cpus_on_real_pairs(folder):
     assert max(worst) <= 0.5, worst
 
 
-@pytest.mark.parametrize("block", ["stage", "half_stage"])
+@pytest.mark.parametrize("block", ["stage", "half_stage", "deep_stage"])
 def test_the_graph_stage_is_the_native_one_on_the_same_input(block):
     """Each stage block's two implementations on one network answer (one pass): everything but
     near-tie flips agrees to float rounding, the flips on at most 0.5 % of pixels."""
@@ -103,7 +107,7 @@ def test_a_folder_written_before_pipelines_still_runs_the_same(tmp_path):
         "aggregation": {"file": net["aggregation"]["graph"], "sha256": net["aggregation"]["sha256"],
                         "inputs": list(net["aggregation"]["inputs"]), "outputs": list(net["aggregation"]["outputs"])},
         "regression": {"radius": net["regression"]["params"]["radius"]}}
-    del man["pipeline"]
+    del man["pipeline"], man["profiles"]
     (old / "model.json").write_text(json.dumps(man))
     derived = OnnxStereo(old, intra_threads=2, wide_range=False)
     assert derived.implementations == {"network": "native", "stage": "native"}

@@ -285,6 +285,8 @@ def export_graphs(jobs: list[GraphJob], workers: int | None = None) -> None:
 STAGE_FILE = "model.stage.onnx"
 # The half_stage block's graph (runtime/pipeline.py): the stage with the wide-range pass's rounds.
 HALF_STAGE_FILE = "model.stage-half.onnx"
+# The deep_stage block's graph: the stage with the ``best`` profile's rounds (runtime/profiles.py).
+DEEP_STAGE_FILE = "model.stage-deep.onnx"
 
 
 def network_only(model: DBStereo) -> DBStereo:
@@ -298,7 +300,8 @@ def _stage_step(path: Path) -> list[Step]:
 
 
 def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.onnx",
-                    half_rounds: int | None = None, workers: int | None = None) -> Pipeline:
+                    half_rounds: int | None = None, workers: int | None = None,
+                    deep_rounds: int | None = None) -> Pipeline:
     """Every graph of the model's pipeline into ``folder`` (``export_graphs``, ``workers`` at a
     time), and the pipeline (runtime/pipeline.py):
 
@@ -308,13 +311,15 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
       native stage;
     - where the model has a stage, its graph implementation (``StageOnly``, ``STAGE_FILE``);
     - with ``half_rounds``, a ``half_stage`` block: the same stage with that many propagation
-      rounds, for the wide-range pass (natively and as ``HALF_STAGE_FILE``).
+      rounds, for the wide-range pass (natively and as ``HALF_STAGE_FILE``);
+    - with ``deep_rounds``, a ``deep_stage`` block the same way (``DEEP_STAGE_FILE``), for the
+      ``best`` profile.
     """
     from ..runtime.pipeline import Block, from_stage_graph, guided_stage_step
 
     has_stage = any(s is not None for s in (model.propagation, model.search, model.matching))
-    if half_rounds is not None and model.matching is None:
-        raise ValueError("half_rounds: only the guided stage has propagation rounds")
+    if (half_rounds is not None or deep_rounds is not None) and model.matching is None:
+        raise ValueError("half_rounds, deep_rounds: only the guided stage has propagation rounds")
     path = folder / network_file
     native_stage = has_native_stage(model)
     jobs: list[GraphJob] = [(network_only(model), path, "full")]
@@ -322,6 +327,8 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
         jobs.append((model, folder / STAGE_FILE, "stage"))
     if half_rounds is not None:
         jobs.append((with_stage_settings(model, propagation_rounds=half_rounds), folder / HALF_STAGE_FILE, "stage"))
+    if deep_rounds is not None:
+        jobs.append((with_stage_settings(model, propagation_rounds=deep_rounds), folder / DEEP_STAGE_FILE, "stage"))
     if native_stage:
         jobs += _stage_free_jobs(model, folder)
     export_graphs(jobs, workers)
@@ -331,12 +338,15 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
                           outputs={n: n for n in outputs})]
     stage_graph = _stage_step(folder / STAGE_FILE) if has_stage else None
     half_graph = _stage_step(folder / HALF_STAGE_FILE) if half_rounds is not None else None
+    deep_graph = _stage_step(folder / DEEP_STAGE_FILE) if deep_rounds is not None else None
     if native_stage:
         config = model.cfg.to_dict()
         native = from_stage_graph(_stage_free_entry(model, folder), config, path.name, sha256_of(path), outputs)
         stage = Block(native=native.stage.native if native.stage else None, graph=stage_graph)
-        half = (Block(native=[guided_stage_step(config, half_rounds)], graph=half_graph)
-                if half_rounds is not None else None)
-        return Pipeline(network=Block(native=native.network.native, graph=network_graph), stage=stage, half_stage=half)
+        half, deep = (Block(native=[guided_stage_step(config, rounds)], graph=graph) if rounds is not None else None
+                      for rounds, graph in ((half_rounds, half_graph), (deep_rounds, deep_graph)))
+        return Pipeline(network=Block(native=native.network.native, graph=network_graph), stage=stage,
+                        half_stage=half, deep_stage=deep)
     return Pipeline(network=Block(graph=network_graph), stage=Block(graph=stage_graph) if stage_graph else None,
-                    half_stage=Block(graph=half_graph) if half_graph else None)
+                    half_stage=Block(graph=half_graph) if half_graph else None,
+                    deep_stage=Block(graph=deep_graph) if deep_graph else None)

@@ -99,7 +99,7 @@ def find_topics(types: dict[str, str], asked: dict[str, str | None]) -> Topics:
 class LocalBackend:
     """The local runtime (dbstereo/runtime/executor.py), one pair at a time (it uses the cores)."""
 
-    def __init__(self, model: str) -> None:
+    def __init__(self, model: str, quality: str | None = None) -> None:
         from ..runtime.executor import OnnxStereo
 
         folder = Path(model)
@@ -108,12 +108,17 @@ class LocalBackend:
         if not (folder / "model.json").exists():
             raise BagError(f"no model folder {model!r} (a folder with model.json, or a name in the model store)")
         self.runtime = OnnxStereo(folder)
+        try:
+            self.runtime.profile(quality)
+        except ValueError as e:
+            raise BagError(str(e)) from None
+        self.quality = quality
         self.max_disparity = float(self.runtime.manifest.max_disparity)
         self.name = f"{self.runtime.manifest.name} {self.runtime.manifest.version} (local)"
         self._pool = ThreadPoolExecutor(1)
 
     def submit(self, left: np.ndarray, right: np.ndarray) -> Future:
-        return self._pool.submit(self.runtime.predict_all, left, right)
+        return self._pool.submit(self.runtime.predict_all, left, right, self.quality)
 
     def close(self) -> None:
         self._pool.shutdown()
@@ -122,12 +127,12 @@ class LocalBackend:
 class RemoteBackend:
     """A running service (client.py's StereoClient), ``jobs`` requests in flight."""
 
-    def __init__(self, url: str, model: str | None, jobs: int, timeout: float) -> None:
+    def __init__(self, url: str, model: str | None, jobs: int, timeout: float, quality: str | None = None) -> None:
         import httpx
 
         from ..client import StereoClient
 
-        self.client = StereoClient(url, timeout=timeout)
+        self.client = StereoClient(url, timeout=timeout, quality=quality)
         self.model, self.jobs = model, jobs
         # The model's range from the catalogue, for DisparityImage.max_disparity (0 if unlisted).
         try:
@@ -228,8 +233,8 @@ def convert(args: argparse.Namespace) -> Summary:
             raise BagError(f"no left frame has a right frame within {args.slop_ms:g} ms ({len(stamps['left'])} left, "
                            f"{len(stamps['right'])} right frames): raise --slop-ms?")
 
-        backend = RemoteBackend(args.url, args.model, args.jobs, args.timeout) if args.url else LocalBackend(
-            args.model or "dbstereo-tiny")
+        backend = (RemoteBackend(args.url, args.model, args.jobs, args.timeout, args.quality) if args.url
+                   else LocalBackend(args.model or "dbstereo-tiny", args.quality))
         from ..remote_infer import Progress
 
         progress = Progress(total)
@@ -357,6 +362,8 @@ def add_parser(sub) -> None:
     q.add_argument("--url", help="a running service (default: the local runtime)")
     q.add_argument("--model", help="model name (in the model store or at the server) or folder; default: the "
                                    "server's default, locally dbstereo-tiny")
+    q.add_argument("--quality", choices=("fast", "balanced", "best"),
+                   help="quality profile (runtime/profiles.py); default balanced, or the service's default with --url")
     q.add_argument("--jobs", type=int, default=4, help="requests in flight to --url (default 4)")
     q.add_argument("--timeout", type=float, default=60.0, help="seconds per request to --url")
     q.add_argument("--confidence", action="store_true", help="also write /dbstereo/confidence (32FC1, 0-1)")

@@ -4,7 +4,9 @@
 The order is the same on every provider: the ``network`` block on the pair; where the manifest
 has a wide-range pass, the network again at half resolution (refined first where ``refine_half``,
 by the ``half_stage`` block where the pipeline has one, else the stage), merged into the full
-answer (wide_range.py); then the ``stage`` block once, on the merged map. Only the
+answer (wide_range.py); then the ``stage`` block once, on the merged map. A quality profile
+(profiles.py) may run the network on views downsampled 2x, leave the wide-range pass out or gate
+it, and refine with another stage block (or none); ``balanced`` is the order above. Only the
 implementation of each block depends on the provider (``choose``): native steps on the CPU
 provider, where graphs of elementwise full-resolution work are bound by memory traffic, graphs
 on GPU providers, where they are cheap. Both compute the same function (tests/test_pipeline.py
@@ -13,6 +15,7 @@ holds them together on the real rig's and Middlebury's pairs).
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,9 +23,10 @@ import numpy as np
 from ..manifest import Manifest
 from . import registry
 from .pipeline import BLOCK_OUTPUTS, Block, Pipeline, Step
+from .profiles import DEFAULT_QUALITY, Profile
 from .sessions import batch_splits, check_io, make_session, run_feeds, verify_files
 from .views import pad_to, padded_size, prepare_views
-from .wide_range import WideRange, downsample_views, merge
+from .wide_range import WideRange, downsample_views, merge, upsample
 
 CPU = "CPUExecutionProvider"
 
@@ -123,6 +127,24 @@ class StereoRuntime:
         self.wide_range = (WideRange.from_manifest(manifest.wide_range)
                            if wide_range and manifest.wide_range is not None else None)
         self.last_half_pass = False  # whether the last run ran the wide-range pass (its gate)
+        self.profiles = manifest.resolved_profiles()
+
+    def profile(self, quality: str | None) -> Profile:
+        """The profile a quality names (None: balanced); ValueError names the ones offered."""
+        name = quality or DEFAULT_QUALITY
+        if name not in self.profiles:
+            raise ValueError(f"model {self.manifest.name!r} offers quality {sorted(self.profiles)}, not {name!r}")
+        return self.profiles[name]
+
+    def wide_range_for(self, profile: Profile) -> WideRange | None:
+        """The wide-range pass a profile runs: the manifest's, the manifest's with the default
+        gate, or none (also none where the caller turned the pass off)."""
+        if self.wide_range is None or profile.wide_range == "off":
+            return None
+        if profile.wide_range == "gated" and self.wide_range.gate_px is None:
+            gated = WideRange.for_max_disparity(self.manifest.max_disparity, gated=True)
+            return replace(self.wide_range, gate_px=gated.gate_px, gate_share=gated.gate_share)
+        return self.wide_range
 
     @property
     def implementation(self) -> str:
@@ -155,36 +177,65 @@ class StereoRuntime:
             return disp
         return self.block(block, {"disparity": disp, "left": left, "right": right}, run_options, split)["disparity"]
 
-    def run(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool | None = None) -> list[np.ndarray]:
-        """(B, 3, H, W) float32 padded views -> [disparity, confidence?], each (B, H, W) float32:
-        the network, the wide-range pass merged in where the manifest has one and its gate lets
-        it run (``last_half_pass`` says whether it did), then the stage."""
+    def run(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool | None = None,
+            quality: str | None = None) -> list[np.ndarray]:
+        """(B, 3, H, W) float32 padded views -> [disparity, confidence?], each (B, H, W) float32,
+        as the quality's profile runs them (``balanced``: the network, the wide-range pass merged
+        in where the manifest has one and its gate lets it run (``last_half_pass`` says whether
+        it did), then the stage)."""
+        profile = self.profile(quality)
         split = batch_splits(self.providers) if split is None else split
+        if profile.network_resolution == "half":
+            self.last_half_pass = False
+            return self._run_half(left, right, profile, run_options, split)
         outs = self.network(left, right, run_options, split)
-        wide = self.wide_range
+        wide = self.wide_range_for(profile)
         self.last_half_pass = wide is not None and wide.wanted(outs[0])
         if wide is not None and self.last_half_pass:
-            h, w = left.shape[2] // 2, left.shape[3] // 2
-            ph, pw = padded_size(h, w, self.manifest.divisor)
-            small = [np.stack([pad_to(v, ph, pw) for v in downsample_views(views)]) for views in (left, right)]
+            small = half_views(left, right, self.manifest.divisor)
             half = self.network(small[0], small[1], run_options, split)
             if wide.refine_half:
                 half[0] = self.refine(half[0], small[0], small[1], run_options, split, block="half_stage")
+            h, w = left.shape[2] // 2, left.shape[3] // 2
             outs = merge(outs, [o[:, :h, :w] for o in half], wide)
-        outs[0] = self.refine(outs[0], left, right, run_options, split)
+        if profile.stage is not None:
+            outs[0] = self.refine(outs[0], left, right, run_options, split, block=profile.stage)
         return outs
+
+    def _run_half(self, left: np.ndarray, right: np.ndarray, profile: Profile, run_options, split: bool
+                  ) -> list[np.ndarray]:
+        """The network on views downsampled 2x, refined at that resolution or after the answer is
+        upsampled to the views' (disparity scaled by 2)."""
+        small = half_views(left, right, self.manifest.divisor)
+        outs = self.network(small[0], small[1], run_options, split)
+        if profile.stage is not None and profile.stage_resolution == "network":
+            outs[0] = self.refine(outs[0], small[0], small[1], run_options, split, block=profile.stage)
+        height, width = left.shape[2:]
+        h, w = height // 2, width // 2
+        outs = [upsample(np.ascontiguousarray(o[:, :h, :w]), height, width) for o in outs]
+        outs[0] *= np.float32(width / w)
+        if profile.stage is not None and profile.stage_resolution == "full":
+            outs[0] = self.refine(outs[0], left, right, run_options, split, block=profile.stage)
+        return outs
+
+
+def half_views(left: np.ndarray, right: np.ndarray, divisor: int) -> list[np.ndarray]:
+    """(B, 3, H, W) padded views (even H, W) -> the same downsampled 2x, padded to the divisor."""
+    ph, pw = padded_size(left.shape[2] // 2, left.shape[3] // 2, divisor)
+    return [np.stack([pad_to(v, ph, pw) for v in downsample_views(views)]) for views in (left, right)]
 
 
 class OnnxStereo(StereoRuntime):
     """A model directory ready to predict one pair at a time."""
 
-    def predict(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    def predict(self, left: np.ndarray, right: np.ndarray, quality: str | None = None) -> np.ndarray:
         """left, right: (H, W[, C]) images -> (H, W) float32 disparity in pixels."""
-        return self.predict_all(left, right)[0]
+        return self.predict_all(left, right, quality)[0]
 
-    def predict_all(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    def predict_all(self, left: np.ndarray, right: np.ndarray, quality: str | None = None
+                    ) -> tuple[np.ndarray, np.ndarray | None]:
         """(disparity, confidence or None), each (H, W) float32."""
         lt, rt, (h, w) = prepare_views(left, right, self.manifest.divisor, self.manifest.value_range)
-        outs = self.run(lt[None], rt[None])
+        outs = self.run(lt[None], rt[None], quality=quality)
         disp = outs[0][0, :h, :w]
         return disp, (outs[1][0, :h, :w] if len(outs) > 1 else None)

@@ -21,9 +21,10 @@ Implementation = Literal["native", "graph"]
 
 # What each block takes from the pipeline's values and gives back (confidence only where the
 # model has one).
-BLOCK_INPUTS = {"network": ("left", "right"), "stage": ("disparity", "left", "right"),
-                "half_stage": ("disparity", "left", "right")}
-BLOCK_OUTPUTS = {"network": ("disparity", "confidence"), "stage": ("disparity",), "half_stage": ("disparity",)}
+_STAGE_IO = ("disparity", "left", "right")
+BLOCK_INPUTS = {"network": ("left", "right"), "stage": _STAGE_IO, "half_stage": _STAGE_IO, "deep_stage": _STAGE_IO}
+BLOCK_OUTPUTS = {"network": ("disparity", "confidence"), "stage": ("disparity",), "half_stage": ("disparity",),
+                 "deep_stage": ("disparity",)}
 BLOCKS = tuple(BLOCK_INPUTS)
 
 
@@ -71,13 +72,17 @@ class Pipeline(BaseModel):
     of ``stage`` (wide_range.py): the same stage with fewer propagation rounds. Two rounds there
     let a near tie at half resolution flip a whole patch that the merge hands to the full
     stage, which spreads it (on the rig's pairs, float rounding alone moved up to 0.68 % of the
-    pixels by more than 0.5 px; one round, 0.23 %, and the rig's corners no worse)."""
+    pixels by more than 0.5 px; one round, 0.23 %, and the rig's corners no worse).
+    ``deep_stage``, where present, is the same stage with more rounds, for the ``best`` profile
+    (profiles.py): better on every validation set, but its native and graph implementations
+    part on more near ties than the default's."""
 
     model_config = ConfigDict(extra="forbid")
 
     network: Block
     stage: Block | None = None
     half_stage: Block | None = None
+    deep_stage: Block | None = None
 
     def blocks(self) -> dict[str, Block]:
         """The blocks present, by name, in the order they are planned."""
@@ -85,8 +90,9 @@ class Pipeline(BaseModel):
 
     @model_validator(mode="after")
     def _wired(self) -> Pipeline:
-        if self.half_stage is not None and self.stage is None:
-            raise ValueError("a half_stage needs a stage")
+        for extra in ("half_stage", "deep_stage"):
+            if getattr(self, extra) is not None and self.stage is None:
+                raise ValueError(f"a {extra} needs a stage")
         for block_name in BLOCKS:
             block = getattr(self, block_name)
             if block is None:
@@ -187,7 +193,7 @@ def guided_stage_params(config: dict[str, Any]) -> dict[str, Any]:
 
 
 def guided_stage_step(config: dict[str, Any], rounds: int | None = None) -> Step:
-    """The native guided stage; ``rounds`` other than the config's for a half_stage."""
+    """The native guided stage; ``rounds`` other than the config's for a half_stage or deep_stage."""
     params = guided_stage_params(config)
     if rounds is not None:
         params["rounds"] = int(rounds)

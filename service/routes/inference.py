@@ -62,6 +62,9 @@ RigField = Annotated[str | None, Form(description="A rig loaded at startup (GET 
                                                   "rectified with its calibration; answers in the rectified left frame")]
 CalibrationField = Annotated[str | None, Form(description="A rig's calibration, inline (JSON: image_size, left/right "
                                                           "K and D, R, T, units); as rig, without a name")]
+QualityField = Annotated[Literal["fast", "balanced", "best"] | None,
+                         Form(description="Quality profile (GET /v1/models lists each model's, with its measured time "
+                                          "and accuracy); default DBSTEREO_DEFAULT_QUALITY, balanced")]
 TimeoutHeader = Annotated[str | None, Header(alias="X-Request-Timeout-Ms",
                                              description="Shortens the request deadline (milliseconds)")]
 
@@ -116,7 +119,8 @@ def maps_of(result: InferenceResult, min_confidence: float | None) -> Maps:
 def response_headers(result: InferenceResult, encode_s: float, extra: dict[str, str]) -> dict[str, str]:
     timings = {**result.timings, "encode": encode_s, "total": time.perf_counter() - result.started}
     return {"Server-Timing": ", ".join(f"{k};dur={v * 1000:.1f}" for k, v in timings.items()),
-            "X-Model-Name": result.model.name, "X-Model-Version": result.model.manifest.version, **extra}
+            "X-Model-Name": result.model.name, "X-Model-Version": result.model.manifest.version,
+            "X-Quality": result.quality, **extra}
 
 
 T = TypeVar("T")
@@ -150,10 +154,11 @@ async def disparity(request: Request, engine: EngineDep, settings: SettingsDep, 
                     model: ModelField = None, format: FormatField = None, max_side: MaxSideField = None,
                     scale: ScaleField = None, min_confidence: MinConfidenceField = None,
                     color_min: ColorMinField = None, color_max: ColorMaxField = None, rig: RigField = None,
-                    calibration: CalibrationField = None, timeout_ms: TimeoutHeader = None) -> Response:
+                    calibration: CalibrationField = None, quality: QualityField = None,
+                    timeout_ms: TimeoutHeader = None) -> Response:
     cal, cal_headers = await calibration_of(request, engine, rig, calibration)
     pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None,
-                       calibration=cal)
+                       calibration=cal, quality=quality)
     return await serve_pair(request, pair, format, disparity_table(color_min, color_max), engine, settings,
                             min_confidence, extra_headers=cal_headers)
 
@@ -186,7 +191,8 @@ async def depth(request: Request, engine: EngineDep, settings: SettingsDep, left
                 fx: FxField = None, baseline: BaselineField = None, doffs: DoffsField = 0.0,
                 model: ModelField = None, format: DepthFormatField = None, max_side: MaxSideField = None,
                 scale: ScaleField = None, min_confidence: MinConfidenceField = None, rig: RigField = None,
-                calibration: CalibrationField = None, timeout_ms: TimeoutHeader = None) -> Response:
+                calibration: CalibrationField = None, quality: QualityField = None,
+                timeout_ms: TimeoutHeader = None) -> Response:
     cal, cal_headers = await calibration_of(request, engine, rig, calibration)
     if cal is not None:
         if fx is not None or baseline is not None:
@@ -199,7 +205,7 @@ async def depth(request: Request, engine: EngineDep, settings: SettingsDep, left
         raise Problem("missing-field", f"give fx and baseline, or a rig or calibration (missing: {', '.join(missing)})")
     check_depth_parameters(fx, baseline, doffs, settings.min_depth_disparity)
     pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None,
-                       calibration=cal)
+                       calibration=cal, quality=quality)
     min_disp = settings.min_depth_disparity
     f, b, o = fx, baseline, doffs
     table = depth_table(lambda d: depth_from_disparity(d, f, b, o, min_disp))
@@ -243,7 +249,8 @@ async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep,
                      stride: Annotated[int, Form(ge=1, le=64, description="Keep every stride-th row and column")] = 1,
                      model: ModelField = None, max_side: MaxSideField = None, scale: ScaleField = None,
                      min_confidence: MinConfidenceField = None, rig: RigField = None,
-                     calibration: CalibrationField = None, timeout_ms: TimeoutHeader = None) -> Response:
+                     calibration: CalibrationField = None, quality: QualityField = None,
+                     timeout_ms: TimeoutHeader = None) -> Response:
     choose_format(None, request.headers.get("accept"), PLY, "ply")  # 406 before any work if PLY is not acceptable
     cal, cal_headers = await calibration_of(request, engine, rig, calibration)
     if cal is not None:
@@ -270,7 +277,7 @@ async def pointcloud(request: Request, engine: EngineDep, settings: SettingsDep,
                                                f"{limit} (DBSTEREO_MAX_WORK_PIXELS): use stride >= {need}")
 
     pair = PairRequest(left, right, model, max_side, scale, timeout_ms, needs_confidence=min_confidence is not None,
-                       check_size=check_points, keep_left=True, calibration=cal)
+                       check_size=check_points, keep_left=True, calibration=cal, quality=quality)
     result = await infer_pair(request, pair, engine, settings)
     left_image = result.left_image
     assert left_image is not None  # kept by keep_left=True

@@ -17,7 +17,7 @@ oip = APIRouter(tags=["open-inference-protocol"])
 
 @catalog.get("/v1/models", tags=["models"], summary="Loaded models, their providers and model cards")
 async def list_models(engine: EngineDep, settings: SettingsDep) -> dict:
-    return {"default": settings.default_model,
+    return {"default": settings.default_model, "default_quality": settings.default_quality,
             "models": [m.describe() for m in engine.models.values()],
             "unavailable": engine.failures}
 

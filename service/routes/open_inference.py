@@ -12,7 +12,7 @@ from fastapi import APIRouter, Header, Request
 from fastapi.responses import JSONResponse, Response
 
 from ..deps import EngineDep, SettingsDep
-from ..inference import infer_arrays, resolve_model
+from ..inference import infer_arrays, resolve_model, resolve_quality
 from ..oip import HEADER_LENGTH, ProtocolError, TooLarge, parse_request, write_response
 from ..problems import Problem
 from .inference import response_headers
@@ -40,7 +40,9 @@ REQUEST_BODY = {
                                "parameters": {"type": "object",
                                               "properties": {"binary_data": {"type": "boolean"}}}}}},
                            "parameters": {"type": "object",
-                                          "properties": {"binary_data_output": {"type": "boolean"}}}}}},
+                                          "properties": {"binary_data_output": {"type": "boolean"},
+                                                         "quality": {"type": "string",
+                                                                     "enum": ["fast", "balanced", "best"]}}}}}},
         "application/octet-stream": {"schema": {"type": "string", "format": "binary"}},
     },
 }
@@ -75,9 +77,11 @@ async def oip_infer(name: str, request: Request, engine: EngineDep, settings: Se
             body, request.headers.get(HEADER_LENGTH), model.manifest.output_names,
             max_pixels=settings.max_pixels, max_side=settings.max_side_limit,
             max_json_values=settings.max_json_output_values, max_json_bytes=settings.max_oip_json_bytes))
+        quality = resolve_quality(model, settings, req.quality)
         found = engine.rigs.resolve(None, req.calibration)
         cal, cal_headers = found if found is not None else (None, {})
-        result = await infer_arrays(request, req.left, req.right, model, engine, settings, timeout_ms, calibration=cal)
+        result = await infer_arrays(request, req.left, req.right, model, engine, settings, timeout_ms, calibration=cal,
+                                    quality=quality)
     except TooLarge as e:
         request.state.problem = "payload-too-large"
         return error(413, str(e))
@@ -92,6 +96,7 @@ async def oip_infer(name: str, request: Request, engine: EngineDep, settings: Se
     if result.confidence is not None:
         tensors["confidence"] = result.confidence
     content, headers, media = await asyncio.get_running_loop().run_in_executor(
-        engine.codec_pool, lambda: write_response(req, result.model.name, result.model.manifest.version, tensors))
+        engine.codec_pool, lambda: write_response(req, result.model.name, result.model.manifest.version, tensors,
+                                                  result.quality))
     return Response(content, media_type=media,
                     headers={**headers, **response_headers(result, time.perf_counter() - t0, cal_headers)})

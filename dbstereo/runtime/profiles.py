@@ -1,0 +1,88 @@
+"""Quality profiles: named ways to run one model folder's pipeline, so a caller trades accuracy
+for time without another model (``quality=fast|balanced|best`` on every route).
+
+Why here and not in the service: a profile is a property of the pipeline (which blocks run, at
+which resolution), and ``dbstereo evaluate``, the benches and the service must run the same
+function for the same name. Each profile says:
+
+- ``network_resolution``: the network on the working resolution, or on views downsampled 2x
+  (a quarter of the work; its cost volume then reaches twice as far, so no wide-range pass);
+- ``wide_range``: the manifest's pass as it is, its gate (wide_range.py: run only where the full
+  pass shows near evidence), or off;
+- ``stage`` / ``stage_resolution``: which stage block refines (``stage``; ``half_stage``, one
+  propagation round; ``deep_stage``, more rounds; or none), at the working resolution or at the
+  network's.
+
+``balanced`` is the folder's pipeline exactly as it ran before profiles existed, so a request
+without ``quality`` gets the answer it always got. Torch-free: the service validates manifests
+with these classes.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Literal
+
+from pydantic import BaseModel, ConfigDict
+
+from .pipeline import Pipeline
+
+QUALITIES = ("fast", "balanced", "best")
+DEFAULT_QUALITY = "balanced"
+StageBlock = Literal["stage", "half_stage", "deep_stage"]
+
+
+class Profile(BaseModel):
+    """How one quality runs the folder's blocks, and what it measured (``metrics``: accuracy by
+    evaluation key, as the manifest's own ``metrics``; ``latency``: bench.profiles)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    description: str
+    network_resolution: Literal["full", "half"] = "full"
+    wide_range: Literal["manifest", "gated", "off"] = "manifest"
+    stage: StageBlock | None = "stage"
+    stage_resolution: Literal["full", "network"] = "full"
+    metrics: dict[str, Any] = {}
+    latency: dict[str, Any] = {}
+
+    def check(self, name: str, pipeline: Pipeline) -> None:
+        """The blocks this profile names exist in the pipeline: refused at load, not per request."""
+        if self.stage is not None and getattr(pipeline, self.stage) is None:
+            raise ValueError(f"profile {name!r} refines with {self.stage!r}, which the pipeline has no block for")
+
+
+def standard_profiles(pipeline: Pipeline) -> dict[str, Profile]:
+    """The profiles a folder offers where its manifest lists none (folders written before
+    profiles), and the ones ``dbstereo export`` writes:
+
+    - ``fast``: the network and the stage on views downsampled 2x, the answer upsampled
+      (``python -m bench.profiles``: at 640x480 about a quarter of ``balanced``'s time; with the
+      stage at full resolution instead, 1.6x fast's time for no better bad-2 on Aloe);
+    - ``balanced``: the pipeline as it always ran;
+    - ``best``: ``balanced`` with the ``deep_stage`` block (more propagation rounds), where the
+      folder has one.
+    """
+    stage: StageBlock | None = "stage" if pipeline.stage is not None else None
+    profiles = {
+        "fast": Profile(description="network and stage at half the working resolution, no wide-range pass; "
+                                    "upsampled to the request's size", network_resolution="half",
+                        wide_range="off", stage=stage, stage_resolution="network"),
+        "balanced": Profile(description="the default: network and stage at the working resolution, with the "
+                                        "manifest's wide-range pass", stage=stage),
+    }
+    if pipeline.deep_stage is not None:
+        profiles["best"] = Profile(description="balanced, with more propagation rounds in the full-resolution "
+                                               "stage", stage="deep_stage")
+    return profiles
+
+
+def profiles_for(pipeline: Pipeline, previous: dict[str, Profile] | None = None) -> dict[str, Profile]:
+    """The standard profiles of a (re-)exported pipeline, each keeping what ``previous`` measured
+    where its definition is unchanged (a re-export of the same weights and blocks)."""
+    out = standard_profiles(pipeline)
+    for name, profile in out.items():
+        old = (previous or {}).get(name)
+        if old is not None and old.model_dump(exclude={"metrics", "latency"}) == profile.model_dump(
+                exclude={"metrics", "latency"}):
+            out[name] = profile.model_copy(update={"metrics": old.metrics, "latency": old.latency})
+    return out
