@@ -1284,6 +1284,7 @@ components:
           enum:
           - /problems/bad-request
           - /problems/invalid-image
+          - /problems/invalid-frame
           - /problems/unauthorized
           - /problems/forbidden
           - /problems/not-found

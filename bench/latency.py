@@ -81,7 +81,7 @@ def through_service(store: Path, name: str, left: np.ndarray, right: np.ndarray,
 
 def service_policies(store: Path, name: str, left: np.ndarray, right: np.ndarray, threads: int, repeats: int,
                      ) -> dict[str, float]:
-    """Median ms per request through two live apps with the service's default settings (warm-up
+    """Median ms per request (and Server-Timing ``infer``) through two live apps with the service's default settings (warm-up
     480x640), alternating request by request: the arena policy as shipped (a size that comes
     back is adopted: arena_policy.py) against ``DBSTEREO_ARENA_ADOPT_AFTER=0`` (every run
     larger than the warm-up gives its memory back and the next one allocates it again). The
@@ -107,13 +107,18 @@ def service_policies(store: Path, name: str, left: np.ndarray, right: np.ndarray
                 clients[label] = await stack.enter_async_context(httpx.AsyncClient(
                     transport=httpx.ASGITransport(app=app), base_url="http://bench", timeout=300))
             walls: dict[str, list[float]] = {k: [] for k in configs}
+            infer: dict[str, list[float]] = {k: [] for k in configs}
             for i in range(repeats + 3):
                 for label, client in clients.items():
                     t0 = time.perf_counter()
-                    (await client.post("/v1/disparity", files=files)).raise_for_status()
+                    r = await client.post("/v1/disparity", files=files)
+                    r.raise_for_status()
                     if i >= 3:
                         walls[label].append(time.perf_counter() - t0)
-        return {f"{k}_ms": float(np.median(v) * 1000) for k, v in walls.items()}
+                        parts = dict(item.strip().split(";dur=") for item in r.headers["server-timing"].split(","))
+                        infer[label].append(float(parts["infer"]))
+        return {**{f"{k}_ms": float(np.median(v) * 1000) for k, v in walls.items()},
+                **{f"{k}_infer_ms": float(np.median(v)) for k, v in infer.items()}}
 
     return asyncio.run(run())
 

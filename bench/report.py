@@ -239,8 +239,10 @@ def sizes_section() -> list[str]:
            "the memory back after every run larger than the warm-up (`DBSTEREO_ARENA_ADOPT_AFTER=0`), requests "
            "alternating between the two:", "",
            "| size | SGBM ms (ms/MP) | " + " | ".join(f"{m} ms (ms/MP, x SGBM)" for m in models)
-           + " | service, adopting ms | service, giving back ms |",
-           "| --- | --- | " + " | ".join("---" for _ in models) + " | --- | --- |"]
+           + " | service, adopting ms | service infer ms (ms/MP, x its 640x480 rate) | service, giving back ms |",
+           "| --- | --- | " + " | ".join("---" for _ in models) + " | --- | --- | --- |"]
+    base = next((r["service"]["adopting_infer_ms"] / r["megapixels"] for r in d["results"]
+                 if r["size"] == [480, 640] and "adopting_infer_ms" in r["service"]), None)
     for r in d["results"]:
         h, w = r["size"]
         mp = r["megapixels"]
@@ -248,8 +250,60 @@ def sizes_section() -> list[str]:
         cells = " | ".join(f"{up(r[m]['median_ms'], 1)} ({up(r[m]['median_ms'] / mp, 0)}, {up(r[m]['ratio_to_sgbm'], 2)})"
                            for m in models)
         sv = r["service"]
+        infer = sv.get("adopting_infer_ms")
+        rate = "-" if infer is None else (f"{up(infer, 1)} ({up(infer / mp, 0)}"
+                                          + (f", {up(infer / mp / base, 2)}x" if base else "") + ")")
         out.append(f"| {w}x{h} | {down(sg, 1)} ({down(sg / mp, 0)}) | {cells} | {up(sv['adopting_ms'], 1)} | "
-                   f"{up(sv['always_giving_back_ms'], 1)} |")
+                   f"{rate} | {up(sv['always_giving_back_ms'], 1)} |")
+    return out + [""]
+
+
+def _profile_metrics(man: Manifest, quality: str) -> dict:
+    """A profile's accuracy entries: balanced's are the card's own."""
+    return man.metrics if quality == "balanced" else man.profiles[quality].metrics if man.profiles else {}
+
+
+def _entry(metrics: dict, prefix: str, field: str) -> dict | None:
+    return next((r for k, r in metrics.items() if k.startswith(prefix) and field in r), None)
+
+
+def profiles_section() -> list[str]:
+    """Each model's quality profiles (dbstereo/runtime/profiles.py): how each runs, its time at two
+    sizes beside SGBM 3-way with 192 disparities (``python -m bench.profiles --card``), and its
+    accuracy and stability on every real set (``dbstereo evaluate --quality Q --card``)."""
+    cards = [m for m in (Manifest.read(p) for p in sorted((ROOT / "model_store").glob("*/model.json"))) if m.profiles]
+    if not cards:
+        return []
+    out = ["### Quality profiles", "",
+           "`quality=fast|balanced|best` on every route (GET /v1/models lists each model's). Time: "
+           "`python -m bench.profiles` (raw through the runtime, and Server-Timing `infer` through the service with "
+           "default settings), each size one interleaved run beside OpenCV SGBM 3-way with 192 disparities. "
+           "Accuracy: each profile's `dbstereo evaluate --quality Q` card commands (listed in `model.json`); Aloe's "
+           "SGBM is SGBM-192, holes filled; the rig's SGBM has its range set from the corners.", "",
+           "| model | profile | how it runs | 640x480 ms (x SGBM-192) | 1280x720 ms (x SGBM-192) | Aloe bad-2 % "
+           "(SGBM-192) | rig median px / > 3 px % | flicker textured % Aloe / rig | Aloe bad-2 s=0/2/4 % |",
+           "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for man in cards:
+        assert man.profiles is not None
+        for quality, profile in man.profiles.items():
+            metrics = _profile_metrics(man, quality)
+            times = []
+            for size in ("640x480", "1280x720"):
+                t = profile.latency.get("sizes", {}).get(size)
+                times.append(f"{up(t['service_infer_ms'], 1)} ({up(t['service_infer_over_sgbm_192'], 2)})"
+                             if t else "-")
+            aloe = next((r for k, r in metrics.items() if k.startswith("middlebury") and k.endswith("(sgbm-192)")
+                         and "model" in r), None)
+            rig = _entry(metrics, "rig-corners", "model_corners")
+            flick = [_entry(metrics, f"stability:{name}", "frames") for name in ("middlebury", "rig")]
+            noise = (flick[0] or {}).get("model", {}).get("noise_bad2", {})
+            out.append(
+                f"| {man.name} {man.version} | {quality} | {profile.description} | {times[0]} | {times[1]} | "
+                + (f"{up(aloe['model']['bad2'], 2)} ({down(aloe['sgbm_filled']['bad2'], 2)})" if aloe else "-") + " | "
+                + (f"{up(rig['model_corners']['median_px'], 3)} / {up(rig['model_corners']['over3_percent'], 1)}"
+                   if rig else "-") + " | "
+                + " / ".join(up(f['model']['flicker_textured_percent'], 2) if f else "-" for f in flick) + " | "
+                + (" / ".join(up(noise[k], 2) for k in sorted(noise, key=float)) if noise else "-") + " |")
     return out + [""]
 
 
@@ -373,7 +427,7 @@ def render() -> str:
     body = ["# Benchmarks", "", "Measured on the 2-core development machine; every number below is read from the "
             "file the quoted command wrote (`python -m bench.report --write` renders this page), rounded against us: "
             "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
-    body += accuracy_section() + latency_section() + sizes_section() + gate_section()
+    body += accuracy_section() + profiles_section() + latency_section() + sizes_section() + gate_section()
     body += quantization_section() + service_section() + peers_section()
     body += soak_section()
     body += deploy_section()

@@ -19,7 +19,7 @@ from __future__ import annotations
 import asyncio
 import io
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -171,11 +171,13 @@ class _Calls:
 class _Policy:
     """Retry and deadline rules shared by both clients."""
 
-    def __init__(self, timeout: float, retries: int, max_retry_wait: float) -> None:
+    def __init__(self, timeout: float, retries: int, max_retry_wait: float, api_key: str | None = None) -> None:
         self.timeout, self.retries, self.max_retry_wait = timeout, retries, max_retry_wait
+        self.api_key = api_key
 
     def headers(self) -> dict[str, str]:
-        return {"X-Request-Timeout-Ms": str(int(self.timeout * 1000)), "Accept": "*/*"}
+        return {"X-Request-Timeout-Ms": str(int(self.timeout * 1000)), "Accept": "*/*",
+                **({"X-API-Key": self.api_key} if self.api_key else {})}
 
     def settle(self, call: Call, response: httpx.Response | None, error: Exception | None, attempt: int
                ) -> tuple[bool, Any, float]:
@@ -210,10 +212,11 @@ class StereoClient:
 
     def __init__(self, url: str = "http://127.0.0.1:8000", *, model: str | None = None, timeout: float = 30.0,
                  retries: int = 3, max_retry_wait: float = 10.0, rig: str | None = None, calibration: Any = None,
-                 quality: str | None = None) -> None:
-        self._policy = _Policy(timeout, retries, max_retry_wait)
+                 quality: str | None = None, api_key: str | None = None) -> None:
+        self._policy = _Policy(timeout, retries, max_retry_wait, api_key)
         self._calls = _Calls(model, rig, calibration, quality)
         self._http = httpx.Client(base_url=url, timeout=timeout + 5.0, headers=self._policy.headers())
+        self._url = url
 
     def _send(self, call: Call) -> Any:
         for attempt in range(self._policy.retries + 1):
@@ -255,6 +258,28 @@ class StereoClient:
         ``left``, ``right`` (the rectified images), ``Q``, ``P1``, ``P2``."""
         return self._send(self._calls.rectify(left, right, **fields))
 
+    def stream(self, frames: Iterable[tuple[Image, Image]], model: str | None = None, *, in_flight: int = 2,
+               prior: bool = True, **settings: Any) -> Iterator[tuple[np.ndarray, np.ndarray | None]]:
+        """Pairs through one ``/v1/stream`` session (stream_client.py): ``(disparity,
+        confidence)`` per frame, in order, float32 H x W with NaN where invalid; ``in_flight``
+        frames are sent ahead of the answers (the server then never drops one). ``settings``:
+        the session's (``quality``, ``min_confidence``, ``rig``, ``calibration``); ``prior``:
+        the temporal prior (dbstereo/runtime/temporal.py). A close that asks the client to
+        reconnect (a drain, a restart) reconnects and sends again what was not answered."""
+        from .stream_client import stream_frames
+
+        opening = {"model": model or self._calls.model, "quality": settings.pop("quality", self._calls.quality),
+                   "prior": prior, **settings}
+        if opening.get("calibration") is not None:
+            opening["calibration"] = calibration_text(opening["calibration"])
+        elif "rig" not in settings and self._calls.rig is not None:
+            opening["rig"] = self._calls.rig
+        elif "rig" not in settings and self._calls.calibration is not None:
+            opening["calibration"] = self._calls.calibration
+        yield from stream_frames(self._url, frames, opening, in_flight=in_flight, retries=self._policy.retries,
+                                 headers={k: v for k, v in self._policy.headers().items() if k == "X-API-Key"},
+                                 timeout=self._policy.timeout)
+
     def close(self) -> None:
         self._http.close()
 
@@ -270,8 +295,8 @@ class AsyncStereoClient:
 
     def __init__(self, url: str = "http://127.0.0.1:8000", *, model: str | None = None, timeout: float = 30.0,
                  retries: int = 3, max_retry_wait: float = 10.0, rig: str | None = None, calibration: Any = None,
-                 quality: str | None = None) -> None:
-        self._policy = _Policy(timeout, retries, max_retry_wait)
+                 quality: str | None = None, api_key: str | None = None) -> None:
+        self._policy = _Policy(timeout, retries, max_retry_wait, api_key)
         self._calls = _Calls(model, rig, calibration, quality)
         self._http = httpx.AsyncClient(base_url=url, timeout=timeout + 5.0, headers=self._policy.headers())
 

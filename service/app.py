@@ -21,7 +21,7 @@ from .engine import Engine
 from .guard import RequestGuard, UploadBudget
 from .metrics import Metrics
 from .problems import PROBLEMS, Problem, problem_handler, problem_type
-from .routes import docs, health, inference, meta, models, open_inference, page, rigs
+from .routes import docs, health, inference, meta, models, open_inference, page, rigs, stream
 from .settings import Settings
 
 log = logging.getLogger("dbstereo.service")
@@ -57,8 +57,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                        body_timeout_s=settings.body_timeout_s, upload_budget=UploadBudget(settings.max_upload_bytes),
                        retry_after_s=settings.retry_after_s, keyring=keyring)
     _install_error_handlers(app)
-    for router in (inference.router, rigs.router, models.catalog, health.router, models.oip, open_inference.router, meta.router,
-                   docs.router, page.router):
+    for router in (inference.router, stream.router, rigs.router, models.catalog, health.router, models.oip,
+                   open_inference.router, meta.router, docs.router, page.router):
         app.include_router(router)
     _add_problem_schema(app)
     return app

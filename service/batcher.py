@@ -1,6 +1,6 @@
 """Micro-batching policy, one batcher per model.
 
-Requests queue by padded shape and quality profile (a batch runs one profile). When the engine
+Requests queue by padded shape and run variant (a batch runs one profile, one way). When the engine
 has a free slot the batcher takes the queue whose oldest request waited longest, with every
 queued request of that queue up to
 ``max_batch`` pairs and ``max_batch_pixels``: on an idle engine that is at once; while another
@@ -50,7 +50,9 @@ class Job:
     infer_seconds: float = 0.0
     batch: list[Job] | None = None  # set when the job's batch starts
     control: Any = None  # that batch's run control (``terminate`` stops it)
-    quality: str | None = None  # the profile it runs (runtime/profiles.py); None: the model's default
+    # How it runs (model_store.Variant: the quality profile, the wide-range pass), opaque here:
+    # jobs batch only with jobs of the same variant. None: the model's default.
+    variant: Any = None
 
     @property
     def abandoned(self) -> bool:
@@ -63,15 +65,15 @@ class Job:
 
     @property
     def key(self) -> QueueKey:
-        """The queue it waits in: jobs batch together only with the same shape and profile."""
-        return self.shape, self.quality
+        """The queue it waits in: jobs batch together only with the same shape and variant."""
+        return self.shape, self.variant
 
 
-# (left, right, control, quality) -> disparity; ``control`` is what ``new_control`` made for the
+# (left, right, control, variant) -> disparity; ``control`` is what ``new_control`` made for the
 # batch (an onnxruntime RunOptions in the engine): setting ``control.terminate = True`` stops the
-# run; ``quality`` is the batch's profile.
-RunBatch = Callable[[np.ndarray, np.ndarray, Any, str | None], np.ndarray]
-QueueKey = tuple[tuple[int, int], str | None]
+# run; ``variant`` is the batch's jobs' (Job.variant).
+RunBatch = Callable[[np.ndarray, np.ndarray, Any, Any], np.ndarray]
+QueueKey = tuple[tuple[int, int], Any]
 
 
 class _Control:
@@ -263,5 +265,5 @@ class MicroBatcher:
         left = np.stack([j.left for j in batch])
         right = np.stack([j.right for j in batch])
         t0 = time.perf_counter()
-        out = self._run_batch(left, right, batch[0].control, batch[0].quality)
+        out = self._run_batch(left, right, batch[0].control, batch[0].variant)
         return out, time.perf_counter() - t0

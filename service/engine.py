@@ -19,7 +19,7 @@ from .arena_policy import ArenaPolicy
 from .batcher import MicroBatcher
 from .cpu import available_cpus
 from .metrics import Metrics
-from .model_store import LoadedModel, load_store
+from .model_store import LoadedModel, Variant, load_store
 from .rigs import Rigs
 from .settings import Settings
 
@@ -46,6 +46,7 @@ class Engine:
         metrics.rectify_cache_bytes.set_function(lambda: self.rigs.cache.nbytes)
         self.draining = False
         self.started = False
+        self.streams: set = set()  # open stream sessions (streams.py); drained with the service
 
     def max_batch(self, model: LoadedModel) -> int:
         """The setting, or where it is unset: 1 where the provider runs each pair of a batch alone
@@ -103,7 +104,7 @@ class Engine:
         first = np.zeros((1, 3, *shapes[0]), np.float32)
         for quality in model.runtime.profiles:
             if quality != DEFAULT_QUALITY:
-                model.run(first, first, quality=quality)
+                model.run(first, first, variant=Variant(quality))
         most = padded_size(*parse_hw(self.settings.arena_adopt_max_shape), d)
         model.arena = ArenaPolicy(max(h * w for h, w in shapes), self.settings.arena_adopt_after, most[0] * most[1])
 
@@ -140,8 +141,11 @@ class Engine:
         return f"default model {name!r} is not warmed up"
 
     def start_draining(self) -> None:
+        """Readiness 503 at once; each stream answers what it received, then closes with 1012."""
         self.draining = True
         self.metrics.ready.set(0)
+        for session in list(self.streams):
+            session.drain.set()
 
     async def stop(self) -> None:
         """After uvicorn's graceful period: nothing may hold the process any longer, so running

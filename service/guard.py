@@ -36,7 +36,7 @@ def needs_multipart(path: str) -> bool:
     return path.startswith("/v1/")
 
 
-_FIXED_ROUTES = {*UPLOAD_PATHS, "/v1/models", "/v1/rigs", "/healthz", "/readyz", "/metrics", "/v2/health/live",
+_FIXED_ROUTES = {*UPLOAD_PATHS, "/v1/stream", "/v1/models", "/v1/rigs", "/healthz", "/readyz", "/metrics", "/v2/health/live",
                  "/v2/health/ready", "/openapi.json", "/docs"}
 
 
@@ -114,6 +114,23 @@ class RequestGuard:
     """Request ids, request and rejection metrics (each rejection counted once, here, by its
     problem type), and the upload limits: body cap, body timeout, global upload budget."""
 
+    async def _websocket(self, scope: Scope, receive: Receive, send: Send) -> None:
+        """A WebSocket (/v1/stream) is admitted by its key as a request is, and holds its key's
+        slot for the whole session; refused, it is closed before the handshake completes (the
+        client sees 403), with the problem type as the reason."""
+        headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        decision = self.keyring.admit(scope["path"], headers)
+        if decision.slug is not None:
+            self.metrics.rejections.labels(decision.slug).inc()
+            log.info("websocket %s refused: %s", scope["path"], decision.slug)
+            await send({"type": "websocket.close", "code": 1008, "reason": decision.slug})
+            return
+        try:
+            await self.app(scope, receive, send)
+        finally:
+            if decision.key is not None:
+                self.keyring.release(decision.key)
+
     def __init__(self, app: ASGIApp, metrics: Metrics, max_body_bytes: int, body_timeout_s: float,
                  upload_budget: UploadBudget, retry_after_s: int, keyring: KeyRing | None = None) -> None:
         self.app, self.metrics, self.max_body = app, metrics, max_body_bytes
@@ -121,6 +138,9 @@ class RequestGuard:
         self.keyring = keyring or KeyRing(None)
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "websocket":
+            await self._websocket(scope, receive, send)
+            return
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return

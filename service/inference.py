@@ -18,7 +18,7 @@ from dbstereo.runtime.profiles import DEFAULT_QUALITY
 
 from .batcher import DeadlineExceeded, Job, MicroBatcher, QueueFull, ShuttingDown
 from .engine import Engine
-from .model_store import LoadedModel
+from .model_store import LoadedModel, Variant
 from .pipeline import (
     Plan,
     Prepared,
@@ -65,6 +65,7 @@ class InferenceResult:
     deadline: float  # time.monotonic() seconds
     left_image: np.ndarray | None = None  # the decoded left view, where the request asked to keep it
     rectification: Rectification | None = None  # the rig's rectified cameras, where the pair was rectified
+    work: tuple[int, int] = (0, 0)  # (h, w) the network saw, before padding
 
 
 def resolve_model(engine: Engine, settings: Settings, name: str | None, needs_confidence: bool) -> LoadedModel:
@@ -145,15 +146,16 @@ async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, mo
     return await run_planned(request, engine, model, plan, deadline, started, rectified, quality)
 
 
-async def run_planned(request: Request, engine: Engine, model: LoadedModel, plan: Plan, deadline: float,
-                      started: float, make_inputs: Callable[[], Prepared], quality: str) -> InferenceResult:
+async def run_planned(request: Request | None, engine: Engine, model: LoadedModel, plan: Plan, deadline: float,
+                      started: float, make_inputs: Callable[[], Prepared], quality: str, wide_range: bool = True
+                      ) -> InferenceResult:
     """Admit by the plan's cost, make the inputs on the codec pool, queue, wait, restore."""
     loop = asyncio.get_running_loop()
     name = model.name
     reservation = engine.admission[name].reserve(plan.pixels)
     try:
         prep = await until(deadline, "decoding", loop.run_in_executor(engine.codec_pool, make_inputs))
-        job = Job(prep.left, prep.right, deadline, loop.create_future(), quality=quality)
+        job = Job(prep.left, prep.right, deadline, loop.create_future(), variant=Variant(quality, wide_range))
         batcher = engine.batchers[name]
         try:
             batcher.submit(job)
@@ -168,7 +170,7 @@ async def run_planned(request: Request, engine: Engine, model: LoadedModel, plan
     timings = {"decode": prep.decode_s, **({"rectify": prep.rectify_s} if prep.rectify_s is not None else {}),
                "queue": (job.started or job.enqueued) - job.enqueued, "infer": job.infer_seconds}
     return InferenceResult(model, disp, conf, timings, quality, started, deadline, prep.left_image,
-                           prep.rectification)
+                           prep.rectification, prep.work)
 
 
 def budget_ms(default_ms: float, header: str | None) -> float:
@@ -193,9 +195,13 @@ async def until(deadline: float, stage: str, work: Awaitable):
         raise Problem("deadline-exceeded", f"the request's deadline passed while {stage}") from None
 
 
-async def await_job(request: Request, batcher: MicroBatcher, job: Job):
-    """The job's result, or 504 at its deadline; a client that hangs up abandons its job."""
+async def await_job(request: Request | None, batcher: MicroBatcher, job: Job):
+    """The job's result, or 504 at its deadline; a client that hangs up abandons its job. Without
+    a request (a stream's frame, streams.py) the session abandons it by cancelling this wait."""
     async def client_gone() -> None:
+        if request is None:
+            await asyncio.Event().wait()
+            return
         while (await request.receive())["type"] != "http.disconnect":
             pass
 
@@ -203,6 +209,9 @@ async def await_job(request: Request, batcher: MicroBatcher, job: Job):
     try:
         done, _ = await asyncio.wait({job.future, watcher}, timeout=max(0.0, job.deadline - time.monotonic()),
                                      return_when=asyncio.FIRST_COMPLETED)
+    except asyncio.CancelledError:
+        batcher.abandon(job)
+        raise
     finally:
         watcher.cancel()
     if job.future in done:

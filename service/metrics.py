@@ -31,5 +31,8 @@ class Metrics:
         self.key_requests = Counter("dbstereo_key_requests_total", "Requests by API key name and status",
                                     ["key", "status"], registry=r)
         self.ready = Gauge("dbstereo_ready", "1 when the service reports ready", registry=r)
+        self.stream_sessions = Gauge("dbstereo_stream_sessions", "Open /v1/stream sessions", registry=r)
+        self.stream_frames = Counter("dbstereo_stream_frames_total", "Stream frames by outcome: received, answered, "
+                                     "dropped (a newer frame won), error", ["outcome"], registry=r)
         self.rectify_cache_bytes = Gauge("dbstereo_rectify_cache_bytes",
                                          "Bytes of rectification maps cached, all calibrations together", registry=r)

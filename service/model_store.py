@@ -17,6 +17,15 @@ from .arena_policy import ArenaPolicy
 log = logging.getLogger("dbstereo.service")
 
 
+@dataclass(frozen=True)
+class Variant:
+    """How one batch runs: its quality profile (runtime/profiles.py; None: balanced) and whether
+    the wide-range pass may run (a stream leaves it out while its last frame had nothing near)."""
+
+    quality: str | None = None
+    wide_range: bool = True
+
+
 @dataclass
 class LoadedModel:
     manifest: Manifest
@@ -38,7 +47,7 @@ class LoadedModel:
         """A requested accelerator is not what runs (onnxruntime falls back to CPU silently)."""
         return self.providers_active[:1] != self.providers_requested[:1]
 
-    def run(self, left: np.ndarray, right: np.ndarray, control: object = None, quality: str | None = None
+    def run(self, left: np.ndarray, right: np.ndarray, control: object = None, variant: Variant | None = None
             ) -> np.ndarray:
         """(B, 3, H, W) float32 pairs -> (B, K, H, W): disparity, then confidence where the model has
         it (K = len(manifest.output_names)). Called from the inference thread.
@@ -48,14 +57,15 @@ class LoadedModel:
         arena afterwards, so one large request does not leave the process gigabytes bigger for
         good, while a camera's own size keeps its memory (arena_policy.py). On the CPU
         provider each pair runs alone (``runtime.sessions.batch_splits``): its answer is the same
-        whatever shares its batch. ``quality``: the profile to run (None: balanced)."""
+        whatever shares its batch. ``variant``: how to run it (None: balanced, as the manifest says)."""
         import onnxruntime as ort
 
         opts = control if isinstance(control, ort.RunOptions) else None
         if self.arena is not None and self.arena.shrink_after(left.shape[0] * left.shape[2] * left.shape[3]):
             opts = opts or ort.RunOptions()
             opts.add_run_config_entry("memory.enable_memory_arena_shrinkage", "cpu:0")
-        return np.stack(self.runtime.run(left, right, opts, quality=quality), axis=1)
+        v = variant or Variant()
+        return np.stack(self.runtime.run(left, right, opts, quality=v.quality, wide_range=v.wide_range), axis=1)
 
     @staticmethod
     def new_run_options() -> object:

@@ -11,6 +11,7 @@ PROBLEM_MEDIA_TYPE = "application/problem+json"
 PROBLEMS: dict[str, tuple[int, str]] = {
     "bad-request": (400, "Malformed HTTP request"),
     "invalid-image": (400, "The image could not be decoded"),
+    "invalid-frame": (400, "The stream message is not a frame (header length, JSON header, images)"),
     "unauthorized": (401, "A valid API key is needed"),
     "forbidden": (403, "This API key may not use this route"),
     "not-found": (404, "No such resource"),

@@ -203,7 +203,7 @@ def server(model_store):
     procs = []
 
     def start(**env_extra):
-        port = free_port()
+        port = int(env_extra.get("DBSTEREO_PORT") or free_port())  # a given port: a restart on the same one
         env = {**os.environ, "DBSTEREO_PORT": str(port), "DBSTEREO_HOST": "127.0.0.1",
                "DBSTEREO_MODEL_STORE": str(model_store), "DBSTEREO_WARMUP_SHAPES": '["64x96"]',
                "DBSTEREO_HEADER_TIMEOUT_S": "1", "DBSTEREO_BODY_TIMEOUT_S": "2", "DBSTEREO_MAX_CONNECTIONS": "8",

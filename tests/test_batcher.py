@@ -24,9 +24,9 @@ class FakeRun:
     def __init__(self, seconds: float = 0.01) -> None:
         self.seconds, self.batches, self.qualities, self.values = seconds, [], [], []
 
-    def __call__(self, left, right, control, quality=None):
+    def __call__(self, left, right, control, variant=None):
         self.batches.append((len(left), left.shape[2:]))
-        self.qualities.append(quality)
+        self.qualities.append(variant)
         self.values.append([float(v) for v in left[:, 0, 0, 0]])
         time.sleep(self.seconds)
         return left.mean(axis=1)
@@ -34,7 +34,7 @@ class FakeRun:
 
 def job(loop, h: int, w: int, value: float, deadline_s: float = 10.0, quality: str | None = None) -> Job:
     x = np.full((3, h, w), value, np.float32)
-    return Job(x, x, time.monotonic() + deadline_s, loop.create_future(), quality=quality)
+    return Job(x, x, time.monotonic() + deadline_s, loop.create_future(), variant=quality)
 
 
 async def run_jobs(run: FakeRun, jobs_spec, **kw):
@@ -65,7 +65,7 @@ async def test_same_shapes_share_batches_up_to_max_batch_and_answers_go_to_their
 
 
 @pytest.mark.anyio
-async def test_profiles_never_share_a_batch_and_each_batch_runs_its_own():
+async def test_variants_never_share_a_batch_and_each_batch_runs_its_own():
     run = FakeRun(seconds=0.05)
     specs = [(8, 8, float(i), 10.0, ("fast", None, "best")[i % 3]) for i in range(9)]
     jobs, results, _ = await run_jobs(run, specs)

@@ -91,7 +91,7 @@ async def test_a_running_batch_that_nobody_waits_for_is_stopped():
     started = asyncio.Event()
     loop = asyncio.get_running_loop()
 
-    def run(left, right, control, quality=None):
+    def run(left, right, control, variant=None):
         loop.call_soon_threadsafe(started.set)
         t_end = time.monotonic() + 10
         while not control.terminate:

@@ -178,18 +178,18 @@ class StereoRuntime:
         return self.block(block, {"disparity": disp, "left": left, "right": right}, run_options, split)["disparity"]
 
     def run(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool | None = None,
-            quality: str | None = None) -> list[np.ndarray]:
+            quality: str | None = None, wide_range: bool = True) -> list[np.ndarray]:
         """(B, 3, H, W) float32 padded views -> [disparity, confidence?], each (B, H, W) float32,
         as the quality's profile runs them (``balanced``: the network, the wide-range pass merged
         in where the manifest has one and its gate lets it run (``last_half_pass`` says whether
-        it did), then the stage)."""
+        it did), then the stage). ``wide_range`` False leaves the pass out of this run."""
         profile = self.profile(quality)
         split = batch_splits(self.providers) if split is None else split
         if profile.network_resolution == "half":
             self.last_half_pass = False
             return self._run_half(left, right, profile, run_options, split)
         outs = self.network(left, right, run_options, split)
-        wide = self.wide_range_for(profile)
+        wide = self.wide_range_for(profile) if wide_range else None
         self.last_half_pass = wide is not None and wide.wanted(outs[0])
         if wide is not None and self.last_half_pass:
             small = half_views(left, right, self.manifest.divisor)
