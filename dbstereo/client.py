@@ -27,20 +27,10 @@ from typing import Any
 import httpx
 import numpy as np
 
+from .client_errors import StereoError
+
 Image = str | Path | bytes | np.ndarray
-
-
-class StereoError(Exception):
-    """An answer other than 200: ``type`` is the problem type ("/problems/queue-full"), ``slug``
-    its last part, ``status`` the HTTP status, ``detail`` the server's explanation."""
-
-    def __init__(self, status: int, type_: str, title: str, detail: str) -> None:
-        super().__init__(f"{status} {type_}: {detail}")
-        self.status, self.type, self.title, self.detail = status, type_, title, detail
-
-    @property
-    def slug(self) -> str:
-        return self.type.rsplit("/", 1)[-1]
+__all__ = ["AsyncStereoClient", "StereoClient", "StereoError", "parse_ply"]
 
 
 def _encode(img: Image, field_name: str) -> tuple[str, bytes, str]:

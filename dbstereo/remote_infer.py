@@ -10,6 +10,7 @@ from concurrent.futures import ThreadPoolExecutor, as_completed
 from pathlib import Path
 
 from .client import StereoClient, StereoError
+from .stream_client import StreamClosed
 
 EXT = {"png16": ".png", "npy": ".npy", "npz": ".npz", "color": ".png"}
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
@@ -63,9 +64,59 @@ def _fields(args: argparse.Namespace) -> dict:
                               "calibration": calibration_text(args.calibration)}.items() if v is not None}
 
 
+def write_disparity(path: Path, disparity, fmt: str) -> None:
+    """A streamed answer (float32, NaN invalid) as the POST route would have sent it: 16-bit PNG
+    (value = disparity x 256, 0 invalid) or NPY."""
+    import numpy as np
+
+    if fmt == "npy":
+        np.save(path, disparity.astype(np.float32))
+        return
+    import cv2
+
+    scaled = np.where(np.isfinite(disparity), np.clip(disparity * 256.0, 0, 65535), 0)
+    cv2.imwrite(str(path), np.rint(scaled).astype(np.uint16))
+
+
+def run_stream(client: StereoClient, args: argparse.Namespace) -> int:
+    """``--stream DIR``: the folder's pairs, in name order, as one /v1/stream session."""
+    import time
+
+    fmt = args.format or "png16"
+    if fmt not in ("png16", "npy"):
+        print("error: --stream writes png16 or npy", file=sys.stderr)
+        return 2
+    pairs = find_pairs(Path(args.stream))
+    if not pairs:
+        print(f"no pairs in {args.stream}", file=sys.stderr)
+        return 1
+    out = Path(args.output)
+    out.mkdir(parents=True, exist_ok=True)
+    settings = {k: v for k, v in {"min_confidence": args.min_confidence, "rig": args.rig, "quality": args.quality,
+                                  "calibration": args.calibration}.items() if v is not None}
+    progress = Progress(len(pairs))
+    t0 = time.perf_counter()
+    frames = ((lp, rp) for _, lp, rp in pairs)
+    try:
+        for (name, _, _), (disp, _) in zip(pairs, client.stream(frames, args.model, prior=not args.no_prior,
+                                                                 **settings), strict=True):
+            if disp is not None:
+                write_disparity(out / f"{name}{EXT[fmt]}", disp, fmt)
+            progress.step(disp is not None)
+    except (StereoError, StreamClosed, OSError) as e:
+        print(f"\nerror: {e}", file=sys.stderr)
+        return 1
+    seconds = time.perf_counter() - t0
+    print(f"{progress.done - progress.failed} of {len(pairs)} frames written to {out} in {seconds:.1f} s "
+          f"({len(pairs) / seconds:.1f} frames/s); dropped {progress.failed}")
+    return 1 if progress.failed else 0
+
+
 def run(args: argparse.Namespace) -> int:
     route = "/v1/disparity"
     with StereoClient(args.url, timeout=args.timeout, retries=args.retries) as client:
+        if args.stream is not None:
+            return run_stream(client, args)
         if args.pairs is None:
             if args.left is None or args.right is None:
                 raise SystemExit("give LEFT RIGHT, or --pairs DIR")
@@ -108,7 +159,10 @@ def add_parser(sub) -> None:
     q.add_argument("left", nargs="?")
     q.add_argument("right", nargs="?")
     q.add_argument("--pairs", help="folder of pairs instead of LEFT RIGHT")
-    q.add_argument("-o", "--output", required=True, help="output file (one pair) or folder (--pairs)")
+    q.add_argument("--stream", help="folder of pairs sent in name order as one /v1/stream session (a camera's "
+                                    "frames: the temporal prior applies; docs/api.md)")
+    q.add_argument("--no-prior", dest="no_prior", action="store_true", help="--stream without the temporal prior")
+    q.add_argument("-o", "--output", required=True, help="output file (one pair) or folder (--pairs, --stream)")
     q.add_argument("--url", default="http://127.0.0.1:8000")
     q.add_argument("--format", choices=sorted(EXT), help="png16 (default), npy, npz or color")
     q.add_argument("--model")

@@ -20,9 +20,11 @@ from typing import Any
 
 import numpy as np
 
+from .client_errors import from_problem
+
 # Closes after which the session is opened again and the unanswered frames are sent again:
 # 1001 going away, 1006 no close frame (the connection broke), 1011 server error, 1012 service
-# restart (a drain), 1013 try again later (busy or not ready).
+# restart (a drain), 1013 try again later. An upgrade refused with 503 is retried too.
 RECONNECT = (1001, 1006, 1011, 1012, 1013)
 
 
@@ -73,6 +75,16 @@ def read_answer(message: bytes) -> tuple[dict, np.ndarray, np.ndarray | None]:
     return header, disp, conf
 
 
+def _refused(error: Any) -> Exception:
+    """The StereoError of a refused upgrade (its problem+json), as a POST would raise it."""
+    response = error.response
+    try:
+        doc = json.loads(bytes(response.body or b""))
+    except ValueError:
+        doc = {}
+    return from_problem(response.status_code, doc if isinstance(doc, dict) else {})
+
+
 def _close_code(error: Exception) -> tuple[int | None, str]:
     rcvd = getattr(error, "rcvd", None)
     if rcvd is not None:
@@ -86,10 +98,8 @@ def stream_frames(url: str, frames: Iterable[tuple[Any, Any]], opening: dict, *,
     """``(disparity, confidence)`` for each frame, in order (a frame the server dropped, which a
     window of ``in_flight`` never causes, gives ``(None, None)``); StereoError for a frame the
     server refused."""
-    from websockets.exceptions import ConnectionClosed
+    from websockets.exceptions import ConnectionClosed, InvalidStatus
     from websockets.sync.client import connect
-
-    from .client import StereoError
 
     in_flight = max(1, int(in_flight))
     doc = {k: v for k, v in {**opening, "format": "npy", "confidence": True, "max_pending": max(1, in_flight - 1)}.items()
@@ -104,9 +114,7 @@ def stream_frames(url: str, frames: Iterable[tuple[Any, Any]], opening: dict, *,
                 ws.send(json.dumps(doc))
                 ready = json.loads(ws.recv(timeout=timeout))
                 if ready.get("type") != "ready":
-                    problem = ready.get("problem", {})
-                    raise StereoError(problem.get("status", 0), problem.get("type", ""), problem.get("title", ""),
-                                      problem.get("detail", str(ready)))
+                    raise from_problem(0, ready.get("problem", {"detail": str(ready)}))
                 for frame_id, left, right in unanswered:  # after a reconnect: what was not answered, again
                     ws.send(frame_message(frame_id, left, right))
                 while True:
@@ -129,9 +137,7 @@ def stream_frames(url: str, frames: Iterable[tuple[Any, Any]], opening: dict, *,
                             unanswered.popleft()
                             yield None, None  # type: ignore[misc]  # documented: a dropped frame
                         elif note.get("type") == "error":
-                            problem = note.get("problem", {})
-                            raise StereoError(problem.get("status", 0), problem.get("type", ""),
-                                              problem.get("title", ""), problem.get("detail", ""))
+                            raise from_problem(0, note.get("problem", {}))
                         continue
                     header, disp, conf = read_answer(message)
                     while unanswered and unanswered[0][0] != header["id"]:
@@ -145,6 +151,10 @@ def stream_frames(url: str, frames: Iterable[tuple[Any, Any]], opening: dict, *,
             code, reason = _close_code(e)
             if code not in RECONNECT or failures >= retries:
                 raise StreamClosed(code, reason) from None
+        except InvalidStatus as e:  # the upgrade refused: 503 (draining, not ready, busy) is retried
+            status = e.response.status_code
+            if status != 503 or failures >= retries:
+                raise _refused(e) from None
         except OSError as e:  # refused or reset while connecting: the service is restarting
             if failures >= retries:
                 raise StreamClosed(None, str(e)) from None

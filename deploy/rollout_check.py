@@ -7,7 +7,10 @@ Debian base (deploy/base-image.sh, cached); build the image; check it (size, use
 replicas with docker compose and nginx from Debian's package; drive bounded load from N client
 threads while each phase runs; count per phase (sent, 200, 503, lost); tear everything down.
 A request counts as lost when it got no HTTP answer or one other than 200 and 503 (503 carries
-Retry-After: the client was told to come back; nothing was dropped silently).
+Retry-After: the client was told to come back; nothing was dropped silently). Beside the load, one
+``StereoClient.stream`` session through nginx runs from the steady phase to the end of the
+rolling restart: every frame it sends must come back answered, in order (a drained replica closes
+the session with 1012 and the client reopens it on the other).
 """
 
 from __future__ import annotations
@@ -207,6 +210,54 @@ class Load:
             {"errors": dict(self.errors[p])} if p in self.errors else {}) for p, c in self.counts.items()}
 
 
+class StreamLoad:
+    """One /v1/stream session through nginx, a frame every ``period_s``, until stopped: frames
+    sent, answered, dropped, and the error that ended it, if any."""
+
+    def __init__(self, pair: tuple[bytes, bytes], period_s: float = 0.1) -> None:
+        import cv2
+        import numpy as np
+
+        decoded = [cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR) for b in pair]
+        if any(d is None for d in decoded):
+            raise ValueError("the sample pair does not decode")
+        self.views = [np.ascontiguousarray(d[..., ::-1]) for d in decoded if d is not None]
+        self.period_s = period_s
+        self.sent = self.answered = self.dropped = 0
+        self.error = ""
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _frames(self):
+        while not self._stop.is_set():
+            self.sent += 1
+            yield self.views[0], self.views[1]
+            time.sleep(self.period_s)
+
+    def _run(self) -> None:
+        from dbstereo.client import StereoClient
+
+        try:
+            with StereoClient(LB, retries=30, timeout=40) as client:
+                for disp, _ in client.stream(self._frames(), in_flight=2):
+                    if disp is None:
+                        self.dropped += 1
+                    else:
+                        self.answered += 1
+        except Exception as e:  # noqa: BLE001 - recorded, and the test fails on it
+            self.error = f"{type(e).__name__}: {e}"[:300]
+
+    def start(self) -> StreamLoad:
+        self._thread.start()
+        return self
+
+    def stop(self) -> dict:
+        self._stop.set()
+        self._thread.join(timeout=120)
+        return {"sent": self.sent, "answered": self.answered, "dropped": self.dropped, "error": self.error,
+                "finished": not self._thread.is_alive()}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--clients", type=int, default=8)
@@ -240,6 +291,7 @@ def main(argv: list[str] | None = None) -> int:
         with Load(args.clients, pair) as load:  # type: ignore[arg-type]
             time.sleep(2)
             load.phase = "steady"
+            stream = StreamLoad(pair).start()  # type: ignore[arg-type]
             time.sleep(args.steady_s)
             load.phase = "rolling-restart"
             for name, port in REPLICAS.items():
@@ -252,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
                 restarts.append({"replica": name, "stop_s": round(stop_s, 1), "exit_code": int(code),
                                  "ready_s": round(wait_ready(port), 1)})
                 time.sleep(LB_READMIT_S)
+            result["stream"] = stream.stop()
             load.phase = "hard-kill"
             load.settle("rolling-restart")
             cid = container("replica-1")
@@ -280,6 +333,10 @@ def main(argv: list[str] | None = None) -> int:
             failures.append(f"{name}: no request succeeded")
         if p.get("lost"):
             failures.append(f"{name}: {p['lost']} requests lost: {p.get('errors')}")
+    st = result.get("stream", {})
+    if st.get("error") or not st.get("finished") or st.get("dropped") or st.get("answered", 0) != st.get("sent", -1) \
+            or not st.get("answered"):
+        failures.append(f"the stream through the rolling restart lost frames or failed: {st}")
     for r in result["restarts"]:
         if r["exit_code"] != 0:
             failures.append(f"{r['replica']} exited {r['exit_code']} on docker stop")

@@ -14,6 +14,7 @@ import uuid
 
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+from starlette.websockets import WebSocket
 
 from .access import KeyRing
 from .metrics import Metrics
@@ -116,14 +117,19 @@ class RequestGuard:
 
     async def _websocket(self, scope: Scope, receive: Receive, send: Send) -> None:
         """A WebSocket (/v1/stream) is admitted by its key as a request is, and holds its key's
-        slot for the whole session; refused, it is closed before the handshake completes (the
-        client sees 403), with the problem type as the reason."""
+        slot for the whole session; refused, its upgrade gets the problem+json answer (401, 403,
+        429) instead of the handshake."""
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
         decision = self.keyring.admit(scope["path"], headers)
         if decision.slug is not None:
             self.metrics.rejections.labels(decision.slug).inc()
             log.info("websocket %s refused: %s", scope["path"], decision.slug)
-            await send({"type": "websocket.close", "code": 1008, "reason": decision.slug})
+            ws = WebSocket(scope, receive, send)
+            try:
+                await ws.send_denial_response(problem_response(decision.slug, decision.detail, instance=scope["path"],
+                                                               headers=decision.headers))
+            except RuntimeError:  # a server without the denial extension: a close, seen as 403
+                await send({"type": "websocket.close", "code": 1008, "reason": decision.slug})
             return
         try:
             await self.app(scope, receive, send)

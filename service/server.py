@@ -52,6 +52,8 @@ def serve(host: str | None = None, port: int | None = None, model_store: str | N
     config = uvicorn.Config(
         app, host=settings.host, port=settings.port, workers=1, lifespan="on",
         timeout_keep_alive=settings.keep_alive_s, timeout_graceful_shutdown=settings.graceful_timeout_s,
+        # A stream frame is capped as a request body is (uvicorn closes a larger message with 1009).
+        ws_max_size=settings.max_body_bytes,
         log_level="info", http=protocol_class(settings.header_timeout_s, settings.max_connections,
                                                     settings.write_timeout_s, settings.max_unsent_bytes),
     )

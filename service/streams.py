@@ -21,8 +21,9 @@ Protocol (docs/api.md has it with an example):
   answer's ``dropped``).
 - **End.** 1000 on the client's close or after ``DBSTEREO_STREAM_IDLE_S`` without a frame, 1008
   for a bad opening, 1009 for a message over the size cap (uvicorn), 1011 for an internal error,
-  1012 on drain (every frame received has been answered: reconnect elsewhere), 1013 past
-  ``DBSTEREO_MAX_STREAMS``.
+  1012 on drain (every frame received has been answered: reconnect elsewhere). A service that
+  is draining, not ready or at ``DBSTEREO_MAX_STREAMS`` refuses the upgrade itself with 503
+  (routes/stream.py).
 """
 
 from __future__ import annotations
@@ -54,8 +55,8 @@ from .settings import Settings
 
 log = logging.getLogger("dbstereo.service")
 
-# Close codes (RFC 6455 7.4.1; 1012/1013 from the IANA registry).
-NORMAL, POLICY, TOO_BIG, INTERNAL, RESTART, TRY_LATER = 1000, 1008, 1009, 1011, 1012, 1013
+# Close codes (RFC 6455 7.4.1; 1012 from the IANA registry).
+NORMAL, POLICY, INTERNAL, RESTART = 1000, 1008, 1011, 1012
 MAX_HEADER_BYTES = 64 * 1024
 
 

@@ -180,3 +180,27 @@ def test_sighup_reloads_the_keys_and_logs_carry_names_never_keys(server, tmp_pat
     log = proc.communicate(timeout=60)[0]
     assert "key first" in log and "API keys loaded: secnd" in log
     assert "dbs_first-key-aaaa" not in log and "dbs_secnd-key-bbbb" not in log
+
+
+def test_a_stream_needs_a_key_and_holds_its_in_flight_slot(keyed):
+    """/v1/stream is admitted by the key as a request is: refused before the handshake with the
+    problem+json, and a session counts against the key's in-flight limit while it is open."""
+    from starlette.testclient import WebSocketDenialResponse
+
+    c, _ = keyed
+    with pytest.raises(WebSocketDenialResponse) as denied:
+        with c.websocket_connect("/v1/stream"):
+            pass
+    assert denied.value.status_code == 401 and denied.value.json()["type"] == "/problems/unauthorized"
+    with c.websocket_connect("/v1/stream", headers={"X-API-Key": FLEET}) as a, \
+            c.websocket_connect("/v1/stream", headers={"X-API-Key": FLEET}) as b:
+        for ws in (a, b):
+            ws.send_text("{}")
+            assert ws.receive_json()["type"] == "ready"
+        with pytest.raises(WebSocketDenialResponse) as denied:  # fleet's max_in_flight is 2
+            with c.websocket_connect("/v1/stream", headers={"X-API-Key": FLEET}):
+                pass
+        assert denied.value.status_code == 429
+    with c.websocket_connect("/v1/stream", headers={"X-API-Key": FLEET}) as ws:  # the slots came back
+        ws.send_text("{}")
+        assert ws.receive_json()["type"] == "ready"

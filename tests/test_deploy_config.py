@@ -31,6 +31,13 @@ def _directive(conf: str, name: str) -> list[str]:
     return re.findall(rf"^\s*{name}\s+([^;]+);", conf, re.M)
 
 
+def _location(conf: str, match: str) -> str:
+    """The body of ``location <match> { ... }`` (no nested blocks in ours)."""
+    m = re.search(r"location\s+" + re.escape(match) + r"\s*\{([^}]*)\}", conf)
+    assert m, f"no location {match}"
+    return m.group(1)
+
+
 def _seconds(v: str) -> float:
     m = re.fullmatch(r"(\d+(?:\.\d+)?)(ms|s|m)?", v.strip())
     assert m, v
@@ -148,9 +155,22 @@ def test_nginx_limits_agree_with_the_service_settings():
     assert _seconds(_directive(conf, "client_body_timeout")[0]) == S.body_timeout_s
     # Upstream keep-alive closes before the service's, so nginx never reuses a socket it closed.
     assert _seconds(_directive(conf, "keepalive_timeout")[0]) < S.keep_alive_s
-    nxt = _directive(conf, "proxy_next_upstream")[0].split()
+    root = _location(conf, "/")
+    nxt = _directive(root, "proxy_next_upstream")[0].split()
     assert "non_idempotent" in nxt and "error" in nxt
-    assert int(_directive(conf, "proxy_next_upstream_tries")[0]) == 2
+    assert int(_directive(root, "proxy_next_upstream_tries")[0]) == 2
+
+
+def test_nginx_passes_the_stream_upgrade_and_outwaits_the_idle_close():
+    """/v1/stream: Upgrade and Connection passed to the replica, HTTP/1.1, unbuffered; nginx
+    waits longer than the service's idle close, so an idle session ends with the service's 1000;
+    a replica's 503 to the upgrade (draining, full) is tried on the other one."""
+    loc = _location(_nginx(), "= /v1/stream")
+    headers = {h.split()[0]: h.split(None, 1)[1] for h in _directive(loc, "proxy_set_header")}
+    assert headers["Upgrade"] == "$http_upgrade" and headers["Connection"].strip('"') == "upgrade"
+    assert _directive(loc, "proxy_http_version") == ["1.1"] and _directive(loc, "proxy_buffering") == ["off"]
+    assert _seconds(_directive(loc, "proxy_read_timeout")[0]) > S.stream_idle_s
+    assert "http_503" in _directive(loc, "proxy_next_upstream")[0].split()
 
 
 def test_nginx_upstreams_are_the_compose_replicas_on_loopback():

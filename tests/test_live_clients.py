@@ -190,6 +190,34 @@ def test_infer_cli_single_pair_and_folder(live_server, tmp_path):
     assert "3/3" in r.stderr  # the progress bar reached the end
 
 
+def test_infer_cli_streams_a_folder_in_name_order(live_server, tmp_path):
+    """``dbstereo infer --stream DIR``: one session, every pair written as the POST route writes
+    it; the first frame is the single request's answer."""
+    pairs = tmp_path / "frames"
+    a, b = stereo_pair(64, 96, shift=4)
+    for i in range(3):
+        (pairs / f"f{i}").mkdir(parents=True)
+        (pairs / f"f{i}" / "im0.png").write_bytes(png_bytes(a))
+        (pairs / f"f{i}" / "im1.png").write_bytes(png_bytes(b))
+    exe = [sys.executable, "-m", "service.cli", "infer", "--url", live_server]
+    r = subprocess.run([*exe, "--stream", str(pairs), "-o", str(tmp_path / "outs"), "--format", "npy",
+                        "--quality", "balanced"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "3 of 3 frames written" in r.stdout and "frames/s" in r.stdout
+    single = tmp_path / "one.npy"
+    r = subprocess.run([*exe, str(pairs / "f0" / "im0.png"), str(pairs / "f0" / "im1.png"), "-o", str(single),
+                        "--format", "npy"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    first = np.load(tmp_path / "outs" / "f0.npy")
+    assert (np.abs(first - np.load(single)) <= 0.01).mean() >= 0.995
+    assert sorted(p.name for p in (tmp_path / "outs").iterdir()) == ["f0.npy", "f1.npy", "f2.npy"]
+    r = subprocess.run([*exe, "--stream", str(pairs), "-o", str(tmp_path / "pngs")], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    png = cv2.imread(str(tmp_path / "pngs" / "f0.png"), cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint16 and np.abs(png / 256.0 - first).max() <= 1 / 256 + 1e-6
+
+
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
 

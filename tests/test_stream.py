@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from conftest import png_bytes, stereo_pair
 from fastapi.testclient import TestClient
+from starlette.testclient import WebSocketDenialResponse
 from starlette.websockets import WebSocketDisconnect
 
 from dbstereo.runtime.executor import OnnxStereo
@@ -149,10 +150,11 @@ def test_limits_close_with_their_codes(settings_factory, pair):
         with c.websocket_connect("/v1/stream") as first:
             first.send_text("{}")
             assert first.receive_json()["type"] == "ready"
-            with c.websocket_connect("/v1/stream") as second:
-                with pytest.raises(WebSocketDisconnect) as e:
-                    second.receive_text()
-                assert e.value.code == 1013
+            with pytest.raises(WebSocketDenialResponse) as denied:
+                with c.websocket_connect("/v1/stream"):
+                    pass
+            assert denied.value.status_code == 503 and denied.value.headers["retry-after"] == "1"
+            assert denied.value.json()["type"] == "/problems/queue-full"
             with pytest.raises(WebSocketDisconnect) as e:  # no frame for 0.5 s
                 first.receive_text()
             assert e.value.code == 1000 and "idle" in e.value.reason
@@ -173,6 +175,10 @@ def test_on_drain_the_frames_received_are_answered_then_the_stream_closes_with_1
             while True:
                 ids.append(answer(ws.receive_bytes())[0]["id"])
         assert e.value.code == 1012 and ids == [1, 2]
+        with pytest.raises(WebSocketDenialResponse) as denied:  # a new stream goes to another replica
+            with c.websocket_connect("/v1/stream"):
+                pass
+        assert denied.value.status_code == 503 and denied.value.json()["type"] == "/problems/not-ready"
         app.state.engine.draining = False
 
 
