@@ -19,11 +19,13 @@ the same surface. So:
    there; a surface that moved or appeared gives tens).
 3. **The update.** In static pixels the answer moves towards the new one by at most ``slew_px``
    per frame: a noise flip, which comes and goes, moves it by half a pixel, a persistent change
-   still arrives. One exception releases a static pixel at once: the new answer and the
-   previous frame's own answer agree (within ``agree_px``) and both lie more than ``jump_px``
-   from the held one (the held answer was the error: a surface that left, a gross miss that the
-   network has since corrected). Everywhere else the new answer stands as it is, so real
-   motion is not lagged.
+   still arrives. A static pixel is released at once where the new answer agrees (within
+   ``agree_px``) with the previous frame's own and lies more than ``jump_px`` from the held one,
+   or agrees (within ``agree3_px``) with the last two frames' own and lies more than
+   ``jump3_px`` from it: the held
+   answer was the error (a surface that left, a gross miss that the network has since
+   corrected); a noise flip rarely repeats itself. Everywhere else the new answer stands as it
+   is, so real motion is not lagged.
 4. **Reset.** Where the camera moved by more than ``max_shift_px`` or less than
    ``min_static_share`` of the pixels are static, the scene changed: the new answer stands
    everywhere and becomes the prior.
@@ -54,6 +56,8 @@ class PriorSettings:
     weak_gradient: float = 8.0
     agree_px: float = 1.0
     jump_px: float = 12.0
+    agree3_px: float = 2.0
+    jump3_px: float = 3.0
     min_static_share: float = 0.3
 
 
@@ -74,11 +78,12 @@ def grey(image: np.ndarray) -> np.ndarray:
     return (image[..., 0] if image.ndim == 3 else image).astype(np.float32)
 
 
-def _moved(a: np.ndarray, dx: float, dy: float) -> np.ndarray:
-    """``a`` with its content moved by (dx, dy) px; what comes into view is NaN."""
+def _moved(a: np.ndarray, dx: float, dy: float, nearest: bool = False) -> np.ndarray:
+    """``a`` with its content moved by (dx, dy) px; what comes into view is NaN. ``nearest`` for
+    disparity maps: a sub-pixel shift must not blend a near surface into a far one at an edge."""
     m = np.array([[1, 0, dx], [0, 1, dy]], np.float32)
-    return cv2.warpAffine(a, m, (a.shape[1], a.shape[0]), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT,
-                          borderValue=float("nan"))
+    return cv2.warpAffine(a, m, (a.shape[1], a.shape[0]), flags=cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_CONSTANT, borderValue=float("nan"))
 
 
 class TemporalPrior:
@@ -88,11 +93,13 @@ class TemporalPrior:
         self.settings = settings or PriorSettings()
         self._grey: np.ndarray | None = None
         self._disp: np.ndarray | None = None
-        self._raw: np.ndarray | None = None  # the previous frame's own answer, before the prior
+        # The last two frames' own answers, before the prior, in the last frame's pixels.
+        self._raw: np.ndarray | None = None
+        self._raw2: np.ndarray | None = None
         self._flow = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
 
     def reset(self) -> None:
-        self._grey = self._disp = self._raw = None
+        self._grey = self._disp = self._raw = self._raw2 = None
 
     def _motion(self, prev: np.ndarray, cur: np.ndarray) -> tuple[float, float, np.ndarray]:
         """The camera's shift (x, y px) and, per pixel, how far the flow departs from it."""
@@ -115,7 +122,7 @@ class TemporalPrior:
         dx, dy, own_motion = self._motion(prev_grey, cur)
         if max(abs(dx), abs(dy)) > s.max_shift_px:
             return self._keep(cur, disparity, PriorStep((dx, dy), 0.0, True))
-        moved_grey, moved_disp = _moved(prev_grey, dx, dy), _moved(prev_disp, dx, dy)
+        moved_grey, moved_disp = _moved(prev_grey, dx, dy), _moved(prev_disp, dx, dy, nearest=True)
         diff = np.abs(cur - moved_grey)
         seen = np.isfinite(diff)
         # The window's mean over the pixels the previous frame saw: next to what came into view
@@ -135,19 +142,29 @@ class TemporalPrior:
         slew = np.float32(s.slew_px)
         held = moved_disp + np.clip(disparity - moved_disp, -slew, slew)
         hold = static
+        raw2 = None
         if self._raw is not None and self._raw.shape == disparity.shape:
-            # Two frames in a row that agree with each other and not with the held answer: the
-            # held one was the error (a surface that left, a gross miss), not the new one.
-            moved_raw = _moved(self._raw, dx, dy)
-            confirmed = ((np.abs(disparity - moved_raw) <= np.float32(s.agree_px))
-                         & (np.abs(disparity - moved_disp) > np.float32(s.jump_px)))
+            # The new answer agrees with the last frame's own (two frames), or with the last two
+            # frames' (three), and not with the held answer: the held one was the error (a surface
+            # that left, a gross miss the network has since corrected), not the new one.
+            agree = np.float32(s.agree_px)
+            moved_raw = _moved(self._raw, dx, dy, nearest=True)
+            twice = np.abs(disparity - moved_raw) <= agree
+            off = np.abs(disparity - moved_disp)
+            confirmed = twice & (off > np.float32(s.jump_px))
+            if self._raw2 is not None and self._raw2.shape == disparity.shape:
+                agree3 = np.float32(s.agree3_px)
+                thrice = ((np.abs(disparity - moved_raw) <= agree3)
+                          & (np.abs(disparity - _moved(self._raw2, dx, dy, nearest=True)) <= agree3))
+                confirmed |= thrice & (off > np.float32(s.jump3_px))
             hold = hold & ~confirmed
+            raw2 = moved_raw
         out = np.where(hold, held, disparity).astype(np.float32)
-        self._raw = disparity.astype(np.float32, copy=True)
+        self._raw, self._raw2 = disparity.astype(np.float32, copy=True), raw2
         return self._keep(cur, out, PriorStep((dx, dy), share, False))
 
     def _keep(self, cur: np.ndarray, out: np.ndarray, step: PriorStep) -> tuple[np.ndarray, PriorStep]:
         if step.reset:
-            self._raw = out.astype(np.float32, copy=True)
+            self._raw, self._raw2 = out.astype(np.float32, copy=True), None
         self._grey, self._disp = cur, out.astype(np.float32, copy=True)
         return out, step
