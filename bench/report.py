@@ -307,6 +307,32 @@ def profiles_section() -> list[str]:
     return out + [""]
 
 
+def stream_section() -> list[str]:
+    """``python -m bench.stream``: a stream against one POST per frame, the prior's flicker and lag."""
+    d = _result("stream")
+    if d is None:
+        return []
+    t = d["time"]
+    rows = d["flicker_textured_percent"]
+    out = ["### Streams", "",
+           f"`{d['command']}` (the real service and client, default settings, tiny): {d['frames']} frames of a static "
+           f"640x480 camera (jitter and sigma-2 noise per frame) take {up(t['stream_total_s'], 2)} s through one "
+           f"`/v1/stream` session against {down(t['post_total_s'], 2)} s as one POST per frame: "
+           f"{up(t['stream_over_post'], 2)}x ({down(t['stream_fps'], 2)} against {up(t['post_fps'], 2)} frames per "
+           f"second; {up(t['stream_latency_ms'], 0)} ms from sending a frame to its answer with two in flight, "
+           f"{up(t['post_latency_ms'], 0)} ms per POST). The first frame equals the POST answer on "
+           f"{down(d['first_frame_within_0.01px_percent'], 3)} % of pixels (within 0.01 px).", "",
+           "Textured pixels moving by more than 1 px between frames on each real pair's jittered, noisy static "
+           "sequence, through the stream:", "",
+           "| pair | without the prior % | with the prior % | SGBM 3-way % |", "| --- | --- | --- | --- |"]
+    out += [f"| {r['pair']} | {up(r['no_prior'], 2)} | {up(r['prior'], 2)} | {down(r['sgbm'], 2)} |" for r in rows]
+    out += ["", "The generator's moving sequences (camera and objects moving, ground truth every frame, sigma-2 noise): "
+            "per sequence, the worst frame's bad-2 through the stream minus the same frame sent alone: "
+            + ", ".join(f"{up(m['worst_bad2_points_over_single'], 2)} (mean {up(m['mean_bad2_points_over_single'], 2)})"
+                        for m in d["moving"]) + " points.", "", _targets(d["targets"]), ""]
+    return out
+
+
 def gate_section() -> list[str]:
     d = _result("wide_range_gate")
     if d is None:
@@ -427,7 +453,8 @@ def render() -> str:
     body = ["# Benchmarks", "", "Measured on the 2-core development machine; every number below is read from the "
             "file the quoted command wrote (`python -m bench.report --write` renders this page), rounded against us: "
             "our errors, times and ratios up, SGBM's errors and times and our throughput down.", ""]
-    body += accuracy_section() + profiles_section() + latency_section() + sizes_section() + gate_section()
+    body += accuracy_section() + profiles_section() + stream_section() + latency_section() + sizes_section()
+    body += gate_section()
     body += quantization_section() + service_section() + peers_section()
     body += soak_section()
     body += deploy_section()

@@ -109,8 +109,10 @@ def stream_frames(url: str, frames: Iterable[tuple[Any, Any]], opening: dict, *,
     next_id, exhausted, failures = 0, False, 0
     while True:
         try:
+            # No permessage-deflate: pixels and disparities hardly compress, and zlib on 2 MB per
+            # frame cost about 100 ms each way at 640x480.
             with connect(ws_url(url), additional_headers=headers or {}, max_size=None, open_timeout=timeout,
-                         close_timeout=5) as ws:
+                         close_timeout=5, compression=None) as ws:
                 ws.send(json.dumps(doc))
                 ready = json.loads(ws.recv(timeout=timeout))
                 if ready.get("type") != "ready":
