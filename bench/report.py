@@ -445,7 +445,14 @@ def deploy_section() -> list[str]:
         p = d["phases"].get(key, {})
         out.append(f"| {title} | {p.get('sent', 0)} | {p.get('200', 0)} | {p.get('503', 0)} | {p.get('lost', 0)} |")
     stops = ", ".join(f"{up(r['stop_s'], 1)} s (exit {r['exit_code']})" for r in d["restarts"])
-    return out + ["", f"`docker stop` of each replica: {stops}.", ""]
+    out += ["", f"`docker stop` of each replica: {stops}."]
+    st = d.get("stream")
+    if st:
+        out += ["", f"One `StereoClient.stream` session through nginx from the steady phase to the end of the rolling "
+                    f"restart: {st['sent']} frames sent, {st['answered']} answered, {st['dropped']} dropped"
+                    + (f", ended by {st['error']}" if st.get("error") else "") + " (each drained replica closed it "
+                    "with 1012 after answering what it had received; the client reopened it on the other)."]
+    return out + [""]
 
 
 def render() -> str:

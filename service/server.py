@@ -54,6 +54,9 @@ def serve(host: str | None = None, port: int | None = None, model_store: str | N
         timeout_keep_alive=settings.keep_alive_s, timeout_graceful_shutdown=settings.graceful_timeout_s,
         # A stream frame is capped as a request body is (uvicorn closes a larger message with 1009).
         ws_max_size=settings.max_body_bytes,
+        # No permessage-deflate: frames are pixels and answers float maps, which hardly compress,
+        # and zlib on them cost more than the network it would save on a LAN.
+        ws_per_message_deflate=False,
         log_level="info", http=protocol_class(settings.header_timeout_s, settings.max_connections,
                                                     settings.write_timeout_s, settings.max_unsent_bytes),
     )

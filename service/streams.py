@@ -58,6 +58,9 @@ log = logging.getLogger("dbstereo.service")
 # Close codes (RFC 6455 7.4.1; 1012 from the IANA registry).
 NORMAL, POLICY, INTERNAL, RESTART = 1000, 1008, 1011, 1012
 MAX_HEADER_BYTES = 64 * 1024
+# Frames under way at once in a session (decoding, queued or running, being encoded): two keep
+# the model busy while the next frame is decoded; more would only queue in the batcher.
+PIPELINE = 2
 
 
 class StreamOpen(BaseModel):
@@ -131,7 +134,7 @@ class StreamSession:
         self.prior: TemporalPrior | None = None
         self.near = True  # the last answer had something near (the wide-range pass may matter)
         self.send_lock = asyncio.Lock()
-        self.busy = False  # the worker is answering a frame (it is not in ``pending``)
+        self.busy = 0  # frames under way (out of ``pending``, not yet answered)
 
     # -- the session ------------------------------------------------------------------------
     async def run(self) -> None:
@@ -235,7 +238,7 @@ class StreamSession:
         frame = Frame(header.get("id"), header, payload)
         self.pending.append(frame)
         self.engine.metrics.stream_frames.labels("received").inc()
-        while len(self.pending) > self.opts.max_pending + (0 if self.busy else 1):
+        while len(self.pending) > self.opts.max_pending + max(0, PIPELINE - self.busy):
             old = self.pending.popleft()
             self.dropped.append(old.id)
             self.engine.metrics.stream_frames.labels("dropped").inc()
@@ -243,27 +246,43 @@ class StreamSession:
         self.wakeup.set()
 
     async def work(self) -> None:
-        """Answer the queued frames in order, one at a time."""
-        while True:
-            while not self.pending:
-                if self.closed:
+        """Answer the queued frames in order. Up to ``PIPELINE`` of them are under way at once:
+        frame t+1 is decoded and queued for inference while frame t runs, and t's prior and
+        encoding overlap t+1's inference; the prior still sees the frames in order."""
+        inflight: deque[tuple[Frame, asyncio.Task]] = deque()
+        try:
+            while True:
+                while self.pending and len(inflight) < PIPELINE:
+                    frame = self.pending.popleft()
+                    inflight.append((frame, asyncio.create_task(self.infer(frame))))
+                self.busy = len(inflight)
+                if not inflight:
+                    if self.closed:
+                        return
+                    self.wakeup.clear()
+                    await self.wakeup.wait()
+                    continue
+                frame, task = inflight.popleft()
+                try:
+                    result, wide = await task
+                    loop = asyncio.get_running_loop()
+                    body = await loop.run_in_executor(self.engine.codec_pool, self.finish, frame, result, wide)
+                    await self.send_bytes(body)
+                    self.engine.metrics.stream_frames.labels("answered").inc()
+                except Problem as p:
+                    self.engine.metrics.stream_frames.labels("error").inc()
+                    await self.send_error(frame.id, p)
+                except (WebSocketDisconnect, RuntimeError):
                     return
-                self.wakeup.clear()
-                await self.wakeup.wait()
-            frame = self.pending.popleft()
-            self.busy = True
-            try:
-                await self.answer(frame)
-            except Problem as p:
-                self.engine.metrics.stream_frames.labels("error").inc()
-                await self.send_error(frame.id, p)
-            except (WebSocketDisconnect, RuntimeError):
-                return
-            finally:
-                self.busy = False
+        finally:
+            for _, task in inflight:
+                task.cancel()  # abandons its job (inference.await_job)
+            await asyncio.gather(*(t for _, t in inflight), return_exceptions=True)
 
     # -- one frame ---------------------------------------------------------------------------
-    async def answer(self, frame: Frame) -> None:
+    async def infer(self, frame: Frame) -> tuple[InferenceResult, bool]:
+        """Decode, rectify where the session has a rig, queue and run one frame: its result and
+        whether the wide-range pass ran (left out while the last answer had nothing near)."""
         started = time.perf_counter()
         s, m = self.settings, self.model.manifest
         deadline = frame.received + budget_ms(s.request_timeout_ms, None) / 1000.0
@@ -302,10 +321,7 @@ class StreamSession:
         wide = self.near or self.gate is None
         result = await run_planned(None, self.engine, self.model, plan, deadline, started, make_inputs, self.quality,
                                    wide_range=wide)
-        loop = asyncio.get_running_loop()
-        body = await loop.run_in_executor(self.engine.codec_pool, self.finish, frame, result, wide)
-        await self.send_bytes(body)
-        self.engine.metrics.stream_frames.labels("answered").inc()
+        return result, wide
 
     def finish(self, frame: Frame, result: InferenceResult, wide: bool) -> bytes:
         """On the codec pool: the prior, the mask, the encoding; the answer's bytes."""
