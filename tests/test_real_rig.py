@@ -135,3 +135,35 @@ def test_a_near_chessboard_is_matched_at_its_corners(client, sample, index):
     assert d.status_code == 200, d.text
     error = np.abs(sample_at(np.load(io.BytesIO(d.content)), points) - disparity)
     assert np.median(error) <= 1.0, np.median(error)
+
+
+def test_a_stream_of_raw_rig_frames_is_rectified_as_the_post_route_does(client, sample):
+    """/v1/stream with ``rig``: JPEG frames and raw arrays of the rig's raw views, rectified by
+    the session's rig; the first answer equals POST /v1/disparity with the same rig, and the
+    png16 answer is its KITTI encoding."""
+    import struct
+
+    from service.streams import pack
+
+    raw = sample[1][0]
+    r = client.post("/v1/disparity", files=_files(raw), data={"rig": "sample", "format": "npy"})
+    assert r.status_code == 200, r.text
+    want = np.load(io.BytesIO(r.content))
+    with client.websocket_connect("/v1/stream") as ws:
+        ws.send_text(json.dumps({"rig": "sample", "format": "png16", "prior": False}))
+        ready = ws.receive_json()
+        assert ready["rectified"] is True
+        ws.send_bytes(pack({"id": 0, "left": len(raw[0]), "right": len(raw[1])}, raw[0], raw[1]))
+        message = ws.receive_bytes()
+        (n,) = struct.unpack(">I", message[:4])
+        header = json.loads(message[4 : 4 + n])
+        png = cv2.imdecode(np.frombuffer(message[4 + n : 4 + n + header["disparity"]], np.uint8), cv2.IMREAD_UNCHANGED)
+        assert png.dtype == np.uint16 and png.shape == want.shape
+        ok = np.isfinite(want) & (want < 255)
+        assert (np.abs(png[ok] / 256.0 - want[ok]) <= 1 / 256 + 0.01).mean() >= 0.995
+        left, right = (cv2.imdecode(np.frombuffer(b, np.uint8), cv2.IMREAD_COLOR)[..., ::-1].copy() for b in raw)
+        ws.send_bytes(pack({"id": 1, "left": left.nbytes, "right": right.nbytes, "shape": list(left.shape)},
+                           left.tobytes(), right.tobytes()))
+        message = ws.receive_bytes()
+        (n,) = struct.unpack(">I", message[:4])
+        assert json.loads(message[4 : 4 + n])["id"] == 1
