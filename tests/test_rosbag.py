@@ -234,6 +234,12 @@ def test_a_ros1_bag_of_compressed_images_runs_on_the_local_runtime(tmp_path, mod
     assert len(got["/stereo/left/image_raw"]) == 2  # copied, as ROS 2 messages
     want, _ = OnnxStereo(folder).predict_all(*pairs[0])
     assert same_disparity(disparity_of(got["/dbstereo/disparity"][0][1]), want) >= 0.99
+    # --quality runs that profile of the pipeline (runtime/profiles.py).
+    fast = tmp_path / "fast"
+    assert main(["bag", str(tmp_path / "in.bag"), "--out", str(fast), "--model", str(folder), "--quality", "fast"]) == 0
+    want_fast, _ = OnnxStereo(folder).predict_all(*pairs[0], quality="fast")
+    assert same_disparity(disparity_of(read_out(fast)["/dbstereo/disparity"][0][1]), want_fast) >= 0.99
+    assert same_disparity(want_fast, want) < 0.99
 
 
 def test_bad_bags_get_a_message_and_status_2_never_a_traceback(tmp_path, capsys):
