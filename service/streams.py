@@ -202,22 +202,27 @@ class StreamSession:
                 "max_pending": self.opts.max_pending, "rectified": self.calibration is not None}
 
     async def receive(self) -> tuple[int | None, str]:
-        """Read frames until the client closes, the session idles, or the service drains: the
-        close code and reason (None: the client is gone)."""
+        """Read frames until the client closes, the session idles (no frame for
+        ``DBSTEREO_STREAM_IDLE_S`` while none is waiting or under way: a client waiting for its
+        answers is not idle), or the service drains: the close code and reason (None: the client
+        is gone). One read is pending at a time, never cancelled while the session lives."""
         drained = asyncio.ensure_future(self.drain.wait())
+        got: asyncio.Future | None = None
         try:
             while True:
                 if self.engine.draining:
                     return RESTART, "service restart: reconnect"
-                got = asyncio.ensure_future(self.ws.receive())
+                if got is None:
+                    got = asyncio.ensure_future(self.ws.receive())
                 done, _ = await asyncio.wait({got, drained}, timeout=self.settings.stream_idle_s,
                                              return_when=asyncio.FIRST_COMPLETED)
+                if drained in done and got not in done:
+                    return RESTART, "service restart: reconnect"
                 if got not in done:
-                    got.cancel()
-                    if drained in done:
-                        return RESTART, "service restart: reconnect"
+                    if self.pending or self.busy:
+                        continue
                     return NORMAL, f"idle: no frame for {self.settings.stream_idle_s:g} s"
-                message = got.result()
+                message, got = got.result(), None
                 if message["type"] == "websocket.disconnect":
                     return None, "gone"
                 if message.get("bytes") is None:
@@ -226,6 +231,8 @@ class StreamSession:
                 self.accept(message["bytes"])
         finally:
             drained.cancel()
+            if got is not None:
+                got.cancel()
 
     def accept(self, message: bytes) -> None:
         """Queue a frame (latest wins: past ``max_pending`` the oldest waiting one is dropped)."""

@@ -261,3 +261,18 @@ def test_stereo_client_stream_survives_a_restart_of_the_service(server, pair):
     t.join(120)
     assert not t.is_alive()
     assert len(out) == 8 and all(d is not None for d, _ in out)
+
+
+def test_a_client_waiting_for_its_answers_is_not_idle(settings_factory):
+    """The idle close counts only while no frame waits or runs: a frame that takes longer than
+    the idle limit is answered, and the session closes as idle after that."""
+    left, right = stereo_pair(384, 640, shift=6, seed=5)
+    with TestClient(create_app(settings_factory(stream_idle_s=0.05))) as c, c.websocket_connect("/v1/stream") as ws:
+        ws.send_text("{}")
+        assert ws.receive_json()["type"] == "ready"
+        ws.send_bytes(frame(1, left, right, raw=True))
+        header, _, _ = answer(ws.receive_bytes())
+        assert header["id"] == 1 and header["timings"]["total"] > 50
+        with pytest.raises(WebSocketDisconnect) as e:
+            ws.receive_text()
+        assert e.value.code == 1000 and "idle" in e.value.reason
