@@ -89,8 +89,8 @@ class Settings(BaseSettings):
 
     max_streams: int = Field(16, ge=1, description="Open /v1/stream sessions at once; beyond it a new one is closed "
                                                    "with 1013 (try again later)")
-    stream_idle_s: float = Field(30.0, gt=0, description="A stream that sends no frame (or no opening) for this long "
-                                                         "is closed (1000, idle)")
+    stream_idle_s: float = Field(30.0, gt=0, description="A stream that sends no frame (or no opening) for this long, "
+                                                         "with none waiting or being answered, is closed (1000, idle)")
 
     api_keys_file: Path | None = Field(
         None, description="API keys (service/access.py: names, sha256 hashes, limits); unset: no keys, every route "

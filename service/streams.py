@@ -19,8 +19,9 @@ Protocol (docs/api.md has it with an example):
 - **Latest frame wins.** At most ``max_pending`` frames wait beside the one running; a newer
   frame drops the oldest waiting one (``{"type": "dropped", "id"}`` at once, and in the next
   answer's ``dropped``).
-- **End.** 1000 on the client's close or after ``DBSTEREO_STREAM_IDLE_S`` without a frame, 1008
-  for a bad opening, 1009 for a message over the size cap (uvicorn), 1011 for an internal error,
+- **End.** 1000 on the client's close or after ``DBSTEREO_STREAM_IDLE_S`` without a frame (while
+  none waits or runs), 1008 for a bad opening, 1009 for a message over the size cap (uvicorn),
+  1011 for an internal error,
   1012 on drain (every frame received has been answered: reconnect elsewhere). A service that
   is draining, not ready or at ``DBSTEREO_MAX_STREAMS`` refuses the upgrade itself with 503
   (routes/stream.py).
