@@ -77,9 +77,16 @@ def test_metrics_need_a_key_with_the_metrics_right_and_show_names_never_keys(key
 def test_one_keys_flood_gets_429_while_another_key_is_served(keyed):
     """fleet: 2 requests/s with a burst of 3. Its flood is refused with Retry-After; other's
     requests in the same moment are all answered."""
+    import time
+
     c, _ = keyed
+    t0 = time.monotonic()
     codes = [c.get("/v1/models", headers={"X-API-Key": FLEET}).status_code for _ in range(8)]
-    assert codes[:3] == [200, 200, 200] and set(codes[3:]) == {429}, codes
+    elapsed = time.monotonic() - t0
+    # The burst, then refusals; on a loaded machine the 8 requests take long enough for the
+    # bucket to refill a token or two (2 per second), and only those may pass.
+    assert codes[:3] == [200, 200, 200] and set(codes[3:]) <= {200, 429} and 429 in codes, codes
+    assert codes.count(200) <= 3 + int(2 * elapsed), (codes, elapsed)
     r = c.get("/v1/models", headers={"X-API-Key": FLEET})
     assert_problem(r, 429, "too-many-requests")
     assert int(r.headers["retry-after"]) >= 1 and "fleet" in r.json()["detail"]
