@@ -28,6 +28,15 @@ def add_record_flag(ap) -> None:
                          f"instead of {SCRATCH.relative_to(SCRATCH.parent.parent)}")
 
 
+def server_timing(headers) -> dict[str, float]:
+    """A response's Server-Timing header as {part: milliseconds}."""
+    parts = {}
+    for item in headers["server-timing"].split(","):
+        key, _, dur = item.strip().partition(";dur=")
+        parts[key] = float(dur)
+    return parts
+
+
 def textured_pair(height: int = 480, width: int = 640, seed: int = 7) -> tuple[np.ndarray, np.ndarray]:
     """A generated scene (the project's own generator, test split) at the benchmark size."""
     from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng

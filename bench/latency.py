@@ -21,7 +21,7 @@ from dbstereo.runtime.views import prepare_views
 from dbstereo.sgbm import sgbm_disparity
 from service.heap import limit_heap_growth
 
-from .common import add_record_flag, machine, png, textured_pair, write
+from .common import add_record_flag, machine, png, server_timing, textured_pair, write
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -70,9 +70,8 @@ def through_service(store: Path, name: str, left: np.ndarray, right: np.ndarray,
                     if i == 0:
                         continue  # warm-up
                     walls.append(wall)
-                    for item in r.headers["server-timing"].split(","):
-                        key, _, dur = item.strip().partition(";dur=")
-                        parts.setdefault(key, []).append(float(dur))
+                    for key, ms in server_timing(r.headers).items():
+                        parts.setdefault(key, []).append(ms)
         return {"median_ms": float(np.median(walls) * 1000),
                 **{f"{k}_ms": float(np.median(v)) for k, v in parts.items()}}
 
@@ -115,8 +114,7 @@ def service_policies(store: Path, name: str, left: np.ndarray, right: np.ndarray
                     r.raise_for_status()
                     if i >= 3:
                         walls[label].append(time.perf_counter() - t0)
-                        parts = dict(item.strip().split(";dur=") for item in r.headers["server-timing"].split(","))
-                        infer[label].append(float(parts["infer"]))
+                        infer[label].append(server_timing(r.headers)["infer"])
         return {**{f"{k}_ms": float(np.median(v) * 1000) for k, v in walls.items()},
                 **{f"{k}_infer_ms": float(np.median(v)) for k, v in infer.items()}}
 

@@ -21,7 +21,7 @@ from dbstereo.runtime.executor import OnnxStereo
 from dbstereo.sgbm import sgbm_disparity
 from service.heap import limit_heap_growth
 
-from .common import add_record_flag, machine, png, textured_pair, write
+from .common import add_record_flag, machine, png, server_timing, textured_pair, write
 from .latency import interleaved
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -47,9 +47,8 @@ def through_service(store: Path, name: str, qualities: list[str], left: np.ndarr
                 for q in qualities:
                     r = await client.post("/v1/disparity", files=files, data={"quality": q, "model": name})
                     r.raise_for_status()
-                    parts = dict(item.strip().split(";dur=") for item in r.headers["server-timing"].split(","))
                     if i >= 2:
-                        infer[q].append(float(parts["infer"]))
+                        infer[q].append(server_timing(r.headers)["infer"])
         return {q: float(np.median(v)) for q, v in infer.items()}
 
     return asyncio.run(run())

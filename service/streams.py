@@ -30,7 +30,6 @@ Protocol (docs/api.md has it with an example):
 from __future__ import annotations
 
 import asyncio
-import io
 import json
 import logging
 import struct
@@ -114,12 +113,6 @@ def unpack(message: bytes) -> tuple[dict, bytes]:
     if not isinstance(header, dict):
         raise Problem("invalid-frame", "the frame header must be a JSON object")
     return header, message[4 + n :]
-
-
-def _npy(a: np.ndarray) -> bytes:
-    buf = io.BytesIO()
-    np.save(buf, a.astype(np.float32), allow_pickle=False)
-    return buf.getvalue()
 
 
 class StreamSession:
@@ -349,7 +342,7 @@ class StreamSession:
         t1 = time.perf_counter()
         parts = [encode_npy(masked) if self.opts.format == "npy" else encode_disparity_png(masked)]
         if self.opts.confidence and result.confidence is not None:
-            parts.append(_npy(result.confidence))
+            parts.append(encode_npy(result.confidence))
         encode_s = time.perf_counter() - t1
         timings = {**result.timings, "prior": prior_s, "encode": encode_s,
                    "total": time.perf_counter() - result.started}
