@@ -26,8 +26,7 @@ from .pipeline import (
     plan_arrays,
     plan_pair,
     prepare,
-    prepare_arrays,
-    rectify_pair,
+    prepare_decoded,
     restore,
 )
 from .problems import Problem
@@ -130,20 +129,10 @@ async def infer_arrays(request: Request, left: np.ndarray, right: np.ndarray, mo
     m = model.manifest
     plan = plan_arrays(left, right, divisor=m.divisor, max_side=None, scale=None,
                        max_work_pixels=settings.max_work_pixels)
-    if calibration is None:
-        return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare_arrays(
-            left, right, plan, divisor=m.divisor, value_range=m.value_range), quality)
     cal = calibration
-
-    def rectified() -> Prepared:
-        t0 = time.perf_counter()
-        rl, rr, rect = rectify_pair(left, right, lambda: engine.rigs.cache.get(cal))
-        rectify_s = time.perf_counter() - t0
-        prep = prepare_arrays(rl, rr, plan, divisor=m.divisor, value_range=m.value_range)
-        prep.rectify_s, prep.rectification = rectify_s, rect
-        return prep
-
-    return await run_planned(request, engine, model, plan, deadline, started, rectified, quality)
+    rectifier = (lambda: engine.rigs.cache.get(cal)) if cal is not None else None
+    return await run_planned(request, engine, model, plan, deadline, started, lambda: prepare_decoded(
+        left, right, plan, divisor=m.divisor, value_range=m.value_range, rectifier=rectifier), quality)
 
 
 async def run_planned(request: Request | None, engine: Engine, model: LoadedModel, plan: Plan, deadline: float,

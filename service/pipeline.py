@@ -128,6 +128,17 @@ def prepare(left_bytes: bytes, right_bytes: bytes, plan: Plan, *, max_pixels: in
     t0 = time.perf_counter()
     left, right = decode_pair(left_bytes, right_bytes, max_pixels=max_pixels, max_side_limit=max_side_limit,
                               max_jpeg_scans=max_jpeg_scans)
+    return prepare_decoded(left, right, plan, divisor=divisor, value_range=value_range, keep_left=keep_left,
+                           rectifier=rectifier, started=t0)
+
+
+def prepare_decoded(left: np.ndarray, right: np.ndarray, plan: Plan, *, divisor: int,
+                    value_range: tuple[float, float], keep_left: bool = False,
+                    rectifier: Callable[[], Rectification] | None = None, started: float | None = None) -> Prepared:
+    """Decoded views (the arrays of an OIP request or a stream frame, or ``prepare``'s): rectified
+    where a calibration is given, then :func:`prepare_arrays`; ``decode_s`` leaves the
+    rectification out."""
+    t0 = time.perf_counter() if started is None else started
     rect, rectify_s = None, None
     if rectifier is not None:
         t1 = time.perf_counter()

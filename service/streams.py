@@ -49,7 +49,7 @@ from .codecs import encode_disparity_png, encode_npy
 from .engine import Engine
 from .inference import InferenceResult, budget_ms, resolve_model, resolve_quality, run_planned
 from .outputs import mask_low_confidence
-from .pipeline import Prepared, check_calibration_size, plan_arrays, plan_pair, prepare, prepare_arrays, rectify_pair
+from .pipeline import Prepared, check_calibration_size, plan_arrays, plan_pair, prepare, prepare_decoded
 from .problems import PROBLEMS, Problem, problem_type
 from .settings import Settings
 
@@ -309,15 +309,8 @@ class StreamSession:
                 check_calibration_size(plan.size, cal.image_size)
 
             def make_inputs() -> Prepared:
-                t0 = time.perf_counter()
-                rect = rectify_s = None
-                a, b = left, right
-                if rectifier is not None:
-                    a, b, rect = rectify_pair(left, right, rectifier)
-                    rectify_s = time.perf_counter() - t0
-                prep = prepare_arrays(a, b, plan, divisor=m.divisor, value_range=m.value_range)
-                prep.left_image, prep.rectify_s, prep.rectification = a, rectify_s, rect
-                return prep
+                return prepare_decoded(left, right, plan, divisor=m.divisor, value_range=m.value_range,
+                                       keep_left=True, rectifier=rectifier)
 
         wide = self.near or self.gate is None
         result = await run_planned(None, self.engine, self.model, plan, deadline, started, make_inputs, self.quality,
