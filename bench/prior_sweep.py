@@ -4,7 +4,7 @@ alone, over the generator's moving sequences with sigma-2 noise) and flicker (te
 moving by more than 1 px on jittered, noisy static sequences of real pairs, beside half of
 SGBM's share). The network runs once per frame; every setting reuses its answers.
 
-``python -m bench.prior_sweep [--sequences 6] [--pairs "rig 05,rig 12,aloe"] --set jump_px=8 --set
+``python -m bench.prior_sweep [--sequences 16] [--pairs "rig 05,rig 12,aloe"] --set jump_px=8 --set
 change_grey=5,slew_px=0.9 ...`` (each ``--set`` one setting; the defaults are always measured).
 """
 
@@ -39,8 +39,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_record_flag(ap)
     ap.add_argument("--model", default=str(ROOT / "model_store" / "dbstereo-tiny"))
-    ap.add_argument("--sequences", type=int, default=6)
-    ap.add_argument("--pairs", default="rig 05,rig 12,aloe")
+    ap.add_argument("--sequences", type=int, default=16)
+    ap.add_argument("--pairs", default="all", help="comma-separated real pair names, or all")
     ap.add_argument("--set", action="append", default=[], help="key=value[,key=value]: one setting")
     args = ap.parse_args()
     runtime = OnnxStereo(args.model, intra_threads=2)
@@ -50,14 +50,14 @@ def main() -> None:
         for t, f in enumerate(moving_sequence(seed, frames=8)):
             rng = np.random.default_rng([seed, t, 7])
             a, b = noisy(f["left"], SIGMA, rng), noisy(f["right"], SIGMA, rng)
-            frames.append((a, runtime.predict(a, b), f["disparity"]))
+            frames.append((a, *runtime.predict_all(a, b), f["disparity"]))
         moving.append(frames)
     wanted = {p.strip() for p in args.pairs.split(",")}
     static = []
     for n, (name, left, right) in enumerate(real_pairs()):
-        if name in wanted:
+        if name in wanted or "all" in wanted:
             views = [frame(left, right, t, SIGMA, n) for t in range(len(JITTER))]
-            static.append((name, left, right, n, [(a, runtime.predict(a, b)) for a, b in views]))
+            static.append((name, left, right, n, [(a, *runtime.predict_all(a, b)) for a, b in views]))
     rows = []
     configs: list[dict[str, float]] = [{}] + [parse_setting(s) for s in args.set]
     for kw in configs:
@@ -66,8 +66,8 @@ def main() -> None:
         for frames in moving:
             prior = TemporalPrior(settings)
             worst = 0.0
-            for a, d, gt in frames:
-                held, _ = prior.update(a, d)
+            for a, d, c, gt in frames:
+                held, _ = prior.update(a, d, c)
                 worst = max(worst, stereo_metrics(held, gt, 192)["bad2"] - stereo_metrics(d, gt, 192)["bad2"])
             lag.append(worst)
         flicker = {}
@@ -76,8 +76,8 @@ def main() -> None:
             it = iter(answers)
 
             def predict(a, b, prior=prior, it=it):
-                view, d = next(it)
-                return prior.update(view, d)[0], None
+                view, d, c = next(it)
+                return prior.update(view, d, c)[0], None
 
             counts = sequence_flicker(predict, left, right, 192, SIGMA, n)
             flicker[name] = {"prior": counts["model_textured"][0] / max(1, counts["model_textured"][1]) * 100,

@@ -72,7 +72,7 @@ def main() -> None:
     add_record_flag(ap)
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--sequences", type=int, default=4, help="moving generated sequences")
+    ap.add_argument("--sequences", type=int, default=16, help="moving generated sequences")
     args = ap.parse_args()
     result: dict = {"machine": machine(), "command": "python -m bench.stream", "frames": args.frames}
     with served() as (_, port), StereoClient(f"http://127.0.0.1:{port}", timeout=60) as client:

@@ -61,6 +61,9 @@ MAX_HEADER_BYTES = 64 * 1024
 # Frames under way at once in a session (decoding, queued or running, being encoded): two keep
 # the model busy while the next frame is decoded; more would only queue in the batcher.
 PIPELINE = 2
+# The wide-range pass runs at least every this many frames even while nothing was near: its
+# confidence (two scales that disagree) is what tells the temporal prior that the network is lost.
+WIDE_REFRESH = 8
 
 
 class StreamOpen(BaseModel):
@@ -127,6 +130,7 @@ class StreamSession:
         self.drain = asyncio.Event()
         self.prior: TemporalPrior | None = None
         self.near = True  # the last answer had something near (the wide-range pass may matter)
+        self.since_wide = 0  # frames queued since the last one that ran the wide-range pass
         self.send_lock = asyncio.Lock()
         self.busy = 0  # frames under way (out of ``pending``, not yet answered)
 
@@ -312,7 +316,8 @@ class StreamSession:
                 return prepare_decoded(left, right, plan, divisor=m.divisor, value_range=m.value_range,
                                        keep_left=True, rectifier=rectifier)
 
-        wide = self.near or self.gate is None
+        wide = self.near or self.gate is None or self.since_wide >= WIDE_REFRESH - 1
+        self.since_wide = 0 if wide else self.since_wide + 1
         result = await run_planned(None, self.engine, self.model, plan, deadline, started, make_inputs, self.quality,
                                    wide_range=wide)
         return result, wide
@@ -323,7 +328,9 @@ class StreamSession:
         disp = result.disparity
         prior_doc = None
         if self.prior is not None and result.left_image is not None:
-            disp, step = self.prior.update(result.left_image, disp)
+            # Without the wide-range pass the network's confidence misses the scales' disagreement;
+            # the prior keeps its last judgement of whether the network is lost.
+            disp, step = self.prior.update(result.left_image, disp, result.confidence if wide else None)
             prior_doc = {"reset": step.reset, "static_share": round(step.static_share, 4),
                          "shift": [round(v, 3) for v in step.shift]}
         prior_s = time.perf_counter() - t0

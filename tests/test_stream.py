@@ -199,7 +199,7 @@ def test_the_prior_steadies_a_jittered_noisy_static_sequence_and_keeps_up_with_m
 
         def predict(a, b, prior=prior, use=use):
             d, c = runtime.predict_all(a, b)
-            return (prior.update(a, d)[0] if use else d), c
+            return (prior.update(a, d, c)[0] if use else d), c
 
         counts = sequence_flicker(predict, left, right, 192, 2.0, seed=0)
         shares.append(counts["model_textured"][0] / counts["model_textured"][1])
@@ -208,9 +208,70 @@ def test_the_prior_steadies_a_jittered_noisy_static_sequence_and_keeps_up_with_m
     for t, f in enumerate(seq):
         rng = np.random.default_rng([1, t])
         a, b = noisy(f["left"], 2.0, rng), noisy(f["right"], 2.0, rng)
-        d, _ = runtime.predict_all(a, b)
-        held, _ = prior.update(a, d)
+        d, c = runtime.predict_all(a, b)
+        held, _ = prior.update(a, d, c)
         assert stereo_metrics(held, f["disparity"], 192)["bad2"] <= stereo_metrics(d, f["disparity"], 192)["bad2"] + 0.5
+
+
+def test_prior_follows_an_approaching_surface_and_steps_aside_where_the_network_is_lost():
+    """The generator's sequence 6 has a surface approaching by about 2 px a frame that the slew
+    alone lags (+1.44 points of bad-2 at frame 2 without the trend release); sequence 3's fine
+    stripe wall loses the network (+5.52 points at frame 6 when an earlier guess is held)."""
+    from dbstereo.data.sequence import moving_sequence
+    from dbstereo.metrics import stereo_metrics
+    from dbstereo.runtime.temporal import PriorSettings
+    from dbstereo.stability import SIGMA, noisy
+
+    runtime = OnnxStereo("model_store/dbstereo-tiny", intra_threads=2)
+    for seed, frames in ((6, 4), (3, 8)):
+        answers = []
+        for t, f in enumerate(moving_sequence(seed, frames=frames)):
+            rng = np.random.default_rng([seed, t, 7])
+            a, b = noisy(f["left"], SIGMA, rng), noisy(f["right"], SIGMA, rng)
+            answers.append((a, *runtime.predict_all(a, b), f["disparity"]))
+
+        def worst(settings: PriorSettings | None, answers=answers) -> tuple[float, list[bool]]:
+            prior, diffs, resets = TemporalPrior(settings), [], []
+            for a, d, c, gt in answers:
+                held, step = prior.update(a, d, c)
+                resets.append(step.reset)
+                diffs.append(stereo_metrics(held, gt, 192)["bad2"] - stereo_metrics(d, gt, 192)["bad2"])
+            return max(diffs), resets
+
+        got, resets = worst(None)
+        assert got <= 0.5, (seed, got)
+        if seed == 6:
+            assert worst(PriorSettings(trend_px=0.0))[0] > 0.5  # the trend release is what follows it
+        else:
+            assert all(resets)  # lost on every frame: the new answer stands
+
+
+def test_the_stream_knows_the_network_is_lost_on_frames_that_skip_the_wide_range_pass(app_client):
+    """Sequence 3's stripe wall through /v1/stream: nothing near, so most frames skip the
+    wide-range pass, whose confidence (two scales that disagree) is what shows the network lost;
+    the prior keeps that judgement, lets every answer stand and stays within 0.5 points of the
+    single requests."""
+    from dbstereo.data.sequence import moving_sequence
+    from dbstereo.metrics import stereo_metrics
+    from dbstereo.stability import SIGMA, noisy
+
+    seq = moving_sequence(3, frames=6)
+    views = []
+    for t, f in enumerate(seq):
+        rng = np.random.default_rng([3, t, 7])
+        views.append((noisy(f["left"], SIGMA, rng), noisy(f["right"], SIGMA, rng)))
+    with app_client.websocket_connect("/v1/stream") as ws:
+        ws.send_text(json.dumps({"format": "npy"}))
+        assert ws.receive_json()["type"] == "ready"
+        got = []
+        for t, (a, b) in enumerate(views):
+            ws.send_bytes(frame(t, a, b, raw=True))
+            got.append(answer(ws.receive_bytes())[:2])
+    assert sum(not h["wide_range"] for h, _ in got) >= 2  # the case: frames without the pass
+    assert all(h["prior"]["reset"] for h, _ in got[1:])
+    for (_, disp), (a, b), f in zip(got, views, seq, strict=True):
+        alone = single(app_client, a, b)
+        assert stereo_metrics(disp, f["disparity"], 192)["bad2"] <= stereo_metrics(alone, f["disparity"], 192)["bad2"] + 0.5
 
 
 def test_stereo_client_stream_on_a_live_server(live_server, pair):

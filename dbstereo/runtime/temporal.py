@@ -22,12 +22,19 @@ the same surface. So:
    still arrives. A static pixel is released at once where the new answer agrees (within
    ``agree_px``) with the previous frame's own and lies more than ``jump_px`` from the held one,
    or agrees (within ``agree3_px``) with the last two frames' own and lies more than
-   ``jump3_px`` from it: the held
-   answer was the error (a surface that left, a gross miss that the network has since
-   corrected); a noise flip rarely repeats itself. Everywhere else the new answer stands as it
-   is, so real motion is not lagged.
+   ``jump3_px`` from it: the held answer was the error (a surface that left, a gross miss that
+   the network has since corrected); a noise flip rarely repeats itself. It is released too
+   where the last three frames' own answers lie on a line (steps of at least ``trend_min_px``,
+   the new one within ``trend_agree_px`` of the line), over at least ``trend_region`` of the
+   window, and the new answer lies more than ``trend_px`` from the held one: a surface
+   approaching or receding, whose image hardly changes (its disparity grows by 2 px a frame
+   while the slew follows at half a pixel). Everywhere else the new answer stands as it is, so
+   real motion is not lagged.
 4. **Reset.** Where the camera moved by more than ``max_shift_px`` or less than
-   ``min_static_share`` of the pixels are static, the scene changed: the new answer stands
+   ``min_static_share`` of the pixels are static, the scene changed; where less than
+   ``lost_share`` of the frame has the network's confidence at 0.5 or more, the network is
+   lost (a fine periodic wall: its answers there are guesses, good in one frame and bad in the
+   next, and holding one trades a good frame for a bad one). Either way the new answer stands
    everywhere and becomes the prior.
 
 The first frame of a stream is the single request's answer, untouched. Torch-free (numpy,
@@ -46,8 +53,9 @@ WINDOW = 7
 
 @dataclass(frozen=True)
 class PriorSettings:
-    """The prior's thresholds, chosen on a mix (``python -m bench.stream``: the rig's and Aloe's
-    jittered static sequences for flicker, the generator's moving sequences for lag)."""
+    """The prior's thresholds, chosen on a mix (``python -m bench.prior_sweep``: the rig's and
+    Aloe's jittered static sequences for flicker, 16 of the generator's moving sequences for lag;
+    ``python -m bench.stream`` checks them through the service)."""
 
     change_grey: float = 4.0
     slew_px: float = 0.5
@@ -59,6 +67,11 @@ class PriorSettings:
     agree3_px: float = 2.0
     jump3_px: float = 3.0
     min_static_share: float = 0.3
+    trend_px: float = 1.5
+    trend_agree_px: float = 1.0
+    trend_min_px: float = 0.5
+    trend_region: float = 0.5
+    lost_share: float = 0.3
 
 
 @dataclass
@@ -97,9 +110,11 @@ class TemporalPrior:
         self._raw: np.ndarray | None = None
         self._raw2: np.ndarray | None = None
         self._flow = cv2.DISOpticalFlow.create(cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST)
+        self._lost = False  # the last judgement: the network lost on most of the frame
 
     def reset(self) -> None:
         self._grey = self._disp = self._raw = self._raw2 = None
+        self._lost = False
 
     def _motion(self, prev: np.ndarray, cur: np.ndarray) -> tuple[float, float, np.ndarray]:
         """The camera's shift (x, y px) and, per pixel, how far the flow departs from it."""
@@ -111,11 +126,16 @@ class TemporalPrior:
         dx, dy = (float(round(v)) if abs(v - round(v)) < 0.15 else v for v in (dx, dy))
         return dx, dy, np.hypot(flow[..., 0] - dx, flow[..., 1] - dy)
 
-    def update(self, left: np.ndarray, disparity: np.ndarray) -> tuple[np.ndarray, PriorStep]:
+    def update(self, left: np.ndarray, disparity: np.ndarray, confidence: np.ndarray | None = None
+               ) -> tuple[np.ndarray, PriorStep]:
         """The frame's answer with the prior applied, and what the prior did. ``left``: the
-        frame's left view (uint8, the answer's size); ``disparity``: (H, W) float32, NaN invalid."""
+        frame's left view (uint8, the answer's size); ``disparity``: (H, W) float32, NaN invalid;
+        ``confidence``: the network's, (H, W) in [0, 1] (without it the last frame's judgement of
+        whether the network is lost stands)."""
         s = self.settings
         cur = grey(left)
+        if confidence is not None:
+            self._lost = float((np.nan_to_num(confidence) >= 0.5).mean()) < s.lost_share
         prev_grey, prev_disp = self._grey, self._disp
         if prev_grey is None or prev_disp is None or prev_grey.shape != cur.shape:
             return self._keep(cur, disparity, PriorStep((0.0, 0.0), 0.0, True))
@@ -137,6 +157,11 @@ class TemporalPrior:
         static = (seen & (change < np.float32(s.change_grey)) & ~moving
                   & np.isfinite(moved_disp) & np.isfinite(disparity))
         share = float(static.mean())
+        if self._lost:
+            # The network is lost on most of the frame (a fine periodic wall): its answers are
+            # guesses, good in one frame and bad in the next, and holding one trades a good frame
+            # for a bad one. The new answer stands, as after a scene change.
+            return self._keep(cur, disparity, PriorStep((dx, dy), share, True))
         if share < s.min_static_share:
             return self._keep(cur, disparity, PriorStep((dx, dy), share, True))
         slew = np.float32(s.slew_px)
@@ -154,9 +179,20 @@ class TemporalPrior:
             confirmed = twice & (off > np.float32(s.jump_px))
             if self._raw2 is not None and self._raw2.shape == disparity.shape:
                 agree3 = np.float32(s.agree3_px)
+                moved_raw2 = _moved(self._raw2, dx, dy, nearest=True)
                 thrice = ((np.abs(disparity - moved_raw) <= agree3)
-                          & (np.abs(disparity - _moved(self._raw2, dx, dy, nearest=True)) <= agree3))
+                          & (np.abs(disparity - moved_raw2) <= agree3))
                 confirmed |= thrice & (off > np.float32(s.jump3_px))
+                if s.trend_px > 0:
+                    # A steady trend: the last two frames' own answers and the new one step the same
+                    # way by about the same amount (a surface approaching or receding); a noise flip
+                    # goes back and forth, it does not continue a line.
+                    step = moved_raw - moved_raw2
+                    on_line = np.abs(disparity - (moved_raw + step)) <= np.float32(s.trend_agree_px)
+                    steady = (np.abs(step) >= np.float32(s.trend_min_px)) & on_line
+                    # A surface moves as a whole; noise makes a lone pixel look steady now and then.
+                    steady &= cv2.blur(steady.astype(np.float32), (WINDOW, WINDOW)) >= np.float32(s.trend_region)
+                    confirmed |= steady & (off > np.float32(s.trend_px))
             hold = hold & ~confirmed
             raw2 = moved_raw
         out = np.where(hold, held, disparity).astype(np.float32)
