@@ -13,14 +13,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-import numpy as np
-
 from dbstereo.data.sequence import moving_sequence
 from dbstereo.metrics import stereo_metrics
 from dbstereo.realval import real_pairs
 from dbstereo.runtime.executor import OnnxStereo
 from dbstereo.runtime.temporal import PriorSettings, TemporalPrior
-from dbstereo.stability import JITTER, SIGMA, frame, noisy, sequence_flicker
+from dbstereo.stability import JITTER, SIGMA, frame, noisy_moving, sequence_flicker
 
 from .common import add_record_flag, machine, write
 
@@ -47,9 +45,8 @@ def main() -> None:
     moving = []
     for seed in range(args.sequences):
         frames = []
-        for t, f in enumerate(moving_sequence(seed, frames=8)):
-            rng = np.random.default_rng([seed, t, 7])
-            a, b = noisy(f["left"], SIGMA, rng), noisy(f["right"], SIGMA, rng)
+        seq = moving_sequence(seed, frames=8)
+        for (a, b), f in zip(noisy_moving(seq, seed), seq, strict=True):
             frames.append((a, *runtime.predict_all(a, b), f["disparity"]))
         moving.append(frames)
     wanted = {p.strip() for p in args.pairs.split(",")}

@@ -25,7 +25,7 @@ from dbstereo.client import StereoClient
 from dbstereo.data.sequence import moving_sequence
 from dbstereo.metrics import stereo_metrics
 from dbstereo.realval import real_pairs
-from dbstereo.stability import JITTER, SIGMA, frame, noisy, sequence_flicker
+from dbstereo.stability import JITTER, SIGMA, frame, noisy_moving, sequence_flicker
 
 from .common import add_record_flag, machine, served, textured_pair, write
 
@@ -117,10 +117,7 @@ def main() -> None:
         motion = []
         for seed in range(args.sequences):
             seq = moving_sequence(seed, frames=8)
-            noisy_frames = []
-            for t, f in enumerate(seq):
-                rng = np.random.default_rng([seed, t, 7])
-                noisy_frames.append((noisy(f["left"], SIGMA, rng), noisy(f["right"], SIGMA, rng)))
+            noisy_frames = noisy_moving(seq, seed)
             alone = [client.disparity(a, b) for a, b in noisy_frames]
             streamed = [d for d, _ in client.stream(noisy_frames)]
             diffs = [stereo_metrics(s, f["disparity"], 192)["bad2"] - stereo_metrics(a, f["disparity"], 192)["bad2"]

@@ -58,6 +58,17 @@ def frame(left: np.ndarray, right: np.ndarray, t: int, sigma: float, seed: int) 
     return noisy(moved["left"], sigma, rng), noisy(moved["right"], sigma, rng)
 
 
+def noisy_moving(seq: list[dict[str, np.ndarray]], seed: int, sigma: float = SIGMA) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The views of a moving sequence (data/sequence.py), frame t with its own noise per view,
+    seeded by (``seed``, t): the frames the stream's lag is measured on (bench.stream,
+    bench.prior_sweep, tests/test_stream.py), the same in each."""
+    out = []
+    for t, f in enumerate(seq):
+        rng = np.random.default_rng([seed, t, 7])
+        out.append((noisy(f["left"], sigma, rng), noisy(f["right"], sigma, rng)))
+    return out
+
+
 def back(disp: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
     """Frame t's answer in the first frame's pixels, and where it exists there."""
     dx, dy = JITTER[t]

@@ -220,15 +220,13 @@ def test_prior_follows_an_approaching_surface_and_steps_aside_where_the_network_
     from dbstereo.data.sequence import moving_sequence
     from dbstereo.metrics import stereo_metrics
     from dbstereo.runtime.temporal import PriorSettings
-    from dbstereo.stability import SIGMA, noisy
+    from dbstereo.stability import noisy_moving
 
     runtime = OnnxStereo("model_store/dbstereo-tiny", intra_threads=2)
     for seed, frames in ((6, 4), (3, 8)):
-        answers = []
-        for t, f in enumerate(moving_sequence(seed, frames=frames)):
-            rng = np.random.default_rng([seed, t, 7])
-            a, b = noisy(f["left"], SIGMA, rng), noisy(f["right"], SIGMA, rng)
-            answers.append((a, *runtime.predict_all(a, b), f["disparity"]))
+        seq = moving_sequence(seed, frames=frames)
+        answers = [(a, *runtime.predict_all(a, b), f["disparity"])
+                   for (a, b), f in zip(noisy_moving(seq, seed), seq, strict=True)]
 
         def worst(settings: PriorSettings | None, answers=answers) -> tuple[float, list[bool]]:
             prior, diffs, resets = TemporalPrior(settings), [], []
@@ -253,13 +251,10 @@ def test_the_stream_knows_the_network_is_lost_on_frames_that_skip_the_wide_range
     single requests."""
     from dbstereo.data.sequence import moving_sequence
     from dbstereo.metrics import stereo_metrics
-    from dbstereo.stability import SIGMA, noisy
+    from dbstereo.stability import noisy_moving
 
     seq = moving_sequence(3, frames=6)
-    views = []
-    for t, f in enumerate(seq):
-        rng = np.random.default_rng([3, t, 7])
-        views.append((noisy(f["left"], SIGMA, rng), noisy(f["right"], SIGMA, rng)))
+    views = noisy_moving(seq, 3)
     with app_client.websocket_connect("/v1/stream") as ws:
         ws.send_text(json.dumps({"format": "npy"}))
         assert ws.receive_json()["type"] == "ready"
