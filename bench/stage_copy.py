@@ -15,9 +15,12 @@ from pathlib import Path
 
 # Config keys of the guided stage and the native step's params they become (guided_settings.py).
 PARAMS = {"guided_view_sigma": "view_sigma", "guided_switch_margin": "switch_margin",
-          "guided_prior_weight": "prior_weight", "propagation_rounds": "rounds"}
-# Keys that belong to the full-resolution stage block only (the half_stage keeps its own rounds).
-STAGE_ONLY = {"propagation_rounds"}
+          "guided_prior_weight": "prior_weight", "propagation_rounds": "rounds",
+          "guided_median_passes": "median_passes"}
+# The blocks each key reaches, where not every stage block: the half_stage and deep_stage keep
+# their own rounds, and the half_stage has no median (export_pipeline).
+BLOCKS = {"propagation_rounds": ("stage",), "guided_median_passes": ("stage", "deep_stage")}
+INTEGER = {"propagation_rounds", "guided_median_passes"}
 
 
 def main() -> None:
@@ -35,8 +38,8 @@ def main() -> None:
         key, _, value = item.partition("=")
         if key not in PARAMS:
             raise SystemExit(f"--set {key}: one of {', '.join(PARAMS)}")
-        card["config"][key] = int(value) if key in STAGE_ONLY else float(value)
-        for block in ("stage",) if key in STAGE_ONLY else ("stage", "half_stage"):
+        card["config"][key] = int(value) if key in INTEGER else float(value)
+        for block in BLOCKS.get(key, ("stage", "half_stage", "deep_stage")):
             for step in (card.get("pipeline") or {}).get(block, {}).get("native") or []:
                 if step.get("native") == "guided_stage":
                     step["params"][PARAMS[key]] = card["config"][key]

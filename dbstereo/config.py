@@ -74,6 +74,10 @@ class VariantConfig:
     # of this sigma (px; 0: the views as they are), so that sensor noise does not decide between
     # near-equal hypotheses (runtime/view_smoothing.py; bench.flicker_sources).
     guided_view_sigma: float = 0.0
+    # Inference only ("guided"): the stage's answer ends with this many 5x5 medians (0: none), so
+    # that the wobble the network's grid and sensor noise leave does not reach the caller
+    # (runtime/median_filter.py).
+    guided_median_passes: int = 0
     extra: dict = field(default_factory=dict)
 
     @property
@@ -152,7 +156,7 @@ VARIANTS["s-lite0"] = replace(VARIANTS["s"], name="s-lite0", backbone="lite0", f
 GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (4, 8, 16, 32, 64), "propagation_rounds": 2,
                    "search_radius": 3, "guided_filter_subsample": 2,
                    "guided_filter_upsample": "output", "guided_prior_weight": 0.001, "guided_prior_cap": None,
-                   "guided_view_sigma": 0.7}
+                   "guided_view_sigma": 0.7, "guided_median_passes": 3}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "s-lite0": 2.57e6, "m": 30.2e6, "l": 68.49e6}

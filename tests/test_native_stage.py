@@ -238,3 +238,64 @@ def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
     unsmoothed = get_variant("tiny", **{**GUIDED_MATCHING, "guided_view_sigma": 0.0})
     plain = GuidedStage(StageSettings.from_config(unsmoothed.to_dict()))(prior, lt, rt)
     assert (np.abs(plain - got) > 0.01).mean() > 0.05, "the smoothing is what the stage scores on"
+
+
+def test_the_median_ends_the_stage_the_same_way_in_torch_and_natively():
+    """``guided_median_passes``: the stage's answer ends with 5x5 medians (runtime/median_filter.py,
+    net/median_filter.py). Both implementations select the same value at every pixel, borders
+    included; a pass removes isolated speckle and keeps a step edge where it is; inputs that
+    differ by at most e give answers that differ by at most e (near-tie flips are not amplified)."""
+    import torch
+
+    from dbstereo.net.median_filter import MedianFilter
+    from dbstereo.runtime.median_filter import median_passes
+
+    rng = np.random.default_rng(5)
+    disp = np.round(rng.normal(30, 4, (2, 37, 53)), 1).astype(np.float32)  # rounded: many ties
+    for passes in (1, 3):
+        with torch.no_grad():
+            want = MedianFilter(passes)(torch.from_numpy(disp)[:, None])[:, 0].numpy()
+        got = np.stack([median_passes(d, passes) for d in disp])
+        np.testing.assert_array_equal(got, want)
+    first = disp[0]
+    assert median_passes(first, 0) is first
+
+    step = np.where(np.arange(64)[None, :] < 30, 40.0, 12.0).astype(np.float32).repeat(48, 0)
+    speckled = step.copy()
+    spots = rng.integers(3, 45, (40, 2))
+    speckled[spots[:, 0], spots[:, 1] + rng.integers(0, 16, 40)] += rng.choice([-25.0, 25.0], 40).astype(np.float32)
+    assert (speckled != step).sum() >= 35
+    np.testing.assert_array_equal(median_passes(speckled, 1), step)
+
+    e = 0.3
+    nudged = disp[0] + rng.uniform(-e, e, disp[0].shape).astype(np.float32)
+    assert np.abs(median_passes(nudged, 2) - median_passes(disp[0], 2)).max() <= e + 1e-5
+
+
+def test_the_stage_with_its_median_is_the_same_function_in_torch_and_natively():
+    """The native stage applies the median its settings ask for, as the torch stage does: the two
+    agree but for near-tie flips, and the median changes the answer."""
+    import torch
+
+    from dbstereo.config import GUIDED_MATCHING, get_variant
+    from dbstereo.net.model import DBStereo
+    from dbstereo.runtime.guided_settings import StageSettings
+    from dbstereo.runtime.guided_stage import GuidedStage
+
+    cfg = get_variant("tiny", **{**GUIDED_MATCHING, "guided_median_passes": 2})
+    matching = DBStereo(cfg).matching.eval()
+    rng = np.random.default_rng(4)
+    left, right = stereo_pair(96, 160, shift=9, seed=3)
+    noisy = [np.clip(v + rng.normal(0, 2, v.shape), 0, 255).astype(np.uint8) for v in (left, right)]
+    lt, rt = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in noisy)
+    prior = np.full((96, 160), 8.0, np.float32) + rng.normal(0, 1.5, (96, 160)).astype(np.float32)
+    with torch.no_grad():
+        want = matching(torch.from_numpy(prior)[None, None], torch.from_numpy(lt)[None],
+                        torch.from_numpy(rt)[None])[0, 0].numpy()
+    settings = StageSettings.from_config(cfg.to_dict())
+    assert settings.median_passes == 2
+    got = GuidedStage(settings)(prior, lt, rt)
+    diff = np.abs(got - want)
+    assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
+    without = GuidedStage(StageSettings.from_config({**cfg.to_dict(), "guided_median_passes": 0}))(prior, lt, rt)
+    assert (np.abs(without - got) > 0.01).mean() > 0.05

@@ -11,6 +11,7 @@ import pytest
 from conftest import ROOT
 from pydantic import ValidationError
 
+from dbstereo.config import GUIDED_MATCHING
 from dbstereo.manifest import Manifest
 from dbstereo.realval import real_pairs, rig_folder
 from dbstereo.runtime.executor import OnnxStereo, StereoRuntime, plan
@@ -31,6 +32,12 @@ def test_shipped_folders_have_both_implementations_of_every_block(folder):
     assert pipe.half_stage.native[0].params["rounds"] < pipe.stage.native[0].params["rounds"]
     assert pipe.deep_stage is not None and set(pipe.deep_stage.implementations()) == {"native", "graph"}
     assert pipe.deep_stage.native[0].params["rounds"] > pipe.stage.native[0].params["rounds"]
+    # The median ends the caller's answer (stage, deep_stage), not the half pass that is merged
+    # and refined again (runtime/median_filter.py).
+    config = Manifest.read(folder / "model.json").config
+    assert config["guided_median_passes"] == GUIDED_MATCHING["guided_median_passes"] > 0
+    assert [b.native[0].params["median_passes"] for b in (pipe.stage, pipe.deep_stage, pipe.half_stage)] == [
+        config["guided_median_passes"]] * 2 + [0]
     assert [s.name for s in pipe.network.native or []] == ["features", "cost_volume", "aggregation", "regression",
                                                            "upsampler"]
 
@@ -69,7 +76,11 @@ def test_the_gpu_providers_function_is_the_cpus_on_real_pairs(folder):
 @pytest.mark.parametrize("block", ["stage", "half_stage", "deep_stage"])
 def test_the_graph_stage_is_the_native_one_on_the_same_input(block):
     """Each stage block's two implementations on one network answer (one pass): everything but
-    near-tie flips agrees to float rounding, the flips on at most 0.5 % of pixels."""
+    near-tie flips agrees to float rounding. The flips move at most 0.25 % of pixels by more
+    than 0.5 px; the median that ends the stage passes a flip's neighbours another order
+    statistic of their window, so more pixels (at most 1.5 %) move by more than 0.01 px
+    (tiny 3.6.0 on these pairs: stage 0.56 % and 0.10 %, deep_stage 1.14 % and 0.20 %; without
+    the median 0.30 % and 0.09 %, 0.48 % and 0.20 %)."""
     from conftest import stereo_pair
 
     from dbstereo.data.datasets import SyntheticSplit
@@ -78,7 +89,7 @@ def test_the_graph_stage_is_the_native_one_on_the_same_input(block):
     native = StereoRuntime(TINY, intra_threads=2, wide_range=False)
     graph = StereoRuntime(TINY, intra_threads=2, wide_range=False, implementations={block: "graph"})
     ds = SyntheticSplit("test", 2, 192, 384)
-    flips = total = 0
+    flips = jumps = total = 0
     for left, right in [(ds[i]["left"], ds[i]["right"]) for i in range(2)] + [stereo_pair(96, 160, shift=9, seed=3)]:
         lt, rt, (h, w) = prepare_views(left, right, 32)
         disp = native.network(lt[None], rt[None])[0]
@@ -87,8 +98,9 @@ def test_the_graph_stage_is_the_native_one_on_the_same_input(block):
         diff = np.abs(a - b)
         assert np.median(diff) < 1e-4
         flips += int((diff > 0.01).sum())
+        jumps += int((diff > 0.5).sum())
         total += diff.size
-    assert flips / total <= 0.005
+    assert flips / total <= 0.015 and jumps / total <= 0.0025, (flips / total, jumps / total)
 
 
 def test_a_folder_written_before_pipelines_still_runs_the_same(tmp_path):

@@ -311,7 +311,8 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
       native stage;
     - where the model has a stage, its graph implementation (``StageOnly``, ``STAGE_FILE``);
     - with ``half_rounds``, a ``half_stage`` block: the same stage with that many propagation
-      rounds, for the wide-range pass (natively and as ``HALF_STAGE_FILE``);
+      rounds and no median (its answer is merged and refined again, not the caller's), for the
+      wide-range pass (natively and as ``HALF_STAGE_FILE``);
     - with ``deep_rounds``, a ``deep_stage`` block the same way (``DEEP_STAGE_FILE``), for the
       ``best`` profile.
     """
@@ -326,7 +327,8 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
     if has_stage:
         jobs.append((model, folder / STAGE_FILE, "stage"))
     if half_rounds is not None:
-        jobs.append((with_stage_settings(model, propagation_rounds=half_rounds), folder / HALF_STAGE_FILE, "stage"))
+        jobs.append((with_stage_settings(model, propagation_rounds=half_rounds, guided_median_passes=0),
+                     folder / HALF_STAGE_FILE, "stage"))
     if deep_rounds is not None:
         jobs.append((with_stage_settings(model, propagation_rounds=deep_rounds), folder / DEEP_STAGE_FILE, "stage"))
     if native_stage:
@@ -343,8 +345,8 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
         config = model.cfg.to_dict()
         native = from_stage_graph(_stage_free_entry(model, folder), config, path.name, sha256_of(path), outputs)
         stage = Block(native=native.stage.native if native.stage else None, graph=stage_graph)
-        half, deep = (Block(native=[guided_stage_step(config, rounds)], graph=graph) if rounds is not None else None
-                      for rounds, graph in ((half_rounds, half_graph), (deep_rounds, deep_graph)))
+        half, deep = (Block(native=[guided_stage_step(config, rounds, median)], graph=graph) if rounds is not None else None
+                      for rounds, graph, median in ((half_rounds, half_graph, 0), (deep_rounds, deep_graph, None)))
         return Pipeline(network=Block(native=native.network.native, graph=network_graph), stage=stage,
                         half_stage=half, deep_stage=deep)
     return Pipeline(network=Block(graph=network_graph), stage=Block(graph=stage_graph) if stage_graph else None,

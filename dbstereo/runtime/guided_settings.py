@@ -24,13 +24,16 @@ class StageSettings:
     switch_margin: float = 0.0
     # The Gaussian (sigma, px) the views are smoothed with before any cost (0: none).
     view_sigma: float = 0.0
+    # 5x5 medians of the answer at the end (runtime/median_filter.py; 0: none).
+    median_passes: int = 0
 
     @classmethod
     def from_config(cls, cfg: dict) -> StageSettings:
         return cls(tuple(int(s) for s in cfg["propagation_steps"]), int(cfg["propagation_rounds"]),
                    int(cfg["search_radius"]), float(cfg["guided_prior_weight"]),
                    None if cfg.get("guided_prior_cap") is None else float(cfg["guided_prior_cap"]),
-                   float(cfg.get("guided_switch_margin", 0.0)), float(cfg.get("guided_view_sigma", 0.0)))
+                   float(cfg.get("guided_switch_margin", 0.0)), float(cfg.get("guided_view_sigma", 0.0)),
+                   int(cfg.get("guided_median_passes", 0)))
 
 
 def supports(cfg: dict) -> bool:

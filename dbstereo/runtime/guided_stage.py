@@ -36,6 +36,7 @@ from .guided_settings import (
     TEXTURE_WINDOW,
     StageSettings,
 )
+from .median_filter import median_passes
 from .native import RUN_LOCK, numba_module
 from .view_smoothing import smooth_views
 
@@ -90,4 +91,4 @@ class GuidedStage:
         for _ in range(s.rounds if len(self.dx) > 1 else 0):
             disp = k.propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, self.dx, self.dy,
                                   s.prior_weight, cap, s.switch_margin)
-        return k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable)
+        return median_passes(k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable), s.median_passes)
