@@ -23,7 +23,7 @@ left, right, above and below for every step s; after the rounds, an integer sear
 px with a parabola fit refines to sub-pixel (local_search.subpixel_step), and ``median_passes``
 5x5 medians end it (median_filter.py). Not learned, not
 trained: inference only, inside the exported graph as plain tensor ops (Pad, Slice,
-GatherElements, AveragePool, a fixed depthwise Conv, ArgMin, TopK): TensorRT-friendly.
+GatherElements, AveragePool, a fixed depthwise Conv, ArgMin, Min, Max): TensorRT-friendly.
 """
 
 from __future__ import annotations

@@ -1,8 +1,11 @@
 """The guided stage's last step in torch: ``passes`` 5x5 medians of the disparity, borders
 replicated (runtime/median_filter.py says why; the two select the same value at every pixel).
 
-The median is the 13th largest of the 25 shifted copies (TopK): ONNX has no Median op and
-the exporter does not translate ``torch.median``, while TopK is plain on every provider.
+The median of each window is found by forgetful selection over its 25 shifted copies: keep 14,
+drop the smallest and the largest, take in the next, until three are left, whose median it is.
+Only Min and Max: ONNX has no Median op, the exporter does not translate ``torch.median``, and
+TopK over the copies took onnxruntime's CPU provider 436 ms a pass at 640x480 against 43 ms
+for this (one run, 2 threads).
 """
 
 from __future__ import annotations
@@ -14,6 +17,30 @@ from torch import nn
 from ..runtime.median_filter import MEDIAN_WINDOW
 
 
+def _without_extremes(values: list[torch.Tensor]) -> list[torch.Tensor]:
+    """The values less their elementwise smallest and largest (one bubble pass each way)."""
+    xs = list(values)
+    for i in range(len(xs) - 1):  # the largest to the end
+        xs[i], xs[i + 1] = torch.minimum(xs[i], xs[i + 1]), torch.maximum(xs[i], xs[i + 1])
+    for i in range(len(xs) - 2, 0, -1):  # the smallest to the front
+        xs[i - 1], xs[i] = torch.minimum(xs[i - 1], xs[i]), torch.maximum(xs[i - 1], xs[i])
+    return xs[1:-1]
+
+
+def window_median(disp: torch.Tensor) -> torch.Tensor:
+    """(B, 1, H, W) -> the median of each pixel's 5x5 window, borders replicated."""
+    k, r = MEDIAN_WINDOW, MEDIAN_WINDOW // 2
+    h, w = disp.shape[-2:]
+    padded = F.pad(disp, (r, r, r, r), mode="replicate")
+    copies = [padded[:, :, i:i + h, j:j + w] for i in range(k) for j in range(k)]
+    keep = len(copies) // 2 + 2
+    pool, rest = copies[:keep], copies[keep:]
+    for value in rest:
+        pool = _without_extremes(pool) + [value]
+    a, b, c = pool
+    return torch.maximum(torch.minimum(a, b), torch.minimum(torch.maximum(a, b), c))
+
+
 class MedianFilter(nn.Module):
     def __init__(self, passes: int) -> None:
         super().__init__()
@@ -23,10 +50,6 @@ class MedianFilter(nn.Module):
 
     def forward(self, disp: torch.Tensor) -> torch.Tensor:
         """(B, 1, H, W) -> the same after the passes."""
-        k, r = MEDIAN_WINDOW, MEDIAN_WINDOW // 2
         for _ in range(self.passes):
-            h, w = disp.shape[-2:]
-            padded = F.pad(disp, (r, r, r, r), mode="replicate")
-            window = torch.cat([padded[:, :, i:i + h, j:j + w] for i in range(k) for j in range(k)], dim=1)
-            disp = torch.topk(window, k * k // 2 + 1, dim=1).values[:, -1:]
+            disp = window_median(disp)
         return disp
