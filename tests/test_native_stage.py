@@ -202,16 +202,40 @@ def test_the_stage_threads_wait_passively():
         assert policy == expected, (given, policy)
 
 
-def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
-    """``guided_view_sigma``: the native stage smooths its views with the kernel the torch stage
-    convolves with (runtime/view_smoothing.py), and the two agree but for near-tie flips; the
-    smoothing changes the answer, and a constant image stays constant."""
+def _stage_both_ways(overrides: dict, seed: int, spread: float):
+    """The torch stage and the native one on the same noisy pair and noisy prior, for the
+    shipped stage settings with ``overrides``: the torch answer, the native answer, the native
+    settings, and a function giving the native answer with other config keys changed."""
     import torch
 
     from dbstereo.config import GUIDED_MATCHING, get_variant
     from dbstereo.net.model import DBStereo
     from dbstereo.runtime.guided_settings import StageSettings
     from dbstereo.runtime.guided_stage import GuidedStage
+
+    cfg = get_variant("tiny", **{**GUIDED_MATCHING, **overrides})
+    matching = DBStereo(cfg).matching.eval()
+    rng = np.random.default_rng(seed)
+    left, right = stereo_pair(96, 160, shift=9, seed=3)
+    noisy = [np.clip(v + rng.normal(0, 2, v.shape), 0, 255).astype(np.uint8) for v in (left, right)]
+    lt, rt = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in noisy)
+    prior = np.full((96, 160), 8.0, np.float32) + rng.normal(0, spread, (96, 160)).astype(np.float32)
+    with torch.no_grad():
+        want = matching(torch.from_numpy(prior)[None, None], torch.from_numpy(lt)[None],
+                        torch.from_numpy(rt)[None])[0, 0].numpy()
+    settings = StageSettings.from_config(cfg.to_dict())
+
+    def native(**other):
+        return GuidedStage(StageSettings.from_config({**cfg.to_dict(), **other}))(prior, lt, rt)
+
+    return want, GuidedStage(settings)(prior, lt, rt), settings, native
+
+
+def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
+    """``guided_view_sigma``: the native stage smooths its views with the kernel the torch stage
+    convolves with (runtime/view_smoothing.py), and the two agree but for near-tie flips; the
+    smoothing changes the answer, and a constant image stays constant."""
+    from dbstereo.config import GUIDED_MATCHING
     from dbstereo.runtime.view_smoothing import gaussian_kernel, smooth_views
 
     k = gaussian_kernel(0.7)
@@ -220,23 +244,11 @@ def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
     np.testing.assert_allclose(smooth_views(flat, 0.7), flat, atol=1e-6)
 
     assert GUIDED_MATCHING["guided_view_sigma"] == 0.7, "what the shipped folders run"
-    cfg = get_variant("tiny", **GUIDED_MATCHING)
-    matching = DBStereo(cfg).matching.eval()
-    rng = np.random.default_rng(2)
-    left, right = stereo_pair(96, 160, shift=9, seed=3)
-    noisy = [np.clip(v + rng.normal(0, 2, v.shape), 0, 255).astype(np.uint8) for v in (left, right)]
-    lt, rt = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in noisy)
-    prior = np.full((96, 160), 8.0, np.float32) + rng.normal(0, 0.7, (96, 160)).astype(np.float32)
-    with torch.no_grad():
-        want = matching(torch.from_numpy(prior)[None, None], torch.from_numpy(lt)[None],
-                        torch.from_numpy(rt)[None])[0, 0].numpy()
-    settings = StageSettings.from_config(cfg.to_dict())
+    want, got, settings, native = _stage_both_ways({}, seed=2, spread=0.7)
     assert settings.view_sigma == 0.7
-    got = GuidedStage(settings)(prior, lt, rt)
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
-    unsmoothed = get_variant("tiny", **{**GUIDED_MATCHING, "guided_view_sigma": 0.0})
-    plain = GuidedStage(StageSettings.from_config(unsmoothed.to_dict()))(prior, lt, rt)
+    plain = native(guided_view_sigma=0.0)
     assert (np.abs(plain - got) > 0.01).mean() > 0.05, "the smoothing is what the stage scores on"
 
 
@@ -275,27 +287,8 @@ def test_the_median_ends_the_stage_the_same_way_in_torch_and_natively():
 def test_the_stage_with_its_median_is_the_same_function_in_torch_and_natively():
     """The native stage applies the median its settings ask for, as the torch stage does: the two
     agree but for near-tie flips, and the median changes the answer."""
-    import torch
-
-    from dbstereo.config import GUIDED_MATCHING, get_variant
-    from dbstereo.net.model import DBStereo
-    from dbstereo.runtime.guided_settings import StageSettings
-    from dbstereo.runtime.guided_stage import GuidedStage
-
-    cfg = get_variant("tiny", **{**GUIDED_MATCHING, "guided_median_passes": 2})
-    matching = DBStereo(cfg).matching.eval()
-    rng = np.random.default_rng(4)
-    left, right = stereo_pair(96, 160, shift=9, seed=3)
-    noisy = [np.clip(v + rng.normal(0, 2, v.shape), 0, 255).astype(np.uint8) for v in (left, right)]
-    lt, rt = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in noisy)
-    prior = np.full((96, 160), 8.0, np.float32) + rng.normal(0, 1.5, (96, 160)).astype(np.float32)
-    with torch.no_grad():
-        want = matching(torch.from_numpy(prior)[None, None], torch.from_numpy(lt)[None],
-                        torch.from_numpy(rt)[None])[0, 0].numpy()
-    settings = StageSettings.from_config(cfg.to_dict())
+    want, got, settings, native = _stage_both_ways({"guided_median_passes": 2}, seed=4, spread=1.5)
     assert settings.median_passes == 2
-    got = GuidedStage(settings)(prior, lt, rt)
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
-    without = GuidedStage(StageSettings.from_config({**cfg.to_dict(), "guided_median_passes": 0}))(prior, lt, rt)
-    assert (np.abs(without - got) > 0.01).mean() > 0.05
+    assert (np.abs(native(guided_median_passes=0) - got) > 0.01).mean() > 0.05
