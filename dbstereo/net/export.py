@@ -326,11 +326,14 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
     jobs: list[GraphJob] = [(network_only(model), path, "full")]
     if has_stage:
         jobs.append((model, folder / STAGE_FILE, "stage"))
-    if half_rounds is not None:
-        jobs.append((with_stage_settings(model, propagation_rounds=half_rounds, guided_median_passes=0),
-                     folder / HALF_STAGE_FILE, "stage"))
-    if deep_rounds is not None:
-        jobs.append((with_stage_settings(model, propagation_rounds=deep_rounds), folder / DEEP_STAGE_FILE, "stage"))
+    # The half and deep stages' settings, once: their graphs and native steps both come from these.
+    half = (with_stage_settings(model, propagation_rounds=half_rounds, guided_median_passes=0)
+            if half_rounds is not None else None)
+    deep = with_stage_settings(model, propagation_rounds=deep_rounds) if deep_rounds is not None else None
+    if half is not None:
+        jobs.append((half, folder / HALF_STAGE_FILE, "stage"))
+    if deep is not None:
+        jobs.append((deep, folder / DEEP_STAGE_FILE, "stage"))
     if native_stage:
         jobs += _stage_free_jobs(model, folder)
     export_graphs(jobs, workers)
@@ -339,16 +342,16 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
     network_graph = [Step(name="network", graph=path.name, sha256=sha256_of(path), inputs={"left": "left", "right": "right"},
                           outputs={n: n for n in outputs})]
     stage_graph = _stage_step(folder / STAGE_FILE) if has_stage else None
-    half_graph = _stage_step(folder / HALF_STAGE_FILE) if half_rounds is not None else None
-    deep_graph = _stage_step(folder / DEEP_STAGE_FILE) if deep_rounds is not None else None
+    half_graph = _stage_step(folder / HALF_STAGE_FILE) if half is not None else None
+    deep_graph = _stage_step(folder / DEEP_STAGE_FILE) if deep is not None else None
     if native_stage:
         config = model.cfg.to_dict()
         native = from_stage_graph(_stage_free_entry(model, folder), config, path.name, sha256_of(path), outputs)
         stage = Block(native=native.stage.native if native.stage else None, graph=stage_graph)
-        half, deep = (Block(native=[guided_stage_step(config, rounds, median)], graph=graph) if rounds is not None else None
-                      for rounds, graph, median in ((half_rounds, half_graph, 0), (deep_rounds, deep_graph, None)))
+        half_block, deep_block = (Block(native=[guided_stage_step(m.cfg.to_dict())], graph=graph) if m is not None else None
+                                  for m, graph in ((half, half_graph), (deep, deep_graph)))
         return Pipeline(network=Block(native=native.network.native, graph=network_graph), stage=stage,
-                        half_stage=half, deep_stage=deep)
+                        half_stage=half_block, deep_stage=deep_block)
     return Pipeline(network=Block(graph=network_graph), stage=Block(graph=stage_graph) if stage_graph else None,
                     half_stage=Block(graph=half_graph) if half_graph else None,
                     deep_stage=Block(graph=deep_graph) if deep_graph else None)

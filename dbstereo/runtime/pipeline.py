@@ -192,13 +192,9 @@ def guided_stage_params(config: dict[str, Any]) -> dict[str, Any]:
     return params
 
 
-def guided_stage_step(config: dict[str, Any], rounds: int | None = None, median_passes: int | None = None) -> Step:
-    """The native guided stage; ``rounds`` (and ``median_passes``) other than the config's for a
-    half_stage or deep_stage."""
+def guided_stage_step(config: dict[str, Any]) -> Step:
+    """The native guided stage of a variant config (a half_stage's or deep_stage's: the config
+    with their own settings, net/export.py)."""
     params = guided_stage_params(config)
-    if rounds is not None:
-        params["rounds"] = int(rounds)
-    if median_passes is not None:
-        params["median_passes"] = int(median_passes)
     return Step(name="guided_stage", native="guided_stage", params=params,
                 inputs=_identity("disparity", "left", "right"), outputs=_identity("disparity"))
