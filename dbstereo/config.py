@@ -78,6 +78,11 @@ class VariantConfig:
     # that the wobble the network's grid and sensor noise leave does not reach the caller
     # (runtime/median_filter.py).
     guided_median_passes: int = 0
+    # Inference only ("guided"): where the left view has too little texture for the stage to
+    # place a sub-pixel answer (its texture mask), the answer is replaced by this many 5x5
+    # medians of it at half resolution (0: none), so a flat wall gets one smooth answer instead
+    # of the network's wobble (runtime/median_filter.py's flat_median).
+    guided_flat_median_passes: int = 0
     extra: dict = field(default_factory=dict)
 
     @property
@@ -154,9 +159,9 @@ VARIANTS["s-lite0"] = replace(VARIANTS["s"], name="s-lite0", backbone="lite0", f
 # The full-resolution stage settings ``dbstereo export --matching guided`` (and choose_graph)
 # apply to a checkpoint: chosen on the synthetic val split and the real validation pair together.
 GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (4, 8, 16, 32, 64), "propagation_rounds": 2,
-                   "search_radius": 3, "guided_filter_subsample": 2,
+                   "search_radius": 5, "guided_filter_subsample": 2,
                    "guided_filter_upsample": "output", "guided_prior_weight": 0.001, "guided_prior_cap": None,
-                   "guided_view_sigma": 0.7, "guided_median_passes": 3}
+                   "guided_view_sigma": 0.7, "guided_median_passes": 3, "guided_flat_median_passes": 3}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "s-lite0": 2.57e6, "m": 30.2e6, "l": 68.49e6}

@@ -4,6 +4,7 @@ implementations are held together in test_pipeline.py)."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from conftest import ROOT, stereo_pair
@@ -292,3 +293,72 @@ def test_the_stage_with_its_median_is_the_same_function_in_torch_and_natively():
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
     assert (np.abs(native(guided_median_passes=0) - got) > 0.01).mean() > 0.05
+
+
+def test_the_flat_median_is_the_same_in_torch_and_natively_and_smooths_only_flat_pixels():
+    """``guided_flat_median_passes``: where the stage's texture mask is off, the answer comes
+    from 5x5 medians at half resolution (runtime/median_filter.py's flat_median,
+    net/median_filter.py's FlatMedian). The two agree to float rounding; textured pixels keep
+    their answer exactly; on a flat patch, a blob-shaped wobble around a plane (what the
+    network's grid leaves) is pulled to the plane."""
+    import torch
+
+    from dbstereo.net.median_filter import FlatMedian
+    from dbstereo.runtime.median_filter import flat_median
+
+    rng = np.random.default_rng(8)
+    h, w = 48, 64
+    plane = (20.0 + 0.05 * np.arange(w)[None, :] + 0.02 * np.arange(h)[:, None]).astype(np.float32)
+    blobs = rng.uniform(-1.5, 1.5, (h // 4, w // 4)).astype(np.float32).repeat(4, 0).repeat(4, 1)
+    disp = plane + blobs
+    textured = np.zeros((h, w), bool)
+    textured[:, : w // 4] = True
+    textured[rng.random((h, w)) < 0.1] = True
+    for passes in (1, 3):
+        with torch.no_grad():
+            want = FlatMedian(passes)(torch.from_numpy(disp)[None, None], torch.from_numpy(textured)[None, None])[0, 0]
+        got = flat_median(disp, textured, passes)
+        np.testing.assert_allclose(got, want.numpy(), atol=1e-4)
+        np.testing.assert_array_equal(got[textured], disp[textured])
+    assert flat_median(disp, textured, 0) is disp
+    inner = ~textured
+    inner[:4], inner[-4:], inner[:, -4:] = False, False, False  # away from the borders
+    before = np.abs(disp - plane)[inner].mean()
+    after = np.abs(flat_median(disp, textured, 3) - plane)[inner].mean()
+    assert before > 0.6 and after < 0.5 * before, (before, after)
+
+
+def test_the_stage_with_its_flat_median_is_the_same_function_in_torch_and_natively():
+    """The native stage applies the flat median its settings ask for where its own texture mask
+    is off, as the torch stage does: on a pair whose left view has a flat band, the two agree
+    but for near-tie flips, and the flat median changes the answer in the band only."""
+    import torch
+
+    from dbstereo.config import GUIDED_MATCHING, get_variant
+    from dbstereo.net.model import DBStereo
+    from dbstereo.runtime.guided_settings import MIN_TEXTURE, StageSettings
+    from dbstereo.runtime.guided_stage import GuidedStage
+    from dbstereo.runtime.view_smoothing import smooth_views
+
+    cfg = get_variant("tiny", **{**GUIDED_MATCHING, "guided_flat_median_passes": 3})
+    matching = DBStereo(cfg).matching.eval()
+    rng = np.random.default_rng(6)
+    left, right = stereo_pair(96, 160, shift=9, seed=3)
+    left, right = left.copy(), right.copy()
+    left[:, 60:100], right[:, 51:91] = 128, 128  # a flat wall, the same in both views
+    lt, rt = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in (left, right))
+    prior = (np.full((96, 160), 9.0) + rng.normal(0, 1.5, (96, 160))).astype(np.float32)
+    with torch.no_grad():
+        want = matching(torch.from_numpy(prior)[None, None], torch.from_numpy(lt)[None],
+                        torch.from_numpy(rt)[None])[0, 0].numpy()
+    settings = StageSettings.from_config(cfg.to_dict())
+    assert settings.flat_median_passes == 3
+    grey = smooth_views(lt, settings.view_sigma).mean(axis=0)  # what the stage's texture mask reads
+    got = GuidedStage(settings)(prior, lt, rt)
+    diff = np.abs(got - want)
+    assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
+    plain = GuidedStage(StageSettings.from_config({**cfg.to_dict(), "guided_flat_median_passes": 0}))(prior, lt, rt)
+    changed = np.abs(got - plain) > 1e-6
+    textured = (np.sqrt(np.maximum(cv2.boxFilter(grey * grey, -1, (7, 7)) - cv2.boxFilter(grey, -1, (7, 7)) ** 2, 0))
+                > MIN_TEXTURE)
+    assert changed[:, 66:94].mean() > 0.5 and not changed[textured].any()

@@ -32,12 +32,16 @@ def test_shipped_folders_have_both_implementations_of_every_block(folder):
     assert pipe.half_stage.native[0].params["rounds"] < pipe.stage.native[0].params["rounds"]
     assert pipe.deep_stage is not None and set(pipe.deep_stage.implementations()) == {"native", "graph"}
     assert pipe.deep_stage.native[0].params["rounds"] > pipe.stage.native[0].params["rounds"]
-    # The median ends the caller's answer (stage, deep_stage), not the half pass that is merged
-    # and refined again (runtime/median_filter.py).
+    # The median ends every stage's answer, the wide-range pass's half answer's too
+    # (runtime/median_filter.py).
     config = Manifest.read(folder / "model.json").config
     assert config["guided_median_passes"] == GUIDED_MATCHING["guided_median_passes"] > 0
     assert [b.native[0].params["median_passes"] for b in (pipe.stage, pipe.deep_stage, pipe.half_stage)] == [
-        config["guided_median_passes"]] * 2 + [0]
+        config["guided_median_passes"]] * 3
+    # So do the flat pixels' half-resolution medians, and every stage searches as far.
+    for key, param in (("guided_flat_median_passes", "flat_median_passes"), ("search_radius", "radius")):
+        assert config[key] == GUIDED_MATCHING[key] > 0
+        assert [b.native[0].params[param] for b in (pipe.stage, pipe.deep_stage, pipe.half_stage)] == [config[key]] * 3
     assert [s.name for s in pipe.network.native or []] == ["features", "cost_volume", "aggregation", "regression",
                                                            "upsampler"]
 

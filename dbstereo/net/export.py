@@ -311,8 +311,7 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
       native stage;
     - where the model has a stage, its graph implementation (``StageOnly``, ``STAGE_FILE``);
     - with ``half_rounds``, a ``half_stage`` block: the same stage with that many propagation
-      rounds and no median (its answer is merged and refined again, not the caller's), for the
-      wide-range pass (natively and as ``HALF_STAGE_FILE``);
+      rounds, for the wide-range pass (natively and as ``HALF_STAGE_FILE``);
     - with ``deep_rounds``, a ``deep_stage`` block the same way (``DEEP_STAGE_FILE``), for the
       ``best`` profile.
     """
@@ -327,8 +326,7 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
     if has_stage:
         jobs.append((model, folder / STAGE_FILE, "stage"))
     # The half and deep stages' settings, once: their graphs and native steps both come from these.
-    half = (with_stage_settings(model, propagation_rounds=half_rounds, guided_median_passes=0)
-            if half_rounds is not None else None)
+    half = with_stage_settings(model, propagation_rounds=half_rounds) if half_rounds is not None else None
     deep = with_stage_settings(model, propagation_rounds=deep_rounds) if deep_rounds is not None else None
     if half is not None:
         jobs.append((half, folder / HALF_STAGE_FILE, "stage"))

@@ -20,10 +20,12 @@ than near ones, and were what raised the synthetic EPE (bench/choose_graph.py me
 
 Each round gives every pixel the best of its own disparity and those found ``s`` pixels to its
 left, right, above and below for every step s; after the rounds, an integer search of +-radius
-px with a parabola fit refines to sub-pixel (local_search.subpixel_step), and ``median_passes``
-5x5 medians end it (median_filter.py). Not learned, not
+px with a parabola fit refines to sub-pixel (local_search.subpixel_step), ``median_passes``
+5x5 medians follow, and ``flat_median_passes`` half-resolution ones where the view is too flat
+for the search (median_filter.py). Not learned, not
 trained: inference only, inside the exported graph as plain tensor ops (Pad, Slice,
-GatherElements, AveragePool, a fixed depthwise Conv, ArgMin, Min, Max): TensorRT-friendly.
+GatherElements, AveragePool, a fixed depthwise Conv, ArgMin, Min, Max, Resize, Where):
+TensorRT-friendly.
 """
 
 from __future__ import annotations
@@ -33,7 +35,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .local_search import box_mean, subpixel_step, warp_at_offsets, window_variance
-from .median_filter import MedianFilter
+from .median_filter import FlatMedian, MedianFilter
 from .propagation import Propagation
 
 
@@ -120,7 +122,8 @@ class GuidedMatching(nn.Module):
                  max_intensity: float = 1.0, max_gradient: float = 0.3, normalize_window: int = 15,
                  normalize_eps: float = 0.02, prior_weight: float = 0.002, prior_cap: float | None = 8.0,
                  min_texture: float = 0.02, filter_subsample: int = 1, filter_upsample: str = "coefficients",
-                 switch_margin: float = 0.0, view_sigma: float = 0.0, median_passes: int = 0) -> None:
+                 switch_margin: float = 0.0, view_sigma: float = 0.0, median_passes: int = 0,
+                 flat_median_passes: int = 0) -> None:
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
@@ -137,6 +140,7 @@ class GuidedMatching(nn.Module):
         self.switch_margin = switch_margin
         self.view_sigma = view_sigma
         self.median = MedianFilter(median_passes)
+        self.flat_median = FlatMedian(flat_median_passes)
 
     def cost(self, warped: torch.Tensor, gray_left: torch.Tensor, guide_stats: tuple,
              norm_left: torch.Tensor) -> torch.Tensor:
@@ -183,5 +187,5 @@ class GuidedMatching(nn.Module):
             disp = torch.gather(hyp, 1, cost.argmin(dim=1, keepdim=True))
         # The search's hypotheses are d + whole offsets: one shared fractional weight, one gather.
         cost = self.cost(warp_at_offsets(nr, disp, self.radius), *views)
-        texture = (window_variance(gl, 7) + 1e-12).sqrt()
-        return self.median(subpixel_step(disp, cost, self.radius, texture > self.min_texture, margin=0.0))
+        textured = (window_variance(gl, 7) + 1e-12).sqrt() > self.min_texture
+        return self.flat_median(self.median(subpixel_step(disp, cost, self.radius, textured, margin=0.0)), textured)

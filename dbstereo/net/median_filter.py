@@ -1,5 +1,6 @@
-"""The guided stage's last step in torch: ``passes`` 5x5 medians of the disparity, borders
-replicated (runtime/median_filter.py says why; the two select the same value at every pixel).
+"""The guided stage's last steps in torch: ``passes`` 5x5 medians of the disparity, borders
+replicated, and the flat pixels' half-resolution median (runtime/median_filter.py says why; the
+two select the same value at every pixel, and resample the same way).
 
 The median of each window is found by forgetful selection over its 25 shifted copies: keep 14,
 drop the smallest and the largest, take in the next, until three are left, whose median it is.
@@ -53,3 +54,27 @@ class MedianFilter(nn.Module):
         for _ in range(self.passes):
             disp = window_median(disp)
         return disp
+
+
+def half_resolution_median(disp: torch.Tensor, passes: int) -> torch.Tensor:
+    """(B, 1, H, W), H and W even -> ``passes`` 5x5 medians of its 2x2 means, bilinearly
+    upsampled back (half-pixel centres, borders replicated: OpenCV's INTER_LINEAR)."""
+    small = F.avg_pool2d(disp, 2)
+    for _ in range(passes):
+        small = window_median(small)
+    return F.interpolate(small, size=disp.shape[-2:], mode="bilinear", align_corners=False)
+
+
+class FlatMedian(nn.Module):
+    def __init__(self, passes: int) -> None:
+        super().__init__()
+        if passes < 0:
+            raise ValueError("flat median passes >= 0")
+        self.passes = passes
+
+    def forward(self, disp: torch.Tensor, textured: torch.Tensor) -> torch.Tensor:
+        """(B, 1, H, W) disparity and texture mask -> the flat pixels from the half-resolution
+        median, the textured ones as they are."""
+        if not self.passes:
+            return disp
+        return torch.where(textured, disp, half_resolution_median(disp, self.passes))

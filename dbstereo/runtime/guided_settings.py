@@ -26,6 +26,8 @@ class StageSettings:
     view_sigma: float = 0.0
     # 5x5 medians of the answer at the end (runtime/median_filter.py; 0: none).
     median_passes: int = 0
+    # Half-resolution 5x5 medians where the left view is too flat for the stage (0: none).
+    flat_median_passes: int = 0
 
     @classmethod
     def from_config(cls, cfg: dict) -> StageSettings:
@@ -33,7 +35,7 @@ class StageSettings:
                    int(cfg["search_radius"]), float(cfg["guided_prior_weight"]),
                    None if cfg.get("guided_prior_cap") is None else float(cfg["guided_prior_cap"]),
                    float(cfg.get("guided_switch_margin", 0.0)), float(cfg.get("guided_view_sigma", 0.0)),
-                   int(cfg.get("guided_median_passes", 0)))
+                   int(cfg.get("guided_median_passes", 0)), int(cfg.get("guided_flat_median_passes", 0)))
 
 
 def supports(cfg: dict) -> bool:

@@ -36,7 +36,7 @@ from .guided_settings import (
     TEXTURE_WINDOW,
     StageSettings,
 )
-from .median_filter import median_passes
+from .median_filter import flat_median, median_passes
 from .native import RUN_LOCK, numba_module
 from .view_smoothing import smooth_views
 
@@ -91,4 +91,5 @@ class GuidedStage:
         for _ in range(s.rounds if len(self.dx) > 1 else 0):
             disp = k.propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, self.dx, self.dy,
                                   s.prior_weight, cap, s.switch_margin)
-        return median_passes(k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable), s.median_passes)
+        disp = median_passes(k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable), s.median_passes)
+        return flat_median(disp, usable, s.flat_median_passes)

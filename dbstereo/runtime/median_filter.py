@@ -1,4 +1,5 @@
-"""The guided stage's last step: a 5x5 median of its answer, ``guided_median_passes`` times.
+"""The guided stage's last steps: a 5x5 median of its answer, ``guided_median_passes`` times,
+then, where the view is too flat to match, a wider median (``flat_median``).
 
 Why: the network's 1/4-resolution answer wobbles by a pixel or two with the image's phase on
 that grid and with sensor noise, most inside weakly textured patches, and the stage keeps that
@@ -8,6 +9,14 @@ never moves an answer by more than its neighbours' spread: two inputs that diffe
 e anywhere give answers that differ by at most e, so the graph and native stages' near-tie
 flips are not amplified either. Measured on tiny's shipped weights (docs/experiments.md):
 Aloe's textured flicker 13.30 -> 8.36 % with one pass and bad-2 12.27 -> 11.46 %.
+
+Where the left view has too little texture for the stage to place a sub-pixel answer (its
+texture mask: smoothed grey's 7x7 standard deviation at most MIN_TEXTURE), no cost pins the
+answer, and the network's wobble there is blobs a few pixels wide, wider than a 5x5 window:
+``flat_median`` takes those pixels from the same medians run on the answer at half resolution
+(a 10x10 window in the views' pixels), where textured pixels keep theirs. Measured on tiny
+(docs/experiments.md): the rig's textured flicker 27.24 -> 22.70 % on four pairs, Aloe's
+7.15 -> 6.69 % for 0.07 points of bad-2.
 
 Torch-free (cv2.medianBlur, borders replicated); net/median_filter.py is the torch
 implementation (the same selection, the same borders) that the stage graph exports.
@@ -26,3 +35,20 @@ def median_passes(disp: np.ndarray, passes: int) -> np.ndarray:
     for _ in range(passes):
         disp = cv2.medianBlur(np.ascontiguousarray(disp, dtype=np.float32), MEDIAN_WINDOW)
     return disp
+
+
+def half_resolution_median(disp: np.ndarray, passes: int) -> np.ndarray:
+    """(H, W) float32, H and W even -> ``passes`` 5x5 medians of its 2x2 means, bilinearly
+    upsampled back (half-pixel centres, borders replicated)."""
+    h, w = disp.shape
+    quads = np.ascontiguousarray(disp, dtype=np.float32).reshape(h // 2, 2, w // 2, 2)
+    small = (quads[:, 0, :, 0] + quads[:, 0, :, 1] + quads[:, 1, :, 0] + quads[:, 1, :, 1]) * np.float32(0.25)
+    return cv2.resize(median_passes(small, passes), (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def flat_median(disp: np.ndarray, textured: np.ndarray, passes: int) -> np.ndarray:
+    """(H, W) float32 disparity and the stage's (H, W) texture mask -> the disparity with its
+    flat pixels taken from ``half_resolution_median`` (0 passes: unchanged)."""
+    if passes <= 0:
+        return disp
+    return np.where(textured, disp, half_resolution_median(disp, passes)).astype(np.float32)
