@@ -15,8 +15,8 @@ texture mask: smoothed grey's 7x7 standard deviation at most MIN_TEXTURE), no co
 answer, and the network's wobble there is blobs a few pixels wide, wider than a 5x5 window:
 ``flat_median`` takes those pixels from the same medians run on the answer at half resolution
 (a 10x10 window in the views' pixels), where textured pixels keep theirs. Measured on tiny
-(docs/experiments.md): the rig's textured flicker 27.24 -> 22.70 % on four pairs, Aloe's
-7.15 -> 6.69 % for 0.07 points of bad-2.
+with the card commands (docs/experiments.md): textured flicker on the rig 23.39 -> 18.31 %, on
+the synthetic test 7.66 -> 5.21 %, on Aloe 7.15 -> 6.70 %, for 0.07 points of Aloe's bad-2.
 
 Torch-free (cv2.medianBlur, borders replicated); net/median_filter.py is the torch
 implementation (the same selection, the same borders) that the stage graph exports.
