@@ -203,10 +203,12 @@ def test_the_stage_threads_wait_passively():
         assert policy == expected, (given, policy)
 
 
-def _stage_both_ways(overrides: dict, seed: int, spread: float):
+def _stage_both_ways(overrides: dict, seed: int, spread: float, flat_band: tuple[int, int] | None = None):
     """The torch stage and the native one on the same noisy pair and noisy prior, for the
     shipped stage settings with ``overrides``: the torch answer, the native answer, the native
-    settings, and a function giving the native answer with other config keys changed."""
+    settings, a function giving the native answer with other config keys changed, and the
+    left view as the stages took it. ``flat_band`` (x0, x1): those columns of the left view,
+    and the columns they match in the right one, one flat grey before the noise (a wall)."""
     import torch
 
     from dbstereo.config import GUIDED_MATCHING, get_variant
@@ -217,7 +219,11 @@ def _stage_both_ways(overrides: dict, seed: int, spread: float):
     cfg = get_variant("tiny", **{**GUIDED_MATCHING, **overrides})
     matching = DBStereo(cfg).matching.eval()
     rng = np.random.default_rng(seed)
-    left, right = stereo_pair(96, 160, shift=9, seed=3)
+    shift = 9
+    left, right = stereo_pair(96, 160, shift=shift, seed=3)
+    if flat_band is not None:
+        (x0, x1), left, right = flat_band, left.copy(), right.copy()
+        left[:, x0:x1], right[:, x0 - shift:x1 - shift] = 128, 128
     noisy = [np.clip(v + rng.normal(0, 2, v.shape), 0, 255).astype(np.uint8) for v in (left, right)]
     lt, rt = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in noisy)
     prior = np.full((96, 160), 8.0, np.float32) + rng.normal(0, spread, (96, 160)).astype(np.float32)
@@ -229,7 +235,7 @@ def _stage_both_ways(overrides: dict, seed: int, spread: float):
     def native(**other):
         return GuidedStage(StageSettings.from_config({**cfg.to_dict(), **other}))(prior, lt, rt)
 
-    return want, GuidedStage(settings)(prior, lt, rt), settings, native
+    return want, GuidedStage(settings)(prior, lt, rt), settings, native, lt
 
 
 def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
@@ -245,7 +251,7 @@ def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
     np.testing.assert_allclose(smooth_views(flat, 0.7), flat, atol=1e-6)
 
     assert GUIDED_MATCHING["guided_view_sigma"] == 0.7, "what the shipped folders run"
-    want, got, settings, native = _stage_both_ways({}, seed=2, spread=0.7)
+    want, got, settings, native, _ = _stage_both_ways({}, seed=2, spread=0.7)
     assert settings.view_sigma == 0.7
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
@@ -288,7 +294,7 @@ def test_the_median_ends_the_stage_the_same_way_in_torch_and_natively():
 def test_the_stage_with_its_median_is_the_same_function_in_torch_and_natively():
     """The native stage applies the median its settings ask for, as the torch stage does: the two
     agree but for near-tie flips, and the median changes the answer."""
-    want, got, settings, native = _stage_both_ways({"guided_median_passes": 2}, seed=4, spread=1.5)
+    want, got, settings, native, _ = _stage_both_ways({"guided_median_passes": 2}, seed=4, spread=1.5)
     assert settings.median_passes == 2
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
@@ -330,35 +336,18 @@ def test_the_flat_median_is_the_same_in_torch_and_natively_and_smooths_only_flat
 
 def test_the_stage_with_its_flat_median_is_the_same_function_in_torch_and_natively():
     """The native stage applies the flat median its settings ask for where its own texture mask
-    is off, as the torch stage does: on a pair whose left view has a flat band, the two agree
+    is off, as the torch stage does: on a noisy pair with a flat band in both views, the two agree
     but for near-tie flips, and the flat median changes the answer in the band only."""
-    import torch
-
-    from dbstereo.config import GUIDED_MATCHING, get_variant
-    from dbstereo.net.model import DBStereo
-    from dbstereo.runtime.guided_settings import MIN_TEXTURE, StageSettings
-    from dbstereo.runtime.guided_stage import GuidedStage
+    from dbstereo.runtime.guided_settings import MIN_TEXTURE
     from dbstereo.runtime.view_smoothing import smooth_views
 
-    cfg = get_variant("tiny", **{**GUIDED_MATCHING, "guided_flat_median_passes": 3})
-    matching = DBStereo(cfg).matching.eval()
-    rng = np.random.default_rng(6)
-    left, right = stereo_pair(96, 160, shift=9, seed=3)
-    left, right = left.copy(), right.copy()
-    left[:, 60:100], right[:, 51:91] = 128, 128  # a flat wall, the same in both views
-    lt, rt = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in (left, right))
-    prior = (np.full((96, 160), 9.0) + rng.normal(0, 1.5, (96, 160))).astype(np.float32)
-    with torch.no_grad():
-        want = matching(torch.from_numpy(prior)[None, None], torch.from_numpy(lt)[None],
-                        torch.from_numpy(rt)[None])[0, 0].numpy()
-    settings = StageSettings.from_config(cfg.to_dict())
+    want, got, settings, native, lt = _stage_both_ways({"guided_flat_median_passes": 3}, seed=6, spread=1.5,
+                                                       flat_band=(60, 100))
     assert settings.flat_median_passes == 3
     grey = smooth_views(lt, settings.view_sigma).mean(axis=0)  # what the stage's texture mask reads
-    got = GuidedStage(settings)(prior, lt, rt)
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
-    plain = GuidedStage(StageSettings.from_config({**cfg.to_dict(), "guided_flat_median_passes": 0}))(prior, lt, rt)
-    changed = np.abs(got - plain) > 1e-6
+    changed = np.abs(got - native(guided_flat_median_passes=0)) > 1e-6
     textured = (np.sqrt(np.maximum(cv2.boxFilter(grey * grey, -1, (7, 7)) - cv2.boxFilter(grey, -1, (7, 7)) ** 2, 0))
                 > MIN_TEXTURE)
     assert changed[:, 66:94].mean() > 0.5 and not changed[textured].any()
