@@ -27,6 +27,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from .wide_range import downsample_views, upsample
+
 MEDIAN_WINDOW = 5
 
 
@@ -39,11 +41,11 @@ def median_passes(disp: np.ndarray, passes: int) -> np.ndarray:
 
 def half_resolution_median(disp: np.ndarray, passes: int) -> np.ndarray:
     """(H, W) float32, H and W even -> ``passes`` 5x5 medians of its 2x2 means, bilinearly
-    upsampled back (half-pixel centres, borders replicated)."""
+    upsampled back (half-pixel centres, borders replicated): the wide-range pass's own
+    resampling (wide_range.downsample_views and upsample)."""
     h, w = disp.shape
-    quads = np.ascontiguousarray(disp, dtype=np.float32).reshape(h // 2, 2, w // 2, 2)
-    small = (quads[:, 0, :, 0] + quads[:, 0, :, 1] + quads[:, 1, :, 0] + quads[:, 1, :, 1]) * np.float32(0.25)
-    return cv2.resize(median_passes(small, passes), (w, h), interpolation=cv2.INTER_LINEAR)
+    small = downsample_views(disp[None, None])[0, 0]
+    return upsample(median_passes(small, passes)[None], h, w)[0]
 
 
 def flat_median(disp: np.ndarray, textured: np.ndarray, passes: int) -> np.ndarray:
@@ -51,4 +53,4 @@ def flat_median(disp: np.ndarray, textured: np.ndarray, passes: int) -> np.ndarr
     flat pixels taken from ``half_resolution_median`` (0 passes: unchanged)."""
     if passes <= 0:
         return disp
-    return np.where(textured, disp, half_resolution_median(disp, passes)).astype(np.float32)
+    return np.where(textured, disp, half_resolution_median(disp, passes))
