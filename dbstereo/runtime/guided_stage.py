@@ -78,6 +78,9 @@ class GuidedStage:
         gl, nl, nrp, usable = k.prepare(left, right, NORMALIZE_WINDOW, np.float32(NORMALIZE_EPS), scale,
                                         TEXTURE_WINDOW, np.float32(MIN_TEXTURE))
         h, w = gl.shape
+        # The guide's 2x2 means summed in PyTorch's order (avg_pool2d: bit for bit the same), not
+        # wide_range.downsample_views' OpenCV area resize, which differs in the last bit on a fifth
+        # of the pixels and would move near-tie flips against the torch stage the tests compare.
         small = (gl.reshape(h // 2, 2, w // 2, 2)[:, 0, :, 0] + gl.reshape(h // 2, 2, w // 2, 2)[:, 0, :, 1]
                  + gl.reshape(h // 2, 2, w // 2, 2)[:, 1, :, 0] + gl.reshape(h // 2, 2, w // 2, 2)[:, 1, :, 1])
         small = np.ascontiguousarray(small / np.float32(4.0), dtype=np.float32)
