@@ -120,15 +120,17 @@ def _stability_section(rows: list[tuple[Manifest, str, dict]]) -> list[str]:
     frames: our shares and errors rounded up, SGBM's down."""
     sigmas = sorted({k for _, _, r in rows for k in r.get("sgbm", {}).get("noise_bad2", {})}, key=float)
     first = rows[0][2]
+    draws = max(r.get("noise_draws", 1) for _, _, r in rows)
     out = ["### Stability: static scenes, fresh sensor noise and jitter every frame", "",
            f"`dbstereo evaluate --data stability:SPEC --baseline sgbm --card`: per pair, {first['frames']} frames, each "
            f"shifted by whole pixels and given fresh Gaussian noise (sigma {first['sigma']:g} grey levels) per view; "
            "flicker is the share of pixels whose disparity moves by more than 1 px between consecutive frames "
            "(the shift undone), on all pixels and on those where SGBM 3-way answers in both frames; noise cost is "
-           "bad-2 at each sigma (SGBM's holes filled), where the set has ground truth.", "",
+           f"bad-2 at each sigma (SGBM's holes filled), where the set has ground truth: the mean over {draws} draws "
+           "of the noise, and the range one draw of sigma-2 noise gave (the pairs' mean per draw).", "",
            "| model | data | pairs | flicker all % | flicker textured % | SGBM flicker textured % | "
-           + " | ".join(f"bad-2 s={k} % | SGBM bad-2 s={k} %" for k in sigmas) + " |",
-           "| --- | --- | --- | --- | --- | --- |" + " --- | --- |" * len(sigmas)]
+           + " | ".join(f"bad-2 s={k} % | SGBM bad-2 s={k} %" for k in sigmas) + " | bad-2 s=2, one draw % |",
+           "| --- | --- | --- | --- | --- | --- |" + " --- | --- |" * len(sigmas) + " --- |"]
     for man, key, res in rows:
         m, g = res.get("model", {}), res.get("sgbm", {})
         noise = [(m.get("noise_bad2", {}).get(k), g.get("noise_bad2", {}).get(k)) for k in sigmas]
@@ -136,8 +138,13 @@ def _stability_section(rows: list[tuple[Manifest, str, dict]]) -> list[str]:
                    f"{up(m['flicker_all_percent'], 2)} | {up(m['flicker_textured_percent'], 2)} | "
                    f"{down(g['flicker_textured_percent'], 2)} | "
                    + " | ".join(("-" if a is None else up(a, 2)) + " | " + ("-" if b is None else down(b, 2))
-                                for a, b in noise) + " |")
+                                for a, b in noise) + " | " + _span(m.get("noise_bad2_span", {}).get("2")) + " |")
     return out + [""]
+
+
+def _span(span: list[float] | None) -> str:
+    """A range of our errors, widened (low end down, high end up): '-' without one."""
+    return "-" if not span else f"{down(span[0], 2)}-{up(span[1], 2)}"
 
 
 def _targets(targets: dict[str, bool]) -> str:
@@ -537,6 +544,8 @@ def render_summary() -> str:
                     gn = g.get("noise_bad2", {})
                     text += ", bad-2 at sigma 0 / 2 / 4 " + " / ".join(up(noise[k], 2) for k in sorted(noise, key=float))
                     text += " % (SGBM " + " / ".join(down(gn[k], 2) for k in sorted(gn, key=float)) + " %)"
+                    if res.get("noise_draws", 1) > 1:
+                        text += f", each the mean of {res['noise_draws']} draws of the noise"
                 stable.append(text)
     if stable:
         out += ["", "Stability on a static scene with whole-pixel jitter and fresh sensor noise (sigma 2) every frame "

@@ -10,7 +10,10 @@ frames:
   per view and pixel). Each answer is shifted back; the share of pixels whose disparity moves by
   more than 1 px between consecutive frames is counted on all pixels and on the textured ones
   (where SGBM answers in both frames).
-- **Noise cost.** bad-2 at sigma 0, 2 and 4 on the pairs with dense ground truth.
+- **Noise cost.** bad-2 at sigma 0, 2 and 4 on the pairs with dense ground truth, the mean over
+  ``NOISE_DRAWS`` draws of the noise at each sigma. One draw is not a measurement: on one pair,
+  draws of the same sigma lie further apart than most settings being compared (the summary's
+  ``noise_bad2_span`` says how far).
 
 SPEC is ``rig:DIR`` (a rig's raw pairs, rectified with its calibration as ``rig-corners:`` does)
 or any ``--data`` spec of pairs with ground truth (``middlebury:PATH``, ``synthetic``, ...).
@@ -35,6 +38,7 @@ Predictor = Callable[[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray | No
 JITTER = ((0, 0), (1, 0), (0, 1), (-1, 1), (2, -1), (0, -2), (-2, 0), (1, 2))
 SIGMA = 2.0
 NOISE_SIGMAS = (0.0, 2.0, 4.0)
+NOISE_DRAWS = 8
 MOVED_PX = 1.0
 PREFIX = "stability:"
 
@@ -118,20 +122,35 @@ def sequence_flicker(predict: Predictor | None, left: np.ndarray, right: np.ndar
 
 
 def noise_cost(predict: Predictor | None, left: np.ndarray, right: np.ndarray, gt: np.ndarray, valid: np.ndarray,
-               max_disparity: int, seed: int) -> dict:
-    """bad-2 of the model and of SGBM (holes filled) at each of NOISE_SIGMAS, on noisy views."""
+               max_disparity: int, seed: int, draws: int = NOISE_DRAWS) -> dict:
+    """bad-2 of the model and of SGBM (holes filled) at each of NOISE_SIGMAS on noisy views, one
+    value per draw of the noise (a single one at sigma 0, where there is none)."""
     nd = _sgbm_range(gt, max_disparity)
     out: dict = {"model": {}, "sgbm_filled": {}}
     for sigma in NOISE_SIGMAS:
-        rng = np.random.default_rng([seed, int(sigma * 10), 99])
-        nl, nr = noisy(left, sigma, rng), noisy(right, sigma, rng)
         key = f"{sigma:g}"
-        if predict:
-            out["model"][key] = stereo_metrics(predict(nl, nr)[0], gt, max_disparity, valid)["bad2"]
-        gl, gr = cv2.cvtColor(nl, cv2.COLOR_RGB2GRAY), cv2.cvtColor(nr, cv2.COLOR_RGB2GRAY)
-        out["sgbm_filled"][key] = stereo_metrics(fill_holes(sgbm_disparity(gl, gr, nd)), gt, max_disparity,
-                                                 valid)["bad2"]
+        for draw in range(draws if sigma > 0 else 1):
+            rng = np.random.default_rng([seed, int(sigma * 10), 99, draw])
+            nl, nr = noisy(left, sigma, rng), noisy(right, sigma, rng)
+            if predict:
+                out["model"].setdefault(key, []).append(
+                    stereo_metrics(predict(nl, nr)[0], gt, max_disparity, valid)["bad2"])
+            gl, gr = cv2.cvtColor(nl, cv2.COLOR_RGB2GRAY), cv2.cvtColor(nr, cv2.COLOR_RGB2GRAY)
+            out["sgbm_filled"].setdefault(key, []).append(
+                stereo_metrics(fill_holes(sgbm_disparity(gl, gr, nd)), gt, max_disparity, valid)["bad2"])
     return out
+
+
+def noise_summary(costs: list[dict], who: str) -> dict:
+    """Over the pairs' noise_cost()s: ``noise_bad2``, each sigma's mean over pairs and draws, and
+    ``noise_bad2_span``, the lowest and highest draw of the pairs' mean (how far one draw could
+    have put it)."""
+    mean: dict = {}
+    span: dict = {}
+    for k in costs[0][who]:
+        per_draw = np.mean([c[who][k] for c in costs], axis=0)  # (draws,): the pairs' mean per draw
+        mean[k], span[k] = float(per_draw.mean()), [float(per_draw.min()), float(per_draw.max())]
+    return {"noise_bad2": mean, "noise_bad2_span": span}
 
 
 def _pairs(spec: str, count: int, height: int, width: int, max_disparity: int, split: str):
@@ -156,7 +175,8 @@ def _share(counts: list[int]) -> float:
 
 
 def evaluate_stability(predict: Predictor | None, spec: str, count: int = 10, height: int = 384, width: int = 768,
-                       max_disparity: int = 192, split: str = "test", sigma: float = SIGMA) -> dict:
+                       max_disparity: int = 192, split: str = "test", sigma: float = SIGMA,
+                       noise_draws: int = NOISE_DRAWS) -> dict:
     """{"summary", "per_image"} in evaluate()'s shape: flicker and noise cost, model and SGBM."""
     rows, totals = [], {"model_all": [0, 0], "model_textured": [0, 0], "sgbm_textured": [0, 0]}
     costs: list[dict] = []
@@ -168,11 +188,12 @@ def evaluate_stability(predict: Predictor | None, spec: str, count: int = 10, he
             totals[k][1] += total
         row: dict = {"pair": name, **{f"{k}_percent": _share(v) for k, v in counts.items()}}
         if gt is not None:
-            row["noise_bad2"] = noise_cost(predict, left, right, gt, valid, max_disparity, seed=n)
-            costs.append(row["noise_bad2"])
+            costs.append(noise_cost(predict, left, right, gt, valid, max_disparity, seed=n, draws=noise_draws))
+            row["noise_bad2"] = {who: {k: float(np.mean(v)) for k, v in d.items()} for who, d in costs[-1].items()}
         rows.append(row)
     summary: dict = {"pairs": len(rows), "data": PREFIX + spec, "split": split, "size": [height, width],
                      "max_disparity": max_disparity, "frames": len(JITTER), "sigma": sigma,
+                     "noise_draws": noise_draws if costs else 0,
                      "seconds": time.perf_counter() - t0}
     if predict:
         summary["model"] = {"flicker_all_percent": _share(totals["model_all"]),
@@ -180,8 +201,7 @@ def evaluate_stability(predict: Predictor | None, spec: str, count: int = 10, he
     summary["sgbm"] = {"flicker_textured_percent": _share(totals["sgbm_textured"])}
     if costs:
         for who in ("model", "sgbm_filled") if predict else ("sgbm_filled",):
-            summary.setdefault("sgbm" if who == "sgbm_filled" else who, {})["noise_bad2"] = {
-                k: float(np.mean([c[who][k] for c in costs])) for k in costs[0][who]}
+            summary.setdefault("sgbm" if who == "sgbm_filled" else who, {}).update(noise_summary(costs, who))
     return {"summary": summary, "per_image": rows}
 
 
@@ -196,6 +216,13 @@ def format_stability(summary: dict) -> str:
         all_ = m.get("flicker_all_percent")
         lines.append(f"{title:<34}{('-' if all_ is None else f'{all_:.2f}'):>15}{m['flicker_textured_percent']:>20.2f}"
                      + "".join(f"{v:>12.2f}" for v in m.get("noise_bad2", {}).values()))
+    draws = summary.get("noise_draws", 0)
     lines.append(f"pairs: {summary['pairs']}  data: {summary['data']}  {summary['frames']} frames, sigma "
-                 f"{summary['sigma']:g}, moved = |change| > {MOVED_PX:g} px; bad-2 in % (SGBM holes filled)")
+                 f"{summary['sigma']:g}, moved = |change| > {MOVED_PX:g} px; bad-2 in % (SGBM holes filled)"
+                 + (f", the mean of {draws} noise draws" if draws else ""))
+    for key, title in (("model", "model"), ("sgbm", "SGBM")):
+        span = summary.get(key, {}).get("noise_bad2_span", {})
+        if draws > 1 and span:
+            lines.append(f"{title} bad-2 of one draw: " + ", ".join(
+                f"s={k} {lo:.2f}-{hi:.2f}" for k, (lo, hi) in span.items() if float(k) > 0))
     return "\n".join(lines)

@@ -125,8 +125,16 @@ def test_stability_counts_a_noise_follower_and_not_a_perfect_model():
 
     steady = evaluate_stability(exact, "synthetic", count=1, height=96, width=192, max_disparity=64)["summary"]
     assert steady["model"]["flicker_all_percent"] == 0.0
-    shaky = evaluate_stability(follower, "synthetic", count=1, height=96, width=192, max_disparity=64)["summary"]
+    shaky = evaluate_stability(follower, "synthetic", count=1, height=96, width=192, max_disparity=64,
+                               noise_draws=3)["summary"]
     assert shaky["model"]["flicker_all_percent"] > 30.0
     assert set(shaky["model"]["noise_bad2"]) == {"0", "2", "4"} and set(shaky["sgbm"]["noise_bad2"]) == {"0", "2", "4"}
+    # the noise cost is a mean over draws: each sigma's mean lies within its draws' span, and
+    # and fresh draws of the noise move SGBM's bad-2
+    for who in ("model", "sgbm"):
+        span, mean = shaky[who]["noise_bad2_span"], shaky[who]["noise_bad2"]
+        assert span["0"][0] == span["0"][1] == mean["0"]
+        assert all(span[k][0] <= mean[k] <= span[k][1] for k in mean)
+    assert shaky["noise_draws"] == 3 and shaky["sgbm"]["noise_bad2_span"]["2"][0] < shaky["sgbm"]["noise_bad2_span"]["2"][1]
     assert 0.0 <= shaky["sgbm"]["flicker_textured_percent"] <= 100.0
-    assert "flicker textured" in format_stability(shaky)
+    assert "flicker textured" in format_stability(shaky) and "mean of 3 noise draws" in format_stability(shaky)
