@@ -127,10 +127,13 @@ def _stability_section(rows: list[tuple[Manifest, str, dict]]) -> list[str]:
            "flicker is the share of pixels whose disparity moves by more than 1 px between consecutive frames "
            "(the shift undone), on all pixels and on those where SGBM 3-way answers in both frames; noise cost is "
            f"bad-2 at each sigma (SGBM's holes filled), where the set has ground truth: the mean over {draws} draws "
-           "of the noise, and the range one draw of sigma-2 noise gave (the pairs' mean per draw).", "",
+           "of the noise, and the range one draw of sigma-2 noise gave (the pairs' mean per draw); the shift cost "
+           f"is bad-2 without noise on the pairs moved by each of the {first['frames']} frames' shifts (the "
+           "network answers on a 1/4 grid, so each shift is another draw of its phase): the mean and the range.", "",
            "| model | data | pairs | flicker all % | flicker textured % | SGBM flicker textured % | "
-           + " | ".join(f"bad-2 s={k} % | SGBM bad-2 s={k} %" for k in sigmas) + " | bad-2 s=2, one draw % |",
-           "| --- | --- | --- | --- | --- | --- |" + " --- | --- |" * len(sigmas) + " --- |"]
+           + " | ".join(f"bad-2 s={k} % | SGBM bad-2 s={k} %" for k in sigmas)
+           + " | bad-2 s=2, one draw % | bad-2 over shifts % | SGBM bad-2 over shifts % | bad-2, one shift % |",
+           "| --- | --- | --- | --- | --- | --- |" + " --- | --- |" * len(sigmas) + " --- | --- | --- | --- |"]
     for man, key, res in rows:
         m, g = res.get("model", {}), res.get("sgbm", {})
         noise = [(m.get("noise_bad2", {}).get(k), g.get("noise_bad2", {}).get(k)) for k in sigmas]
@@ -138,7 +141,10 @@ def _stability_section(rows: list[tuple[Manifest, str, dict]]) -> list[str]:
                    f"{up(m['flicker_all_percent'], 2)} | {up(m['flicker_textured_percent'], 2)} | "
                    f"{down(g['flicker_textured_percent'], 2)} | "
                    + " | ".join(("-" if a is None else up(a, 2)) + " | " + ("-" if b is None else down(b, 2))
-                                for a, b in noise) + " | " + _span(m.get("noise_bad2_span", {}).get("2")) + " |")
+                                for a, b in noise) + " | " + _span(m.get("noise_bad2_span", {}).get("2")) + " | "
+                   + ("-" if "shift_bad2" not in m else up(m["shift_bad2"], 2)) + " | "
+                   + ("-" if "shift_bad2" not in g else down(g["shift_bad2"], 2)) + " | "
+                   + _span(m.get("shift_bad2_span")) + " |")
     return out + [""]
 
 

@@ -14,6 +14,10 @@ frames:
   ``NOISE_DRAWS`` draws of the noise at each sigma. One draw is not a measurement: on one pair,
   draws of the same sigma lie further apart than most settings being compared (the summary's
   ``noise_bad2_span`` says how far).
+- **Shift cost.** bad-2 on the same pairs moved by each of the sequence's whole-pixel shifts,
+  without noise: mean, lowest and highest. A network that answers on a 1/4 grid is not the
+  same function of the scene at each of the grid's phases, so a single unshifted figure is one
+  draw of that too.
 
 SPEC is ``rig:DIR`` (a rig's raw pairs, rectified with its calibration as ``rig-corners:`` does)
 or any ``--data`` spec of pairs with ground truth (``middlebury:PATH``, ``synthetic``, ...).
@@ -141,16 +145,34 @@ def noise_cost(predict: Predictor | None, left: np.ndarray, right: np.ndarray, g
     return out
 
 
-def noise_summary(costs: list[dict], who: str) -> dict:
-    """Over the pairs' noise_cost()s: ``noise_bad2``, each sigma's mean over pairs and draws, and
-    ``noise_bad2_span``, the lowest and highest draw of the pairs' mean (how far one draw could
-    have put it)."""
+def shift_cost(predict: Predictor | None, left: np.ndarray, right: np.ndarray, gt: np.ndarray, valid: np.ndarray,
+               max_disparity: int) -> dict:
+    """bad-2 of the model and of SGBM (holes filled) on the pair moved by each of JITTER's shifts
+    (no noise), against the ground truth moved alike: one value per shift."""
+    nd = _sgbm_range(gt, max_disparity)
+    out: dict = {"model": {"0": []}, "sgbm_filled": {"0": []}}
+    for dx, dy in JITTER:
+        s = shifted({"left": left, "right": right, "gt": gt, "valid": valid}, dy, dx)
+        if predict:
+            out["model"]["0"].append(stereo_metrics(predict(s["left"], s["right"])[0], s["gt"], max_disparity,
+                                                    s["valid"])["bad2"])
+        gl, gr = cv2.cvtColor(s["left"], cv2.COLOR_RGB2GRAY), cv2.cvtColor(s["right"], cv2.COLOR_RGB2GRAY)
+        out["sgbm_filled"]["0"].append(stereo_metrics(fill_holes(sgbm_disparity(gl, gr, nd)), s["gt"], max_disparity,
+                                                      s["valid"])["bad2"])
+    if not predict:
+        del out["model"]["0"]
+    return out
+
+
+def draw_summary(costs: list[dict], who: str) -> tuple[dict, dict]:
+    """Over the pairs' noise_cost()s or shift_cost()s: each key's mean over pairs and draws, and
+    the lowest and highest draw of the pairs' mean (how far one draw could have put it)."""
     mean: dict = {}
     span: dict = {}
     for k in costs[0][who]:
         per_draw = np.mean([c[who][k] for c in costs], axis=0)  # (draws,): the pairs' mean per draw
         mean[k], span[k] = float(per_draw.mean()), [float(per_draw.min()), float(per_draw.max())]
-    return {"noise_bad2": mean, "noise_bad2_span": span}
+    return mean, span
 
 
 def _pairs(spec: str, count: int, height: int, width: int, max_disparity: int, split: str):
@@ -180,6 +202,7 @@ def evaluate_stability(predict: Predictor | None, spec: str, count: int = 10, he
     """{"summary", "per_image"} in evaluate()'s shape: flicker and noise cost, model and SGBM."""
     rows, totals = [], {"model_all": [0, 0], "model_textured": [0, 0], "sgbm_textured": [0, 0]}
     costs: list[dict] = []
+    shifts: list[dict] = []
     t0 = time.perf_counter()
     for n, (name, left, right, gt, valid) in enumerate(_pairs(spec, count, height, width, max_disparity, split)):
         counts = sequence_flicker(predict, left, right, _sgbm_range(gt, max_disparity), sigma, seed=n)
@@ -190,6 +213,8 @@ def evaluate_stability(predict: Predictor | None, spec: str, count: int = 10, he
         if gt is not None:
             costs.append(noise_cost(predict, left, right, gt, valid, max_disparity, seed=n, draws=noise_draws))
             row["noise_bad2"] = {who: {k: float(np.mean(v)) for k, v in d.items()} for who, d in costs[-1].items()}
+            shifts.append(shift_cost(predict, left, right, gt, valid, max_disparity))
+            row["shift_bad2"] = {who: d["0"] for who, d in shifts[-1].items() if d}
         rows.append(row)
     summary: dict = {"pairs": len(rows), "data": PREFIX + spec, "split": split, "size": [height, width],
                      "max_disparity": max_disparity, "frames": len(JITTER), "sigma": sigma,
@@ -201,7 +226,9 @@ def evaluate_stability(predict: Predictor | None, spec: str, count: int = 10, he
     summary["sgbm"] = {"flicker_textured_percent": _share(totals["sgbm_textured"])}
     if costs:
         for who in ("model", "sgbm_filled") if predict else ("sgbm_filled",):
-            summary.setdefault("sgbm" if who == "sgbm_filled" else who, {}).update(noise_summary(costs, who))
+            (noise, noise_span), (shift, shift_span) = draw_summary(costs, who), draw_summary(shifts, who)
+            summary.setdefault("sgbm" if who == "sgbm_filled" else who, {}).update(
+                noise_bad2=noise, noise_bad2_span=noise_span, shift_bad2=shift["0"], shift_bad2_span=shift_span["0"])
     return {"summary": summary, "per_image": rows}
 
 
@@ -225,4 +252,8 @@ def format_stability(summary: dict) -> str:
         if draws > 1 and span:
             lines.append(f"{title} bad-2 of one draw: " + ", ".join(
                 f"s={k} {lo:.2f}-{hi:.2f}" for k, (lo, hi) in span.items() if float(k) > 0))
+        if "shift_bad2" in summary.get(key, {}):
+            lo, hi = summary[key]["shift_bad2_span"]
+            lines.append(f"{title} bad-2 over the {len(JITTER)} shifts, no noise: {summary[key]['shift_bad2']:.2f} "
+                         f"(one shift {lo:.2f}-{hi:.2f})")
     return "\n".join(lines)

@@ -125,8 +125,8 @@ def test_stability_counts_a_noise_follower_and_not_a_perfect_model():
 
     steady = evaluate_stability(exact, "synthetic", count=1, height=96, width=192, max_disparity=64)["summary"]
     assert steady["model"]["flicker_all_percent"] == 0.0
-    shaky = evaluate_stability(follower, "synthetic", count=1, height=96, width=192, max_disparity=64,
-                               noise_draws=3)["summary"]
+    result = evaluate_stability(follower, "synthetic", count=1, height=96, width=192, max_disparity=64, noise_draws=3)
+    shaky, row = result["summary"], result["per_image"][0]
     assert shaky["model"]["flicker_all_percent"] > 30.0
     assert set(shaky["model"]["noise_bad2"]) == {"0", "2", "4"} and set(shaky["sgbm"]["noise_bad2"]) == {"0", "2", "4"}
     # the noise cost is a mean over draws: each sigma's mean lies within its draws' span, and
@@ -135,6 +135,12 @@ def test_stability_counts_a_noise_follower_and_not_a_perfect_model():
         span, mean = shaky[who]["noise_bad2_span"], shaky[who]["noise_bad2"]
         assert span["0"][0] == span["0"][1] == mean["0"]
         assert all(span[k][0] <= mean[k] <= span[k][1] for k in mean)
+    # the shift cost: one bad-2 per shift of the sequence, the first unshifted (the noise cost's sigma 0)
+    for who, key in (("model", "model"), ("sgbm", "sgbm_filled")):
+        lo, hi = shaky[who]["shift_bad2_span"]
+        assert len(row["shift_bad2"][key]) == len(JITTER) and lo <= shaky[who]["shift_bad2"] <= hi
+        assert row["shift_bad2"][key][0] == row["noise_bad2"][key]["0"]
     assert shaky["noise_draws"] == 3 and shaky["sgbm"]["noise_bad2_span"]["2"][0] < shaky["sgbm"]["noise_bad2_span"]["2"][1]
     assert 0.0 <= shaky["sgbm"]["flicker_textured_percent"] <= 100.0
     assert "flicker textured" in format_stability(shaky) and "mean of 3 noise draws" in format_stability(shaky)
+    assert f"over the {len(JITTER)} shifts" in format_stability(shaky)
