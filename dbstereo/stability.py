@@ -125,6 +125,18 @@ def sequence_flicker(predict: Predictor | None, left: np.ndarray, right: np.ndar
     return counts
 
 
+def _bad2(predict: Predictor | None, left: np.ndarray, right: np.ndarray, gt: np.ndarray, valid: np.ndarray,
+          max_disparity: int, num_disparities: int) -> dict[str, float]:
+    """bad-2 of the model (where there is one) and of SGBM (holes filled) on one pair."""
+    out = {}
+    if predict:
+        out["model"] = stereo_metrics(predict(left, right)[0], gt, max_disparity, valid)["bad2"]
+    gl, gr = cv2.cvtColor(left, cv2.COLOR_RGB2GRAY), cv2.cvtColor(right, cv2.COLOR_RGB2GRAY)
+    out["sgbm_filled"] = stereo_metrics(fill_holes(sgbm_disparity(gl, gr, num_disparities)), gt, max_disparity,
+                                        valid)["bad2"]
+    return out
+
+
 def noise_cost(predict: Predictor | None, left: np.ndarray, right: np.ndarray, gt: np.ndarray, valid: np.ndarray,
                max_disparity: int, seed: int, draws: int = NOISE_DRAWS) -> dict:
     """bad-2 of the model and of SGBM (holes filled) at each of NOISE_SIGMAS on noisy views, one
@@ -132,35 +144,30 @@ def noise_cost(predict: Predictor | None, left: np.ndarray, right: np.ndarray, g
     nd = _sgbm_range(gt, max_disparity)
     out: dict = {"model": {}, "sgbm_filled": {}}
     for sigma in NOISE_SIGMAS:
-        key = f"{sigma:g}"
         for draw in range(draws if sigma > 0 else 1):
             rng = np.random.default_rng([seed, int(sigma * 10), 99, draw])
-            nl, nr = noisy(left, sigma, rng), noisy(right, sigma, rng)
-            if predict:
-                out["model"].setdefault(key, []).append(
-                    stereo_metrics(predict(nl, nr)[0], gt, max_disparity, valid)["bad2"])
-            gl, gr = cv2.cvtColor(nl, cv2.COLOR_RGB2GRAY), cv2.cvtColor(nr, cv2.COLOR_RGB2GRAY)
-            out["sgbm_filled"].setdefault(key, []).append(
-                stereo_metrics(fill_holes(sgbm_disparity(gl, gr, nd)), gt, max_disparity, valid)["bad2"])
+            for who, bad2 in _bad2(predict, noisy(left, sigma, rng), noisy(right, sigma, rng), gt, valid,
+                                   max_disparity, nd).items():
+                out[who].setdefault(f"{sigma:g}", []).append(bad2)
     return out
 
 
 def shift_cost(predict: Predictor | None, left: np.ndarray, right: np.ndarray, gt: np.ndarray, valid: np.ndarray,
-               max_disparity: int) -> dict:
+               max_disparity: int, unshifted: dict | None = None) -> dict:
     """bad-2 of the model and of SGBM (holes filled) on the pair moved by each of JITTER's shifts
-    (no noise), against the ground truth moved alike: one value per shift."""
+    (no noise), against the ground truth moved alike: one value per shift. ``unshifted``
+    ({who: bad-2} on the pair as it is: noise_cost's sigma 0) stands for the (0, 0) shift
+    instead of running the pair again."""
     nd = _sgbm_range(gt, max_disparity)
-    out: dict = {"model": {"0": []}, "sgbm_filled": {"0": []}}
+    out: dict = {"model": {}, "sgbm_filled": {}}
     for dx, dy in JITTER:
-        s = shifted({"left": left, "right": right, "gt": gt, "valid": valid}, dy, dx)
-        if predict:
-            out["model"]["0"].append(stereo_metrics(predict(s["left"], s["right"])[0], s["gt"], max_disparity,
-                                                    s["valid"])["bad2"])
-        gl, gr = cv2.cvtColor(s["left"], cv2.COLOR_RGB2GRAY), cv2.cvtColor(s["right"], cv2.COLOR_RGB2GRAY)
-        out["sgbm_filled"]["0"].append(stereo_metrics(fill_holes(sgbm_disparity(gl, gr, nd)), s["gt"], max_disparity,
-                                                      s["valid"])["bad2"])
-    if not predict:
-        del out["model"]["0"]
+        if (dx, dy) == (0, 0) and unshifted is not None:
+            found = unshifted
+        else:
+            s = shifted({"left": left, "right": right, "gt": gt, "valid": valid}, dy, dx)
+            found = _bad2(predict, s["left"], s["right"], s["gt"], s["valid"], max_disparity, nd)
+        for who, bad2 in found.items():
+            out[who].setdefault("0", []).append(bad2)
     return out
 
 
@@ -213,7 +220,8 @@ def evaluate_stability(predict: Predictor | None, spec: str, count: int = 10, he
         if gt is not None:
             costs.append(noise_cost(predict, left, right, gt, valid, max_disparity, seed=n, draws=noise_draws))
             row["noise_bad2"] = {who: {k: float(np.mean(v)) for k, v in d.items()} for who, d in costs[-1].items()}
-            shifts.append(shift_cost(predict, left, right, gt, valid, max_disparity))
+            unshifted = {who: d["0"][0] for who, d in costs[-1].items() if d}
+            shifts.append(shift_cost(predict, left, right, gt, valid, max_disparity, unshifted))
             row["shift_bad2"] = {who: d["0"] for who, d in shifts[-1].items() if d}
         rows.append(row)
     summary: dict = {"pairs": len(rows), "data": PREFIX + spec, "split": split, "size": [height, width],

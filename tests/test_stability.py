@@ -10,7 +10,7 @@ from dbstereo.data.camera import camera, shifted
 from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
 from dbstereo.net.loss import anchor, distribution_consistency, shift_consistency
 from dbstereo.net.model import DBStereo
-from dbstereo.stability import JITTER, back, evaluate_stability, format_stability, frame, noisy
+from dbstereo.stability import JITTER, _pairs, back, evaluate_stability, format_stability, frame, noisy, shift_cost
 from dbstereo.training.config import parse_crop_schedule
 from dbstereo.training.trainer import TrainStream
 
@@ -140,6 +140,10 @@ def test_stability_counts_a_noise_follower_and_not_a_perfect_model():
         lo, hi = shaky[who]["shift_bad2_span"]
         assert len(row["shift_bad2"][key]) == len(JITTER) and lo <= shaky[who]["shift_bad2"] <= hi
         assert row["shift_bad2"][key][0] == row["noise_bad2"][key]["0"]
+    # which is what running the unshifted pair again gives (evaluate_stability reuses it)
+    _, left, right, gt, valid = next(_pairs("synthetic", 1, 96, 192, 64, "test"))
+    again = shift_cost(follower, left, right, gt, valid, 64)
+    assert again["model"]["0"] == row["shift_bad2"]["model"] and again["sgbm_filled"]["0"] == row["shift_bad2"]["sgbm_filled"]
     assert shaky["noise_draws"] == 3 and shaky["sgbm"]["noise_bad2_span"]["2"][0] < shaky["sgbm"]["noise_bad2_span"]["2"][1]
     assert 0.0 <= shaky["sgbm"]["flicker_textured_percent"] <= 100.0
     assert "flicker textured" in format_stability(shaky) and "mean of 3 noise draws" in format_stability(shaky)
