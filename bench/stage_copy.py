@@ -15,7 +15,8 @@ from pathlib import Path
 
 # Config keys of the guided stage and the native step's params they become (guided_settings.py).
 PARAMS = {"guided_view_sigma": "view_sigma", "guided_switch_margin": "switch_margin",
-          "guided_prior_weight": "prior_weight", "propagation_rounds": "rounds",
+          "guided_prior_weight": "prior_weight", "guided_flat_prior_weight": "flat_prior_weight",
+          "propagation_rounds": "rounds",
           "guided_median_passes": "median_passes", "guided_flat_median_passes": "flat_median_passes",
           "search_radius": "radius"}
 # The blocks each key reaches, where not every stage block: the half_stage and deep_stage keep

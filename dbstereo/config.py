@@ -66,6 +66,11 @@ class VariantConfig:
     # answer stays where the images cannot tell hypotheses apart (occlusions, no texture).
     guided_prior_weight: float = 0.002
     guided_prior_cap: float | None = 8.0
+    # ... and this weight instead where the left view is too flat for the stage's search (its
+    # texture mask off; None: ``guided_prior_weight`` everywhere): there the images cannot tell
+    # hypotheses apart and the network's answer is the better guess, where texture is the
+    # stage's own evidence.
+    guided_flat_prior_weight: float | None = None
     # Inference only ("guided"): a neighbour's propagated hypothesis must cost this much less than
     # the pixel's own to replace it (hysteresis; 0: plain argmin), so near ties, which float
     # rounding or sensor noise decide, keep the answer the pixel has.

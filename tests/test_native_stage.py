@@ -206,8 +206,8 @@ def test_the_stage_threads_wait_passively():
 def _stage_both_ways(overrides: dict, seed: int, spread: float, flat_band: tuple[int, int] | None = None):
     """The torch stage and the native one on the same noisy pair and noisy prior, for the
     shipped stage settings with ``overrides``: the torch answer, the native answer, the native
-    settings, a function giving the native answer with other config keys changed, and the
-    left view as the stages took it. ``flat_band`` (x0, x1): those columns of the left view,
+    settings, a function giving the native answer with other config keys changed, the left view
+    as the stages took it and the prior. ``flat_band`` (x0, x1): those columns of the left view,
     and the columns they match in the right one, one flat grey before the noise (a wall)."""
     import torch
 
@@ -235,7 +235,7 @@ def _stage_both_ways(overrides: dict, seed: int, spread: float, flat_band: tuple
     def native(**other):
         return GuidedStage(StageSettings.from_config({**cfg.to_dict(), **other}))(prior, lt, rt)
 
-    return want, GuidedStage(settings)(prior, lt, rt), settings, native, lt
+    return want, GuidedStage(settings)(prior, lt, rt), settings, native, lt, prior
 
 
 def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
@@ -251,7 +251,7 @@ def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
     np.testing.assert_allclose(smooth_views(flat, 0.7), flat, atol=1e-6)
 
     assert GUIDED_MATCHING["guided_view_sigma"] == 0.7, "what the shipped folders run"
-    want, got, settings, native, _ = _stage_both_ways({}, seed=2, spread=0.7)
+    want, got, settings, native, _, _ = _stage_both_ways({}, seed=2, spread=0.7)
     assert settings.view_sigma == 0.7
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
@@ -294,7 +294,7 @@ def test_the_median_ends_the_stage_the_same_way_in_torch_and_natively():
 def test_the_stage_with_its_median_is_the_same_function_in_torch_and_natively():
     """The native stage applies the median its settings ask for, as the torch stage does: the two
     agree but for near-tie flips, and the median changes the answer."""
-    want, got, settings, native, _ = _stage_both_ways({"guided_median_passes": 2}, seed=4, spread=1.5)
+    want, got, settings, native, _, _ = _stage_both_ways({"guided_median_passes": 2}, seed=4, spread=1.5)
     assert settings.median_passes == 2
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
@@ -341,7 +341,7 @@ def test_the_stage_with_its_flat_median_is_the_same_function_in_torch_and_native
     from dbstereo.runtime.guided_settings import MIN_TEXTURE
     from dbstereo.runtime.view_smoothing import smooth_views
 
-    want, got, settings, native, lt = _stage_both_ways({"guided_flat_median_passes": 3}, seed=6, spread=1.5,
+    want, got, settings, native, lt, _ = _stage_both_ways({"guided_flat_median_passes": 3}, seed=6, spread=1.5,
                                                        flat_band=(60, 100))
     assert settings.flat_median_passes == 3
     grey = smooth_views(lt, settings.view_sigma).mean(axis=0)  # what the stage's texture mask reads
@@ -351,3 +351,19 @@ def test_the_stage_with_its_flat_median_is_the_same_function_in_torch_and_native
     textured = (np.sqrt(np.maximum(cv2.boxFilter(grey * grey, -1, (7, 7)) - cv2.boxFilter(grey, -1, (7, 7)) ** 2, 0))
                 > MIN_TEXTURE)
     assert changed[:, 66:94].mean() > 0.5 and not changed[textured].any()
+
+
+def test_the_stage_with_a_flat_prior_weight_is_the_same_function_in_torch_and_natively():
+    """``guided_flat_prior_weight``: where the stage's texture mask is off, its propagation rounds
+    weigh the distance from the network's answer by their own weight. The torch and native stages
+    agree but for near-tie flips, and a heavier weight on a flat band keeps the band on the
+    network's answer, where the shared weight lets the stage move it."""
+    overrides = {"guided_flat_prior_weight": 0.05, "guided_median_passes": 0, "guided_flat_median_passes": 0}
+    want, got, settings, native, _, prior = _stage_both_ways(overrides, seed=6, spread=1.5, flat_band=(60, 100))
+    assert settings.flat_prior_weight == 0.05 and settings.prior_weight == 0.001
+    diff = np.abs(got - want)
+    assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
+    plain = native(guided_flat_prior_weight=None)
+    band = (slice(None), slice(66, 94))
+    held, free = np.abs(got - prior)[band].mean(), np.abs(plain - prior)[band].mean()
+    assert free > 0.5 and held < 0.2 * free, (held, free)

@@ -16,7 +16,9 @@ as ZNCC is. A small penalty on the distance from the network's own disparity kee
 network's answer where the images cannot tell hypotheses apart (occlusions, no texture). Left
 uncapped (``prior_cap=None``), it grows with the jump, so a hypothesis tens of pixels away must
 win by more than a near one: capped at 8 px, far jumps into occluded background cost no more
-than near ones, and were what raised the synthetic EPE (bench/choose_graph.py measures both).
+than near ones, and were what raised the synthetic EPE (bench/choose_graph.py measures both). A
+``flat_prior_weight`` weighs the penalty otherwise where the view is too flat for the search (the
+texture mask below): the pixels where the network's answer is the better guess.
 
 Each round gives every pixel the best of its own disparity and those found ``s`` pixels to its
 left, right, above and below for every step s; after the rounds, an integer search of +-radius
@@ -123,7 +125,7 @@ class GuidedMatching(nn.Module):
                  normalize_eps: float = 0.02, prior_weight: float = 0.002, prior_cap: float | None = 8.0,
                  min_texture: float = 0.02, filter_subsample: int = 1, filter_upsample: str = "coefficients",
                  switch_margin: float = 0.0, view_sigma: float = 0.0, median_passes: int = 0,
-                 flat_median_passes: int = 0) -> None:
+                 flat_median_passes: int = 0, flat_prior_weight: float | None = None) -> None:
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
@@ -136,6 +138,7 @@ class GuidedMatching(nn.Module):
         self.max_intensity, self.max_gradient = max_intensity, max_gradient
         self.normalize_window, self.normalize_eps = normalize_window, normalize_eps
         self.prior_weight, self.prior_cap = prior_weight, prior_cap
+        self.flat_prior_weight = prior_weight if flat_prior_weight is None else flat_prior_weight
         self.min_texture = min_texture
         self.switch_margin = switch_margin
         self.view_sigma = view_sigma
@@ -171,21 +174,29 @@ class GuidedMatching(nn.Module):
         nr = scale * contrast_normalize(gr, self.normalize_window, self.normalize_eps)
         return nr, gl, (gl, self.aggregate.guide_stats(gl), nl)
 
+    def prior_weights(self, textured: torch.Tensor) -> torch.Tensor | float | None:
+        """The prior's weight: one number, or (B, 1, H, W) where the flat pixels weigh otherwise
+        (None: no prior). One Where in the graph, and only where the weights differ."""
+        if self.flat_prior_weight == self.prior_weight:
+            return self.prior_weight if self.prior_weight > 0 else None
+        return torch.where(textured, torch.tensor(self.prior_weight, dtype=torch.float32),
+                           torch.tensor(self.flat_prior_weight, dtype=torch.float32))
+
     def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """disp (B, 1, H, W) in pixels -> refined disparity (B, 1, H, W). Images RGB in [0, 1]."""
         nr, gl, views = self.views(left, right)
-        prior = disp
+        textured = (window_variance(gl, 7) + 1e-12).sqrt() > self.min_texture
+        prior, weight = disp, self.prior_weights(textured)
         for _ in range(self.rounds):
             hyp = self.neighbours.candidates(disp)
             cost = self.cost(Propagation.warp(nr, hyp), *views)
-            if self.prior_weight > 0:
+            if weight is not None:
                 jump = (hyp - prior).abs()
-                cost = cost + self.prior_weight * (jump if self.prior_cap is None else jump.clamp(max=self.prior_cap))
+                cost = cost + weight * (jump if self.prior_cap is None else jump.clamp(max=self.prior_cap))
             if self.switch_margin > 0:  # the neighbours' planes must win by the margin
                 cost = torch.cat([cost[:, :1], cost[:, 1:] + self.switch_margin], dim=1)
             # Plane 0 is the pixel's own disparity: ArgMin keeps it on ties.
             disp = torch.gather(hyp, 1, cost.argmin(dim=1, keepdim=True))
         # The search's hypotheses are d + whole offsets: one shared fractional weight, one gather.
         cost = self.cost(warp_at_offsets(nr, disp, self.radius), *views)
-        textured = (window_variance(gl, 7) + 1e-12).sqrt() > self.min_texture
         return self.flat_median(self.median(subpixel_step(disp, cost, self.radius, textured, margin=0.0)), textured)

@@ -56,6 +56,7 @@ class DBStereo(nn.Module):
                                                filter_subsample=c.guided_filter_subsample,
                                                filter_upsample=c.guided_filter_upsample,
                                                prior_weight=c.guided_prior_weight, prior_cap=c.guided_prior_cap,
+                                               flat_prior_weight=c.guided_flat_prior_weight,
                                                switch_margin=c.guided_switch_margin,
                                                view_sigma=c.guided_view_sigma,
                                                median_passes=c.guided_median_passes,

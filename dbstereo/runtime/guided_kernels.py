@@ -377,13 +377,13 @@ def upsample_row(q, y0, y1, ly, vrow, out):
 
 @fjit
 def add_prior(c, hyp, prow, pw, cap):
-    """c += pw * |hypothesis - prior| (capped at cap where cap >= 0)."""
+    """c += pw * |hypothesis - prior| (capped at cap where cap >= 0); pw the row's weights."""
     if cap >= 0:
         for x in range(c.shape[0]):
-            c[x] += pw * min(abs(hyp[x] - prow[x]), cap)
+            c[x] += pw[x] * min(abs(hyp[x] - prow[x]), cap)
     else:
         for x in range(c.shape[0]):
-            c[x] += pw * abs(hyp[x] - prow[x])
+            c[x] += pw[x] * abs(hyp[x] - prow[x])
 
 
 @fjit
@@ -422,7 +422,8 @@ def blend_value(dst, value, mask):
 def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_weight, prior_cap, switch_margin):
     """One round: every pixel takes the best of its own and its neighbours' disparities; a
     neighbour's must cost ``switch_margin`` less than the pixel's own (hysteresis: a near tie
-    keeps the pixel's answer instead of letting float rounding or sensor noise decide it)."""
+    keeps the pixel's answer instead of letting float rounding or sensor noise decide it).
+    ``prior_weight``: (H, W) float32, the prior's weight per pixel."""
     h, w = disp.shape
     k = dx.shape[0]
     hh, ww = h // 2, w // 2
@@ -431,7 +432,6 @@ def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_wei
         filtered_plane(0, nl, nrp, disp, dx[p], dy[p], 0, small, mean_i, inv_var, n, costs[p])
     out = np.empty((h, w), np.float32)
     ty0, ty1, tly = upsample_table(h, hh)
-    pw = np.float32(prior_weight)
     cap = np.float32(prior_cap)
     margin = np.float32(switch_margin)
     for y in prange(h):
@@ -444,7 +444,7 @@ def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_wei
         for p in range(k):
             upsample_row(costs[p], ty0[y], ty1[y], tly[y], vrow, c)
             shifted_row(disp[min(max(y + dy[p], 0), h - 1)], dx[p], hyp)
-            add_prior(c, hyp, prow, pw, cap)
+            add_prior(c, hyp, prow, prior_weight[y], cap)
             if p == 0:
                 best_c[:] = c
                 orow[:] = hyp

@@ -28,6 +28,8 @@ class StageSettings:
     median_passes: int = 0
     # Half-resolution 5x5 medians where the left view is too flat for the stage (0: none).
     flat_median_passes: int = 0
+    # The prior's weight where the texture mask is off (None: ``prior_weight`` everywhere).
+    flat_prior_weight: float | None = None
 
     @classmethod
     def from_config(cls, cfg: dict) -> StageSettings:
@@ -35,7 +37,8 @@ class StageSettings:
                    int(cfg["search_radius"]), float(cfg["guided_prior_weight"]),
                    None if cfg.get("guided_prior_cap") is None else float(cfg["guided_prior_cap"]),
                    float(cfg.get("guided_switch_margin", 0.0)), float(cfg.get("guided_view_sigma", 0.0)),
-                   int(cfg.get("guided_median_passes", 0)), int(cfg.get("guided_flat_median_passes", 0)))
+                   int(cfg.get("guided_median_passes", 0)), int(cfg.get("guided_flat_median_passes", 0)),
+                   None if cfg.get("guided_flat_prior_weight") is None else float(cfg["guided_flat_prior_weight"]))
 
 
 def supports(cfg: dict) -> bool:

@@ -91,8 +91,10 @@ class GuidedStage:
         disp = np.ascontiguousarray(disp, dtype=np.float32)
         prior = disp
         cap = -1.0 if s.prior_cap is None else s.prior_cap
+        flat = s.prior_weight if s.flat_prior_weight is None else s.flat_prior_weight
+        weight = np.where(usable, np.float32(s.prior_weight), np.float32(flat)).astype(np.float32)
         for _ in range(s.rounds if len(self.dx) > 1 else 0):
             disp = k.propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, self.dx, self.dy,
-                                  s.prior_weight, cap, s.switch_margin)
+                                  weight, cap, s.switch_margin)
         disp = median_passes(k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable), s.median_passes)
         return flat_median(disp, usable, s.flat_median_passes)
