@@ -165,7 +165,8 @@ VARIANTS["s-lite0"] = replace(VARIANTS["s"], name="s-lite0", backbone="lite0", f
 # apply to a checkpoint: chosen on the synthetic val split and the real validation pair together.
 GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (4, 8, 16, 32, 64), "propagation_rounds": 2,
                    "search_radius": 5, "guided_filter_subsample": 2,
-                   "guided_filter_upsample": "output", "guided_prior_weight": 0.001, "guided_prior_cap": None,
+                   "guided_filter_upsample": "output", "guided_prior_weight": 0.0007,
+                   "guided_flat_prior_weight": 0.0015, "guided_prior_cap": None,
                    "guided_view_sigma": 0.7, "guided_median_passes": 3, "guided_flat_median_passes": 3}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.

@@ -254,7 +254,9 @@ def test_the_smoothed_stage_is_the_same_function_in_torch_and_natively():
     want, got, settings, native, _, _ = _stage_both_ways({}, seed=2, spread=0.7)
     assert settings.view_sigma == 0.7
     diff = np.abs(got - want)
-    assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
+    # One near-tie flip moves every pixel the medians then spread it to (about 80 here, by at
+    # most a tenth of a pixel with the shipped settings): the share is a count of flips.
+    assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.01 and diff.max() < 0.5
     plain = native(guided_view_sigma=0.0)
     assert (np.abs(plain - got) > 0.01).mean() > 0.05, "the smoothing is what the stage scores on"
 
@@ -345,11 +347,14 @@ def test_the_stage_with_its_flat_median_is_the_same_function_in_torch_and_native
                                                        flat_band=(60, 100))
     assert settings.flat_median_passes == 3
     grey = smooth_views(lt, settings.view_sigma).mean(axis=0)  # what the stage's texture mask reads
-    diff = np.abs(got - want)
-    assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
-    changed = np.abs(got - native(guided_flat_median_passes=0)) > 1e-6
     textured = (np.sqrt(np.maximum(cv2.boxFilter(grey * grey, -1, (7, 7)) - cv2.boxFilter(grey, -1, (7, 7)) ** 2, 0))
                 > MIN_TEXTURE)
+    diff = np.abs(got - want)
+    # In the flat band every hypothesis costs nearly the same, so near-tie flips are many there,
+    # and the half-resolution medians spread each over their window by a tenth of a pixel or so;
+    # leaving the medians out moves a third of the band by more than 0.25 px.
+    assert np.median(diff) < 1e-4 and (diff > 0.25).mean() <= 0.005 and (diff[textured] > 0.01).mean() <= 0.005
+    changed = np.abs(got - native(guided_flat_median_passes=0)) > 1e-6
     assert changed[:, 66:94].mean() > 0.5 and not changed[textured].any()
 
 
@@ -360,7 +365,7 @@ def test_the_stage_with_a_flat_prior_weight_is_the_same_function_in_torch_and_na
     network's answer, where the shared weight lets the stage move it."""
     overrides = {"guided_flat_prior_weight": 0.05, "guided_median_passes": 0, "guided_flat_median_passes": 0}
     want, got, settings, native, _, prior = _stage_both_ways(overrides, seed=6, spread=1.5, flat_band=(60, 100))
-    assert settings.flat_prior_weight == 0.05 and settings.prior_weight == 0.001
+    assert settings.flat_prior_weight == 0.05 and settings.prior_weight == 0.0007
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
     plain = native(guided_flat_prior_weight=None)

@@ -436,7 +436,8 @@ def test_stage_settings_swap_the_full_resolution_stages_and_keep_the_weights():
     assert guided.propagation is None and guided.search is None and guided.matching is not None
     assert guided.matching.rounds == 2 and guided.matching.neighbours.steps == (4, 8, 16, 32, 64)
     assert (guided.matching.aggregate.subsample, guided.matching.aggregate.upsample) == (2, "output")
-    assert (guided.matching.prior_weight, guided.matching.prior_cap) == (0.001, None)
+    m = guided.matching
+    assert (m.prior_weight, m.flat_prior_weight, m.prior_cap) == (0.0007, 0.0015, None)
     assert (zncc.cfg.guided_prior_weight, zncc.cfg.guided_prior_cap) == (0.002, 8.0), "checkpoints keep theirs"
     for k, v in zncc.state_dict().items():
         assert torch.equal(v, guided.state_dict()[k]), k
