@@ -162,3 +162,10 @@ def test_a_damaged_or_miswired_folder_is_refused(tmp_path):
     (bad / "model.json").write_text(json.dumps(man))
     with pytest.raises(ValueError, match="no native implementation"):
         StereoRuntime(bad)
+    shutil.rmtree(bad)
+    shutil.copytree(TINY, bad)
+    man = json.loads((bad / "model.json").read_text())
+    man["pipeline"]["stage"]["native"][0]["params"]["prior_wieght"] = 0.001  # a misspelt setting
+    (bad / "model.json").write_text(json.dumps(man))
+    with pytest.raises(ValueError, match=r"unknown \['prior_wieght'\]"):
+        StereoRuntime(bad, native=True)  # refused at load, not run with the setting left out

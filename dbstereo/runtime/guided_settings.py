@@ -4,7 +4,7 @@ read them, and the manifest asks ``supports`` without importing numba."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 # The guided stage's fixed constants (GuidedMatching's defaults, which every export uses).
 FILTER_RADIUS, FILTER_EPS = 4, 1e-4
@@ -33,13 +33,32 @@ class StageSettings:
 
     @classmethod
     def from_config(cls, cfg: dict) -> StageSettings:
-        return cls(tuple(int(s) for s in cfg["propagation_steps"]), int(cfg["propagation_rounds"]),
-                   int(cfg["search_radius"]), float(cfg["guided_prior_weight"]),
-                   None if cfg.get("guided_prior_cap") is None else float(cfg["guided_prior_cap"]),
-                   float(cfg.get("guided_switch_margin", 0.0)), float(cfg.get("guided_view_sigma", 0.0)),
-                   int(cfg.get("guided_median_passes", 0)), int(cfg.get("guided_flat_median_passes", 0)),
-                   None if cfg.get("guided_flat_prior_weight") is None else float(cfg["guided_flat_prior_weight"]))
+        """The settings a variant config names (its ``guided_*`` and propagation fields)."""
+        return cls.from_params({
+            "steps": cfg["propagation_steps"], "rounds": cfg["propagation_rounds"], "radius": cfg["search_radius"],
+            "prior_weight": cfg["guided_prior_weight"], "prior_cap": cfg.get("guided_prior_cap"),
+            "switch_margin": cfg.get("guided_switch_margin", 0.0), "view_sigma": cfg.get("guided_view_sigma", 0.0),
+            "median_passes": cfg.get("guided_median_passes", 0),
+            "flat_median_passes": cfg.get("guided_flat_median_passes", 0),
+            "flat_prior_weight": cfg.get("guided_flat_prior_weight")})
 
+    @classmethod
+    def from_params(cls, params: dict) -> StageSettings:
+        """The settings from a pipeline step's params (their JSON form: a list of steps, numbers
+        of any kind), each cast to its field's type: the one reading of a stored stage."""
+        names = [f.name for f in fields(cls)]
+        unknown, missing = sorted(set(params) - set(names)), [n for n in names[:4] if n not in params]
+        if unknown or missing:
+            raise ValueError(f"guided stage params: unknown {unknown}, missing {missing} (takes {names})")
+
+        def optional(value: object) -> float | None:
+            return None if value is None else float(value)  # type: ignore[arg-type]
+
+        return cls(tuple(int(s) for s in params["steps"]), int(params["rounds"]), int(params["radius"]),
+                   float(params["prior_weight"]), optional(params.get("prior_cap")),
+                   float(params.get("switch_margin", 0.0)), float(params.get("view_sigma", 0.0)),
+                   int(params.get("median_passes", 0)), int(params.get("flat_median_passes", 0)),
+                   optional(params.get("flat_prior_weight")))
 
 def supports(cfg: dict) -> bool:
     """Whether a manifest's variant config has a stage this module implements."""

@@ -66,17 +66,11 @@ class _GuidedStage:
     inputs: tuple[str, ...] = ("disparity", "left", "right")
     outputs: tuple[str, ...] = ("disparity",)
 
-    def __init__(self, steps: list[int], rounds: int, radius: int, prior_weight: float,
-                 prior_cap: float | None = None, switch_margin: float = 0.0, view_sigma: float = 0.0,
-                 median_passes: int = 0, flat_median_passes: int = 0, flat_prior_weight: float | None = None) -> None:
+    def __init__(self, **params: Any) -> None:
         from .guided_settings import StageSettings
         from .guided_stage import GuidedStage
 
-        self.run = GuidedStage(StageSettings(tuple(int(s) for s in steps), int(rounds), int(radius),
-                                             float(prior_weight), None if prior_cap is None else float(prior_cap),
-                                             float(switch_margin), float(view_sigma), int(median_passes),
-                                             int(flat_median_passes),
-                                             None if flat_prior_weight is None else float(flat_prior_weight)))
+        self.run = GuidedStage(StageSettings.from_params(params))
 
     def __call__(self, feeds: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         disp, left, right = feeds["disparity"], feeds["left"], feeds["right"]
