@@ -1,9 +1,11 @@
 """A copy of a model folder with stage settings changed, to measure a setting with the card
 commands before shipping it: the card's config and its pipeline's native guided_stage params
 (what ``dbstereo export-pipeline`` would write; the stage graphs are left as they are, so only
-the native path, the CPU's, runs the new setting).
+the native path, the CPU's, runs the new setting). The runtime's own settings (``RUNTIME``: the
+manifest's fields, no graph involved) reach every provider.
 
     python -m bench.stage_copy model_store/dbstereo-tiny /tmp/tiny-s05 --set guided_view_sigma=0.5
+    python -m bench.stage_copy model_store/dbstereo-tiny /tmp/tiny-n06 --set network_view_sigma=0.6
 """
 
 from __future__ import annotations
@@ -22,6 +24,8 @@ PARAMS = {"guided_view_sigma": "view_sigma", "guided_switch_margin": "switch_mar
 # The blocks each key reaches, where not every stage block: the half_stage and deep_stage keep
 # their own rounds (export_pipeline).
 BLOCKS = {"propagation_rounds": ("stage",)}
+# Manifest fields the runtime reads itself (executor.py).
+RUNTIME = {"network_view_sigma"}
 INTEGER = {"propagation_rounds", "guided_median_passes", "guided_flat_median_passes", "search_radius"}
 
 
@@ -30,7 +34,7 @@ def main() -> None:
     ap.add_argument("source")
     ap.add_argument("copy")
     ap.add_argument("--set", action="append", required=True, metavar="KEY=VALUE",
-                    help=f"a stage setting: {', '.join(PARAMS)}")
+                    help=f"a setting: {', '.join([*PARAMS, *RUNTIME])}")
     args = ap.parse_args()
     src, dst = Path(args.source), Path(args.copy)
     shutil.rmtree(dst, ignore_errors=True)
@@ -38,8 +42,11 @@ def main() -> None:
     card = json.loads((dst / "model.json").read_text())
     for item in args.set:
         key, _, value = item.partition("=")
+        if key in RUNTIME:
+            card[key] = float(value)
+            continue
         if key not in PARAMS:
-            raise SystemExit(f"--set {key}: one of {', '.join(PARAMS)}")
+            raise SystemExit(f"--set {key}: one of {', '.join([*PARAMS, *RUNTIME])}")
         card["config"][key] = int(value) if key in INTEGER else float(value)
         for block in BLOCKS.get(key, ("stage", "half_stage", "deep_stage")):
             for step in (card.get("pipeline") or {}).get(block, {}).get("native") or []:

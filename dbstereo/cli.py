@@ -94,7 +94,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
 
 def _export_from_store(args: argparse.Namespace) -> int:
     """The shipped graph again, from the folder's weights.pt and its manifest's stage settings,
-    name, version, training and metrics: the same model under a new sha256."""
+    name, version, training, metrics and runtime settings: the same model under a new sha256."""
     from .manifest import Manifest
     from .net.export import build_manifest, export_pipeline
     from .runtime.profiles import profiles_for
@@ -112,7 +112,7 @@ def _export_from_store(args: argparse.Namespace) -> int:
                               training=shipped.training, metrics=shipped.metrics)
     manifest.pipeline = pipeline
     manifest.profiles = profiles_for(pipeline, shipped.profiles)
-    manifest.wide_range = shipped.wide_range
+    manifest.wide_range, manifest.network_view_sigma = shipped.wide_range, shipped.network_view_sigma
     manifest.write(out / "model.json")
     print(json.dumps({"onnx": str(onnx_path), "from": str(src), "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256}))

@@ -58,6 +58,10 @@ class Manifest(BaseModel):
     # pair at half resolution, merged where the full pass fails on near surfaces;
     # {"trust_full_below_px", "tolerance_px", "scale"}. None: one pass at full resolution.
     wide_range: dict[str, Any] | None = None
+    # The Gaussian (sigma, px) the runtime smooths both views with before the network's pass at
+    # the working resolution (runtime/view_smoothing.py; the stage, the wide-range pass and the
+    # ``fast`` profile's half-resolution pass see the views as they are). 0: none.
+    network_view_sigma: float = Field(default=0.0, ge=0.0, le=3.0)
     # The qualities a request may ask for (runtime/profiles.py), each a way to run ``pipeline``
     # with what it measured. None in folders written before profiles: ``resolved_profiles``
     # derives theirs.

@@ -169,3 +169,30 @@ def test_a_damaged_or_miswired_folder_is_refused(tmp_path):
     (bad / "model.json").write_text(json.dumps(man))
     with pytest.raises(ValueError, match=r"unknown \['prior_wieght'\]"):
         StereoRuntime(bad, native=True)  # refused at load, not run with the setting left out
+
+
+def test_the_network_view_sigma_smooths_the_views_of_the_networks_working_resolution_pass_only(tmp_path):
+    """``network_view_sigma`` smooths what the network's pass at the working resolution sees,
+    and nothing else: the stage still matches on the views as they are, and the ``fast``
+    profile's half-resolution pass (2x2 means) is the unsmoothed folder's."""
+    from dbstereo.data.datasets import SyntheticSplit
+    from dbstereo.runtime.view_smoothing import smooth_batch
+    from dbstereo.runtime.views import prepare_views
+
+    smoothed = tmp_path / "smoothed"
+    shutil.copytree(TINY, smoothed)
+    man = json.loads((smoothed / "model.json").read_text())
+    man["network_view_sigma"] = 0.6
+    (smoothed / "model.json").write_text(json.dumps(man))
+    with pytest.raises(ValidationError, match="network_view_sigma"):
+        Manifest.model_validate({**man, "network_view_sigma": -0.5})
+    plain, smooth = (StereoRuntime(f, intra_threads=2, wide_range=False) for f in (TINY, smoothed))
+    sample = SyntheticSplit("test", 1, 192, 384)[0]
+    lt, rt, (h, w) = prepare_views(sample["left"], sample["right"], 32)
+    lt, rt = lt[None], rt[None]
+    got = smooth.run(lt, rt)[0]
+    by_hand = plain.refine(plain.network(smooth_batch(lt, 0.6), smooth_batch(rt, 0.6))[0], lt, rt)
+    np.testing.assert_allclose(got, by_hand, atol=1e-4)
+    unsmoothed = plain.run(lt, rt)[0]
+    assert np.abs(got - unsmoothed)[0, :h, :w].max() > 0.5  # the setting is not a no-op
+    np.testing.assert_array_equal(smooth.run(lt, rt, quality="fast")[0], plain.run(lt, rt, quality="fast")[0])

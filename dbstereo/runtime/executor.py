@@ -1,7 +1,8 @@
 """The one runtime that executes a model folder's pipeline (pipeline.py), for the service,
 ``dbstereo evaluate`` and the benches alike.
 
-The order is the same on every provider: the ``network`` block on the pair; where the manifest
+The order is the same on every provider: the ``network`` block on the pair (its views smoothed
+first where the manifest has a ``network_view_sigma``); where the manifest
 has a wide-range pass, the network again at half resolution (refined first where ``refine_half``,
 by the ``half_stage`` block where the pipeline has one, else the stage), merged into the full
 answer (wide_range.py); then the ``stage`` block once, on the merged map. A quality profile
@@ -25,6 +26,7 @@ from . import registry
 from .pipeline import BLOCK_OUTPUTS, Block, Pipeline, Step
 from .profiles import DEFAULT_QUALITY, Profile
 from .sessions import batch_splits, check_io, make_session, run_feeds, verify_files
+from .view_smoothing import smooth_batch
 from .views import pad_to, padded_size, prepare_views
 from .wide_range import WideRange, downsample_views, merge, upsample
 
@@ -188,7 +190,7 @@ class StereoRuntime:
         if profile.network_resolution == "half":
             self.last_half_pass = False
             return self._run_half(left, right, profile, run_options, split)
-        outs = self.network(left, right, run_options, split)
+        outs = self.network(*self.network_views(left, right), run_options, split)
         wide = self.wide_range_for(profile) if wide_range else None
         self.last_half_pass = wide is not None and wide.wanted(outs[0])
         if wide is not None and self.last_half_pass:
@@ -201,6 +203,13 @@ class StereoRuntime:
         if profile.stage is not None:
             outs[0] = self.refine(outs[0], left, right, run_options, split, block=profile.stage)
         return outs
+
+    def network_views(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The views the network's pass at the working resolution sees: smoothed by the
+        manifest's ``network_view_sigma`` (none at 0). Only that pass: the half-resolution views
+        are 2x2 means, smooth already, and the stage matches on the views as they are."""
+        sigma = self.manifest.network_view_sigma
+        return smooth_batch(left, sigma), smooth_batch(right, sigma)
 
     def _run_half(self, left: np.ndarray, right: np.ndarray, profile: Profile, run_options, split: bool
                   ) -> list[np.ndarray]:
