@@ -333,6 +333,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="weight of the smooth L1 to the reference's answer on the same batch (0: none)")
     q.add_argument("--as-shipped", dest="as_shipped", action="store_true",
                    help="train the function that ships: BatchNorm on running statistics, the windowed regression")
+    q.add_argument("--view-sigma", dest="view_sigma", type=float, default=d.view_sigma,
+                   help="smooth both views by this Gaussian (px) before the network, as the runtime does for a "
+                        "folder's network_view_sigma (0: none)")
     q.add_argument("--distribution-consistency-weight", dest="distribution_consistency_weight", type=float,
                    default=d.distribution_consistency_weight,
                    help="weight of the consistency of the two renderings' 1/4 candidate distributions")

@@ -374,3 +374,15 @@ def test_init_from_a_model_folder_records_its_history(tmp_path, model_store):
     shipped = Manifest.read(folder / "model.json").training["phases"]
     assert len(phases) == len(shipped) + 1 and phases[-1]["steps"] == 1
     assert phases[-1]["recipe"]["hard"] == 0.5
+
+
+@pytest.mark.slow
+def test_view_sigma_trains_on_smoothed_views_and_a_resume_keeps_it(tmp_path):
+    """``--view-sigma`` smooths both views before the network (what the runtime's
+    ``network_view_sigma`` serves): the same seed and data give another loss, and a resume
+    cannot drop it."""
+    train(_cfg(tmp_path / "plain", steps=1), progress=False)
+    train(_cfg(tmp_path / "smooth", steps=1, view_sigma=0.5), progress=False)
+    assert _losses(tmp_path / "plain")[1] != _losses(tmp_path / "smooth")[1]
+    with pytest.raises(ValueError, match="view_sigma"):
+        train(_cfg(tmp_path / "smooth", steps=1), resume=True, progress=False)

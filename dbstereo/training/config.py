@@ -43,6 +43,10 @@ class TrainConfig:
     # Weight of the consistency of the 1/4 candidate distributions between the two renderings
     # (net/loss.py's distribution_consistency): a mode that flips with noise pays here.
     distribution_consistency_weight: float = 0.0
+    # The Gaussian (sigma, px) both views are smoothed with before the network, as the runtime
+    # does for a folder with this ``network_view_sigma`` (runtime/executor.py): the network learns
+    # on the views it will see. 0: none.
+    view_sigma: float = 0.0
     # Chance that a generated training scene's background is a steep ground plane (SceneSpec.floors).
     floors: float = 0.0
     # Chance that a generated training scene is a hard one (data/hard_scenes.py): a near

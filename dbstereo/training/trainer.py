@@ -24,6 +24,7 @@ from ..data.augment import realistic
 from ..data.camera import camera, shifted
 from ..data.datasets import SyntheticSplit, parse_spec, random_crop
 from ..data.synthetic import SceneSpec
+from ..net.guided_matching import smooth
 from ..net.loss import anchor, distribution_consistency, shift_consistency, valid_mask
 from ..net.model import DBStereo
 from .checkpoints import save_atomic
@@ -183,7 +184,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         saved = state["train_config"]
         for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale", "backbone_lr_scale",
                     "realistic_augment", "floors", "hard", "camera_augment", "consistency_weight",
-                    "anchor", "anchor_weight", "as_shipped", "distribution_consistency_weight"):
+                    "anchor", "anchor_weight", "as_shipped", "distribution_consistency_weight", "view_sigma"):
             was = saved.get(key, getattr(TrainConfig, key))
             if was != getattr(cfg, key):
                 raise ValueError(f"--resume with a different {key}: checkpoint has {was!r}")
@@ -267,6 +268,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         t_data = time.perf_counter()
         wait += t_data - t_prev
         left, right = batch["left"].to(device, non_blocking=True), batch["right"].to(device, non_blocking=True)
+        if cfg.view_sigma > 0:  # what the runtime's network sees (the anchor's reference too)
+            left, right = smooth(left, cfg.view_sigma), smooth(right, cfg.view_sigma)
         gt, valid = batch["disparity"].to(device), batch["valid"].to(device)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
             outputs = ddp(left, right)
