@@ -229,6 +229,7 @@ def test_export_without_refinement_serves_the_upsampler_output(tiny_export):
     card = json.loads((out / "model.json").read_text())
     assert card["config"]["refine_channels"] == 0 and "refinement" in card["training"]["exported_without"]
     assert card["training"]["steps"] == 2
+    assert card["network_view_sigma"] == 0.0  # a checkpoint without --view-sigma is served unsmoothed
     model = load_model_from_checkpoint(ckpt).eval()
     assert model.refinement is not None
     g = torch.Generator().manual_seed(0)
@@ -386,3 +387,13 @@ def test_view_sigma_trains_on_smoothed_views_and_a_resume_keeps_it(tmp_path):
     assert _losses(tmp_path / "plain")[1] != _losses(tmp_path / "smooth")[1]
     with pytest.raises(ValueError, match="view_sigma"):
         train(_cfg(tmp_path / "smooth", steps=1), resume=True, progress=False)
+
+
+def test_an_export_serves_the_views_its_last_training_phase_learnt_on():
+    from dbstereo.cli import trained_view_sigma
+
+    phases = [{"steps": 10, "recipe": {"view_sigma": 0.0}}, {"steps": 5, "recipe": {"view_sigma": 0.5}}]
+    assert trained_view_sigma(phases) == 0.5
+    assert trained_view_sigma(phases[:1]) == 0.0
+    assert trained_view_sigma([{"steps": 3, "recipe": {}}]) == 0.0  # a recipe from before the option
+    assert trained_view_sigma([]) == 0.0
