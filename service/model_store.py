@@ -84,6 +84,8 @@ class LoadedModel:
             # Each pipeline block's implementation on these providers (dbstereo/runtime/executor.py).
             "implementations": self.runtime.implementations,
             "wide_range": self.runtime.wide_range.to_manifest() if self.runtime.wide_range else None,
+            # The Gaussian the network's views are smoothed with (executor.py; 0: none).
+            "network_view_sigma": m.network_view_sigma,
             "training": m.training,
             # The qualities a request may ask for (runtime/profiles.py): how each runs, what it measured.
             "profiles": {name: p.model_dump() for name, p in self.runtime.profiles.items()},

@@ -103,6 +103,10 @@ def test_the_service_says_where_the_stage_runs(client):
     assert models["dbstereo-tiny"]["stage"] == "native"
     assert models["dbstereo-tiny"]["implementations"] == {"network": "native", "stage": "native", "half_stage": "native",
                                                           "deep_stage": "native"}
+    # ... and how the views the network sees are smoothed: what its card says, as the runtime reads it.
+    for name, m in models.items():
+        assert m["network_view_sigma"] == Manifest.read(ROOT / "model_store" / name / "model.json").network_view_sigma
+    assert models["dbstereo-tiny"]["network_view_sigma"] > 0
 
 
 @pytest.mark.slow

@@ -200,6 +200,7 @@ def with_stage_settings(model: DBStereo, **settings) -> DBStereo:
     carried over."""
     rebuilt = DBStereo(model.cfg.with_overrides(**settings))
     rebuilt.load_state_dict(model.state_dict())
+    rebuilt.network_view_sigma = model.network_view_sigma
     return rebuilt.train(model.training)
 
 
@@ -317,6 +318,9 @@ def export_pipeline(model: DBStereo, folder: Path, network_file: str = "model.on
     """
     from ..runtime.pipeline import Block, from_stage_graph, guided_stage_step
 
+    if model.network_view_sigma > 0:  # the runtime smooths the views itself (the card's network_view_sigma)
+        model = with_stage_settings(model)
+        model.network_view_sigma = 0.0
     has_stage = any(s is not None for s in (model.propagation, model.search, model.matching))
     if (half_rounds is not None or deep_rounds is not None) and model.matching is None:
         raise ValueError("half_rounds, deep_rounds: only the guided stage has propagation rounds")

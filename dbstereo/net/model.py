@@ -11,7 +11,7 @@ from ..config import VariantConfig, get_variant
 from .aggregation import BGAAggregation
 from .backbone import FeatureExtractor
 from .cost_volume import channel2disp, groupwise_correlation, normalize_groups
-from .guided_matching import GuidedMatching
+from .guided_matching import GuidedMatching, smooth
 from .local_search import LocalSearch
 from .loss import distribution_loss, masked_smooth_l1, valid_mask
 from .propagation import Propagation
@@ -67,6 +67,11 @@ class DBStereo(nn.Module):
                                            max_cost=0.5) if c.propagation_steps else None
         else:
             raise ValueError(f"full_res_matching is 'zncc' or 'guided', not {c.full_res_matching!r}")
+        # The Gaussian (sigma, px) the network's views are smoothed with, the stage's left as they
+        # are: a model folder's ``network_view_sigma`` (training/store_weights.py sets it). The
+        # runtime smooths before the network's graphs (runtime/executor.py), so exports leave it
+        # out (net/export.py), and training smooths its batches itself (``--view-sigma``).
+        self.network_view_sigma = 0.0
         self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
 
@@ -82,7 +87,9 @@ class DBStereo(nn.Module):
         context weights.
         """
         b = left.shape[0]
-        logits, disp4, conf4, f4, images = self._quarter(left, right)
+        seen = (smooth(left, self.network_view_sigma), smooth(right, self.network_view_sigma)) \
+            if self.network_view_sigma > 0 else (left, right)
+        logits, disp4, conf4, f4, images = self._quarter(*seen)
         size = (left.shape[-2], left.shape[-1])
         init = bilinear_upsample(disp4, size)
         up, confidence = self.upsampler(disp4, f4, images[:b], conf4)

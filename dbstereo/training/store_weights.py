@@ -53,6 +53,7 @@ def weights_from_onnx(model_dir: str | Path) -> DBStereo:
     model_dir = Path(model_dir)
     manifest = Manifest.read(model_dir / "model.json")
     model = DBStereo(config_from_manifest(manifest)).eval()
+    model.network_view_sigma = manifest.network_view_sigma  # the folder's function smooths the views first
     graph = onnx.load(str(model_dir / manifest.file))
     inits = {i.name.removeprefix("model."): i for i in graph.graph.initializer if i.name.startswith("model.")}
 
@@ -133,12 +134,15 @@ def save_store_weights(model: DBStereo, model_dir: str | Path, source: str) -> P
 
 
 def load_store_weights(model_dir: str | Path) -> DBStereo:
-    """The shipped model of ``model_dir`` in PyTorch, with the manifest's stage settings."""
+    """The shipped model of ``model_dir`` in PyTorch, with the manifest's stage settings and the
+    smoothing of the network's views: the function the folder serves, less the wide-range pass."""
     model_dir = Path(model_dir)
     path = model_dir / WEIGHTS_FILE
     if not path.exists():
         raise FileNotFoundError(f"{path} does not exist: this model ships no PyTorch weights")
     ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    model = DBStereo(config_from_manifest(Manifest.read(model_dir / "model.json")))
+    manifest = Manifest.read(model_dir / "model.json")
+    model = DBStereo(config_from_manifest(manifest))
     model.load_state_dict(ckpt["model"])
+    model.network_view_sigma = manifest.network_view_sigma  # the views the folder's network sees
     return model.eval()
