@@ -385,6 +385,10 @@ def test_view_sigma_trains_on_smoothed_views_and_a_resume_keeps_it(tmp_path):
     train(_cfg(tmp_path / "plain", steps=1), progress=False)
     train(_cfg(tmp_path / "smooth", steps=1, view_sigma=0.5), progress=False)
     assert _losses(tmp_path / "plain")[1] != _losses(tmp_path / "smooth")[1]
+    from dbstereo.training.checkpoints import load_model_from_checkpoint
+
+    assert load_model_from_checkpoint(tmp_path / "smooth/checkpoint.pt").network_view_sigma == 0.5  # seen as trained
+    assert load_model_from_checkpoint(tmp_path / "plain/checkpoint.pt").network_view_sigma == 0.0
     with pytest.raises(ValueError, match="view_sigma"):
         train(_cfg(tmp_path / "smooth", steps=1), resume=True, progress=False)
 

@@ -19,11 +19,14 @@ def save_atomic(obj: dict, path: Path) -> None:
 
 
 def load_model_from_checkpoint(path: str | Path, map_location: str = "cpu") -> DBStereo:
+    """The checkpoint's network, smoothing its views as it was trained to see them."""
     ckpt = torch.load(path, map_location=map_location, weights_only=False)
     saved = {k: tuple(v) if isinstance(v, list) else v for k, v in ckpt["config"].items() if k != "name"}
     cfg = get_variant(ckpt["config"]["name"], **saved)
     model = DBStereo(cfg)
     model.load_state_dict(ckpt["model"])
+    # The views it learnt on (train --view-sigma): its function, as an export serves it.
+    model.network_view_sigma = float((ckpt.get("train_config") or {}).get("view_sigma", 0.0))
     return model
 
 

@@ -90,8 +90,10 @@ def main(argv: list[str] | None = None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     from ..manifest import Manifest
 
-    variant = Manifest.read(Path(args.model) / "model.json").config["name"]
-    recipe = dict(GPU_RECIPE)
+    shipped = Manifest.read(Path(args.model) / "model.json")
+    variant = shipped.config["name"]
+    # The network learns on the views its folder serves it (the card's network_view_sigma).
+    recipe = {**GPU_RECIPE, "view_sigma": shipped.network_view_sigma}
     if args.check:
         recipe.update(batch=1, crop="64x128")
     cfg = TrainConfig(variant=variant, steps=3 if args.check else args.steps, workers=1 if args.check else args.workers,
