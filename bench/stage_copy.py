@@ -15,18 +15,16 @@ import json
 import shutil
 from pathlib import Path
 
-# Config keys of the guided stage and the native step's params they become (guided_settings.py).
-PARAMS = {"guided_view_sigma": "view_sigma", "guided_switch_margin": "switch_margin",
-          "guided_prior_weight": "prior_weight", "guided_flat_prior_weight": "flat_prior_weight",
-          "propagation_rounds": "rounds",
-          "guided_median_passes": "median_passes", "guided_flat_median_passes": "flat_median_passes",
-          "search_radius": "radius"}
+from dbstereo.runtime.guided_settings import CASTS, CONFIG_KEYS
+
+# Config keys of the guided stage and the native step's params they become (guided_settings.py),
+# those a number sets (not the steps' list, nor the cap).
+PARAMS = {key: param for key, param in CONFIG_KEYS.items() if key not in ("propagation_steps", "guided_prior_cap")}
 # The blocks each key reaches, where not every stage block: the half_stage and deep_stage keep
 # their own rounds (export_pipeline).
 BLOCKS = {"propagation_rounds": ("stage",)}
 # Manifest fields the runtime reads itself (executor.py).
 RUNTIME = {"network_view_sigma"}
-INTEGER = {"propagation_rounds", "guided_median_passes", "guided_flat_median_passes", "search_radius"}
 
 
 def main() -> None:
@@ -47,7 +45,7 @@ def main() -> None:
             continue
         if key not in PARAMS:
             raise SystemExit(f"--set {key}: one of {', '.join([*PARAMS, *RUNTIME])}")
-        card["config"][key] = int(value) if key in INTEGER else float(value)
+        card["config"][key] = CASTS[PARAMS[key]](value)
         for block in BLOCKS.get(key, ("stage", "half_stage", "deep_stage")):
             for step in (card.get("pipeline") or {}).get(block, {}).get("native") or []:
                 if step.get("native") == "guided_stage":

@@ -4,7 +4,7 @@ read them, and the manifest asks ``supports`` without importing numba."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass, fields
+from dataclasses import MISSING, dataclass, fields
 
 # The guided stage's fixed constants (GuidedMatching's defaults, which every export uses).
 FILTER_RADIUS, FILTER_EPS = 4, 1e-4
@@ -13,13 +13,17 @@ NORMALIZE_WINDOW, NORMALIZE_EPS = 15, 0.02
 MIN_TEXTURE, TEXTURE_WINDOW = 0.02, 7
 
 
+def _optional_float(value: object) -> float | None:
+    return None if value is None else float(value)  # type: ignore[arg-type]
+
+
 @dataclass(frozen=True)
 class StageSettings:
     steps: tuple[int, ...]
     rounds: int
     radius: int
     prior_weight: float
-    prior_cap: float | None
+    prior_cap: float | None = None
     # A neighbour's hypothesis must cost this much less than the pixel's own (0: plain argmin).
     switch_margin: float = 0.0
     # The Gaussian (sigma, px) the views are smoothed with before any cost (0: none).
@@ -33,32 +37,32 @@ class StageSettings:
 
     @classmethod
     def from_config(cls, cfg: dict) -> StageSettings:
-        """The settings a variant config names (its ``guided_*`` and propagation fields)."""
-        return cls.from_params({
-            "steps": cfg["propagation_steps"], "rounds": cfg["propagation_rounds"], "radius": cfg["search_radius"],
-            "prior_weight": cfg["guided_prior_weight"], "prior_cap": cfg.get("guided_prior_cap"),
-            "switch_margin": cfg.get("guided_switch_margin", 0.0), "view_sigma": cfg.get("guided_view_sigma", 0.0),
-            "median_passes": cfg.get("guided_median_passes", 0),
-            "flat_median_passes": cfg.get("guided_flat_median_passes", 0),
-            "flat_prior_weight": cfg.get("guided_flat_prior_weight")})
+        """The settings a variant config names (``CONFIG_KEYS``; absent keys keep the defaults)."""
+        return cls.from_params({param: cfg[key] for key, param in CONFIG_KEYS.items() if key in cfg})
 
     @classmethod
     def from_params(cls, params: dict) -> StageSettings:
         """The settings from a pipeline step's params (their JSON form: a list of steps, numbers
-        of any kind), each cast to its field's type: the one reading of a stored stage."""
-        names = [f.name for f in fields(cls)]
-        unknown, missing = sorted(set(params) - set(names)), [n for n in names[:4] if n not in params]
+        of any kind), each cast to its field's type (``CASTS``): the one reading of a stored stage."""
+        fs = fields(cls)
+        required = [f.name for f in fs if f.default is MISSING]
+        unknown, missing = sorted(set(params) - set(CASTS)), [n for n in required if n not in params]
         if unknown or missing:
-            raise ValueError(f"guided stage params: unknown {unknown}, missing {missing} (takes {names})")
+            raise ValueError(f"guided stage params: unknown {unknown}, missing {missing} "
+                             f"(takes {[f.name for f in fs]})")
+        return cls(**{name: CASTS[name](value) for name, value in params.items()})
 
-        def optional(value: object) -> float | None:
-            return None if value is None else float(value)  # type: ignore[arg-type]
 
-        return cls(tuple(int(s) for s in params["steps"]), int(params["rounds"]), int(params["radius"]),
-                   float(params["prior_weight"]), optional(params.get("prior_cap")),
-                   float(params.get("switch_margin", 0.0)), float(params.get("view_sigma", 0.0)),
-                   int(params.get("median_passes", 0)), int(params.get("flat_median_passes", 0)),
-                   optional(params.get("flat_prior_weight")))
+# Each setting's cast from its JSON form, and the variant-config key that names it.
+CASTS = {"steps": lambda v: tuple(int(s) for s in v), "rounds": int, "radius": int, "prior_weight": float,
+         "prior_cap": _optional_float, "switch_margin": float, "view_sigma": float, "median_passes": int,
+         "flat_median_passes": int, "flat_prior_weight": _optional_float}
+CONFIG_KEYS = {"propagation_steps": "steps", "propagation_rounds": "rounds", "search_radius": "radius",
+               "guided_prior_weight": "prior_weight", "guided_prior_cap": "prior_cap",
+               "guided_switch_margin": "switch_margin", "guided_view_sigma": "view_sigma",
+               "guided_median_passes": "median_passes", "guided_flat_median_passes": "flat_median_passes",
+               "guided_flat_prior_weight": "flat_prior_weight"}
+
 
 def supports(cfg: dict) -> bool:
     """Whether a manifest's variant config has a stage this module implements."""
