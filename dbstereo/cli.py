@@ -47,7 +47,6 @@ def _cmd_export(args: argparse.Namespace) -> int:
             print(f"error: checkpoint is variant {model.cfg.name!r}, not {args.variant!r}", file=sys.stderr)
             return 2
         phases = training_phases(Path(args.checkpoint))
-        trained_sigma = trained_view_sigma(phases)
         training = {"weights": "trained", "steps": sum(p["steps"] for p in phases),
                     "wall_time_s": round(sum(p["wall_time_s"] for p in phases)), "phases": phases}
         if args.without_refinement and model.refinement is not None:
@@ -66,7 +65,6 @@ def _cmd_export(args: argparse.Namespace) -> int:
         torch.manual_seed(args.seed)
         model = DBStereo(args.variant)
         training = {"weights": "random-init (not trained: not for serving)"}
-        trained_sigma = 0.0
     card = json.loads(Path(args.card).read_text()) if args.card else {}
     training.update(card.get("training", {}))
     out = Path(args.output)
@@ -80,7 +78,9 @@ def _cmd_export(args: argparse.Namespace) -> int:
     manifest = build_manifest(model, onnx_path, name, args.version, training=training, metrics=card.get("metrics", {}))
     manifest.pipeline = pipeline
     manifest.profiles = profiles_for(pipeline)
-    manifest.network_view_sigma = trained_sigma if args.network_view_sigma is None else args.network_view_sigma
+    # Served on the views it learnt on (load_model_from_checkpoint reads its --view-sigma) unless told.
+    manifest.network_view_sigma = model.network_view_sigma if args.network_view_sigma is None \
+        else args.network_view_sigma
     if args.wide_range:
         from .runtime.wide_range import WideRange
 
@@ -93,12 +93,6 @@ def _cmd_export(args: argparse.Namespace) -> int:
     print(json.dumps({"onnx": str(onnx_path), "bytes": onnx_path.stat().st_size, "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256, "parameters": manifest.parameters}))
     return 0
-
-
-def trained_view_sigma(phases: list[dict]) -> float:
-    """The views a checkpoint learnt on, as the runtime's ``network_view_sigma``: its last training
-    phase's ``--view-sigma`` (0 where it had none), so an export serves the views it trained on."""
-    return float(phases[-1].get("recipe", {}).get("view_sigma", 0.0)) if phases else 0.0
 
 
 def _export_from_store(args: argparse.Namespace) -> int:

@@ -393,11 +393,18 @@ def test_view_sigma_trains_on_smoothed_views_and_a_resume_keeps_it(tmp_path):
         train(_cfg(tmp_path / "smooth", steps=1), resume=True, progress=False)
 
 
-def test_an_export_serves_the_views_its_last_training_phase_learnt_on():
-    from dbstereo.cli import trained_view_sigma
+def test_an_export_serves_the_views_its_checkpoint_learnt_on(tmp_path):
+    """What ``dbstereo export --checkpoint`` writes as the card's ``network_view_sigma``: the
+    checkpoint's own --view-sigma (the last phase of its history, whatever it was --init from),
+    0 for a recipe from before the option or no recipe."""
+    from dbstereo.net.model import DBStereo
+    from dbstereo.training.checkpoints import load_model_from_checkpoint
 
-    phases = [{"steps": 10, "recipe": {"view_sigma": 0.0}}, {"steps": 5, "recipe": {"view_sigma": 0.5}}]
-    assert trained_view_sigma(phases) == 0.5
-    assert trained_view_sigma(phases[:1]) == 0.0
-    assert trained_view_sigma([{"steps": 3, "recipe": {}}]) == 0.0  # a recipe from before the option
-    assert trained_view_sigma([]) == 0.0
+    model = DBStereo("tiny")
+    for name, recipe, want in (("later", {"view_sigma": 0.5, "init": "earlier.pt"}, 0.5),
+                               ("earlier", {"view_sigma": 0.0}, 0.0), ("old", {}, 0.0), ("bare", None, 0.0)):
+        ckpt = {"model": model.state_dict(), "config": model.cfg.to_dict(), "step": 1, "elapsed_s": 1.0}
+        if recipe is not None:
+            ckpt["train_config"] = recipe
+        torch.save(ckpt, tmp_path / f"{name}.pt")
+        assert load_model_from_checkpoint(tmp_path / f"{name}.pt").network_view_sigma == want, name
