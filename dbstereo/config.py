@@ -88,6 +88,11 @@ class VariantConfig:
     # medians of it at half resolution (0: none), so a flat wall gets one smooth answer instead
     # of the network's wobble (runtime/median_filter.py's flat_median).
     guided_flat_median_passes: int = 0
+    # Inference only ("guided"): where the search's best hypothesis is the pixel's own disparity,
+    # the parabola refines it too (False: it keeps the fraction it came with, which the network's
+    # grid phase or a neighbour's propagation decided), so the answer's sub-pixel part is the
+    # images' own on textured pixels.
+    guided_centre_refine: bool = False
     extra: dict = field(default_factory=dict)
 
     @property

@@ -207,11 +207,13 @@ def test_the_stage_threads_wait_passively():
         assert policy == expected, (given, policy)
 
 
-def _stage_both_ways(overrides: dict, seed: int, spread: float, flat_band: tuple[int, int] | None = None):
+def _stage_both_ways(overrides: dict, seed: int, spread: float, flat_band: tuple[int, int] | None = None,
+                     guess: float = 8.0):
     """The torch stage and the native one on the same noisy pair and noisy prior, for the
     shipped stage settings with ``overrides``: the torch answer, the native answer, the native
     settings, a function giving the native answer with other config keys changed, the left view
-    as the stages took it and the prior. ``flat_band`` (x0, x1): those columns of the left view,
+    as the stages took it and the prior (``guess`` px plus noise of ``spread``; the surface
+    lies at 9 px). ``flat_band`` (x0, x1): those columns of the left view,
     and the columns they match in the right one, one flat grey before the noise (a wall)."""
     import torch
 
@@ -230,7 +232,7 @@ def _stage_both_ways(overrides: dict, seed: int, spread: float, flat_band: tuple
         left[:, x0:x1], right[:, x0 - shift:x1 - shift] = 128, 128
     noisy = [np.clip(v + rng.normal(0, 2, v.shape), 0, 255).astype(np.uint8) for v in (left, right)]
     lt, rt = (v.transpose(2, 0, 1).astype(np.float32) / 255 for v in noisy)
-    prior = np.full((96, 160), 8.0, np.float32) + rng.normal(0, spread, (96, 160)).astype(np.float32)
+    prior = np.full((96, 160), guess, np.float32) + rng.normal(0, spread, (96, 160)).astype(np.float32)
     with torch.no_grad():
         want = matching(torch.from_numpy(prior)[None, None], torch.from_numpy(lt)[None],
                         torch.from_numpy(rt)[None])[0, 0].numpy()
@@ -376,3 +378,21 @@ def test_the_stage_with_a_flat_prior_weight_is_the_same_function_in_torch_and_na
     band = (slice(None), slice(66, 94))
     held, free = np.abs(got - prior)[band].mean(), np.abs(plain - prior)[band].mean()
     assert free > 0.5 and held < 0.2 * free, (held, free)
+
+
+def test_refining_the_centre_is_the_same_function_in_torch_and_natively_and_places_the_fraction():
+    """``guided_centre_refine``: where the search's best hypothesis is the pixel's own disparity,
+    the parabola refines it too. The torch and native stages agree but for near-tie flips. From
+    a noisy guess around the surface's 9 px, most pixels' own hypothesis wins: off, they keep
+    the fraction the guess (or a neighbour's, through the propagation) had; on, the images place
+    it, and the answer lies closer to the surface."""
+    overrides = {"guided_centre_refine": True, "guided_median_passes": 0, "guided_flat_median_passes": 0}
+    want, got, settings, native, _, _ = _stage_both_ways(overrides, seed=5, spread=0.3, guess=9.0)
+    assert settings.centre_refine is True
+    diff = np.abs(got - want)
+    assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
+    kept = native(guided_centre_refine=False)
+    inner = (slice(8, -8), slice(24, -8))  # away from the borders and the columns without a match
+    on, off = np.abs(got - 9.0)[inner], np.abs(kept - 9.0)[inner]
+    assert (np.abs(got - kept)[inner] > 1e-6).mean() > 0.5
+    assert on.mean() < off.mean() and np.median(on) < 0.8 * np.median(off), (on.mean(), off.mean())

@@ -22,7 +22,9 @@ texture mask below): the pixels where the network's answer is the better guess.
 
 Each round gives every pixel the best of its own disparity and those found ``s`` pixels to its
 left, right, above and below for every step s; after the rounds, an integer search of +-radius
-px with a parabola fit refines to sub-pixel (local_search.subpixel_step), ``median_passes``
+px with a parabola fit refines to sub-pixel (local_search.subpixel_step; with ``centre_refine``
+also where the pixel's own disparity wins, which otherwise keeps the fraction the network or a
+neighbour's propagation gave it), ``median_passes``
 5x5 medians follow, and ``flat_median_passes`` half-resolution ones where the view is too flat
 for the search (median_filter.py). Not learned, not
 trained: inference only, inside the exported graph as plain tensor ops (Pad, Slice,
@@ -125,7 +127,8 @@ class GuidedMatching(nn.Module):
                  normalize_eps: float = 0.02, prior_weight: float = 0.002, prior_cap: float | None = 8.0,
                  min_texture: float = 0.02, filter_subsample: int = 1, filter_upsample: str = "coefficients",
                  switch_margin: float = 0.0, view_sigma: float = 0.0, median_passes: int = 0,
-                 flat_median_passes: int = 0, flat_prior_weight: float | None = None) -> None:
+                 flat_median_passes: int = 0, flat_prior_weight: float | None = None,
+                 centre_refine: bool = False) -> None:
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
@@ -142,6 +145,7 @@ class GuidedMatching(nn.Module):
         self.min_texture = min_texture
         self.switch_margin = switch_margin
         self.view_sigma = view_sigma
+        self.centre_refine = centre_refine
         self.median = MedianFilter(median_passes)
         self.flat_median = FlatMedian(flat_median_passes)
 
@@ -199,4 +203,5 @@ class GuidedMatching(nn.Module):
             disp = torch.gather(hyp, 1, cost.argmin(dim=1, keepdim=True))
         # The search's hypotheses are d + whole offsets: one shared fractional weight, one gather.
         cost = self.cost(warp_at_offsets(nr, disp, self.radius), *views)
-        return self.flat_median(self.median(subpixel_step(disp, cost, self.radius, textured, margin=0.0)), textured)
+        return self.flat_median(self.median(subpixel_step(disp, cost, self.radius, textured, margin=0.0,
+                                                                 refine_centre=self.centre_refine)), textured)

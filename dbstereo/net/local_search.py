@@ -98,10 +98,12 @@ class LocalSearch(nn.Module):
 
 
 def subpixel_step(disp: torch.Tensor, cost: torch.Tensor, radius: int, usable: torch.Tensor,
-                  margin: float) -> torch.Tensor:
+                  margin: float, refine_centre: bool = False) -> torch.Tensor:
     """disp + the best of the offsets -radius..radius in ``cost`` (B, 2R + 1, H, W), refined by
     a parabola through its neighbours; ``disp`` is kept where ``usable`` is False, where the
-    best offset is not an interior minimum, or where it does not beat offset 0 by ``margin``."""
+    best offset is not an interior minimum, or where it does not beat offset 0 by ``margin``.
+    ``refine_centre``: where offset 0 itself is the best, the parabola refines it too (else
+    ``disp`` is kept there, with whatever fraction it came with)."""
     k = cost.shape[1]
     best = cost.argmin(dim=1, keepdim=True)
     onehot = (torch.arange(k, device=disp.device).view(1, k, 1, 1) == best).to(cost.dtype)
@@ -111,7 +113,10 @@ def subpixel_step(disp: torch.Tensor, cost: torch.Tensor, radius: int, usable: t
     c_plus = (torch.cat([cost[:, 1:], big], dim=1) * onehot).sum(dim=1, keepdim=True)
     curvature = c_minus - 2.0 * c0 + c_plus
     c_prior = cost[:, radius : radius + 1]
-    interior = (best > 0) & (best < k - 1) & (curvature > 1e-6) & usable & (c0 < c_prior - margin)
+    wins = c0 < c_prior - margin
+    if refine_centre:
+        wins = wins | (best == radius)
+    interior = (best > 0) & (best < k - 1) & (curvature > 1e-6) & usable & wins
     delta = (0.5 * (c_minus - c_plus) / torch.where(interior, curvature, torch.ones_like(curvature))).clamp(-0.5, 0.5)
     offset = best.to(disp.dtype) - float(radius) + delta
     return torch.where(interior, torch.relu(disp + offset), disp)

@@ -60,7 +60,8 @@ class DBStereo(nn.Module):
                                                switch_margin=c.guided_switch_margin,
                                                view_sigma=c.guided_view_sigma,
                                                median_passes=c.guided_median_passes,
-                                               flat_median_passes=c.guided_flat_median_passes)
+                                               flat_median_passes=c.guided_flat_median_passes,
+                                               centre_refine=c.guided_centre_refine)
         elif c.full_res_matching == "zncc":
             self.search = LocalSearch(c.search_radius, window=7, min_texture=0.02, margin=0.05) if c.search_radius else None
             self.propagation = Propagation(c.propagation_steps, window=7, margin=0.05, min_texture=0.04,

@@ -456,8 +456,9 @@ def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_wei
 
 
 @pjit
-def search(disp, nl, nrp, small, mean_i, inv_var, n, radius, usable):
-    """+-radius whole-pixel search with a parabola fit (subpixel_step, margin 0)."""
+def search(disp, nl, nrp, small, mean_i, inv_var, n, radius, usable, centre_refine):
+    """+-radius whole-pixel search with a parabola fit (subpixel_step, margin 0; ``centre_refine``
+    its refine_centre)."""
     h, w = disp.shape
     k = 2 * radius + 1
     hh, ww = h // 2, w // 2
@@ -490,7 +491,8 @@ def search(disp, nl, nrp, small, mean_i, inv_var, n, radius, usable):
         for x in range(w):
             b = best[x]
             curv = cm[x] - np.float32(2.0) * c0[x] + cp[x]
-            interior = (0 < b < k - 1) and curv > 1e-6 and urow[x] and c0[x] < centre[x]
+            wins = c0[x] < centre[x] or (centre_refine and b == np.float32(radius))
+            interior = (0 < b < k - 1) and curv > 1e-6 and urow[x] and wins
             if interior:
                 delta = min(max(np.float32(0.5) * (cm[x] - cp[x]) / curv, np.float32(-0.5)), np.float32(0.5))
                 orow[x] = max(drow[x] + (b - np.float32(radius) + delta), np.float32(0.0))

@@ -17,6 +17,18 @@ def _optional_float(value: object) -> float | None:
     return None if value is None else float(value)  # type: ignore[arg-type]
 
 
+def _flag(value: object) -> bool:
+    """A switch from its JSON form or a command line's (true/false, 1/0): not ``bool()``, which
+    reads the string "false" as True."""
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int | float) and value in (0, 1):
+        return bool(value)
+    if isinstance(value, str) and value.strip().lower() in ("true", "false", "1", "0"):
+        return value.strip().lower() in ("true", "1")
+    raise ValueError(f"a switch is true or false (1 or 0), not {value!r}")
+
+
 @dataclass(frozen=True)
 class StageSettings:
     steps: tuple[int, ...]
@@ -34,6 +46,8 @@ class StageSettings:
     flat_median_passes: int = 0
     # The prior's weight where the texture mask is off (None: ``prior_weight`` everywhere).
     flat_prior_weight: float | None = None
+    # The search's parabola refines the pixel's own disparity too where it wins (False: kept).
+    centre_refine: bool = False
 
     @classmethod
     def from_config(cls, cfg: dict) -> StageSettings:
@@ -56,12 +70,12 @@ class StageSettings:
 # Each setting's cast from its JSON form, and the variant-config key that names it.
 CASTS = {"steps": lambda v: tuple(int(s) for s in v), "rounds": int, "radius": int, "prior_weight": float,
          "prior_cap": _optional_float, "switch_margin": float, "view_sigma": float, "median_passes": int,
-         "flat_median_passes": int, "flat_prior_weight": _optional_float}
+         "flat_median_passes": int, "flat_prior_weight": _optional_float, "centre_refine": _flag}
 CONFIG_KEYS = {"propagation_steps": "steps", "propagation_rounds": "rounds", "search_radius": "radius",
                "guided_prior_weight": "prior_weight", "guided_prior_cap": "prior_cap",
                "guided_switch_margin": "switch_margin", "guided_view_sigma": "view_sigma",
                "guided_median_passes": "median_passes", "guided_flat_median_passes": "flat_median_passes",
-               "guided_flat_prior_weight": "flat_prior_weight"}
+               "guided_flat_prior_weight": "flat_prior_weight", "guided_centre_refine": "centre_refine"}
 
 
 def supports(cfg: dict) -> bool:

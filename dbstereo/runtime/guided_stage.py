@@ -96,5 +96,6 @@ class GuidedStage:
         for _ in range(s.rounds if len(self.dx) > 1 else 0):
             disp = k.propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, self.dx, self.dy,
                                   weight, cap, s.switch_margin)
-        disp = median_passes(k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable), s.median_passes)
+        disp = median_passes(k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable,
+                                        s.centre_refine), s.median_passes)
         return flat_median(disp, usable, s.flat_median_passes)
