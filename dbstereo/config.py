@@ -93,6 +93,13 @@ class VariantConfig:
     # grid phase or a neighbour's propagation decided), so the answer's sub-pixel part is the
     # images' own on textured pixels.
     guided_centre_refine: bool = False
+    # Inference only ("guided"): the answer ends with this many image-guided weighted medians (0:
+    # none), each pixel's value the weighted median of 5x5 samples over its 9x9 window, weighed
+    # by how alike the grey view is there (a Gaussian of ``guided_weighted_median_sigma``), so a
+    # depth edge sits on the image's edge in every frame instead of where noise and the
+    # network's grid put it (runtime/weighted_median.py).
+    guided_weighted_median_passes: int = 0
+    guided_weighted_median_sigma: float = 0.063
     extra: dict = field(default_factory=dict)
 
     @property
@@ -173,7 +180,7 @@ GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (4, 8, 16
                    "guided_filter_upsample": "output", "guided_prior_weight": 0.0007,
                    "guided_flat_prior_weight": 0.0015, "guided_prior_cap": None,
                    "guided_view_sigma": 0.7, "guided_median_passes": 3, "guided_flat_median_passes": 3,
-                   "guided_centre_refine": True}
+                   "guided_centre_refine": True, "guided_weighted_median_passes": 2}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "s-lite0": 2.57e6, "m": 30.2e6, "l": 68.49e6}

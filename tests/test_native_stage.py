@@ -349,8 +349,8 @@ def test_the_stage_with_its_flat_median_is_the_same_function_in_torch_and_native
     from dbstereo.runtime.guided_settings import MIN_TEXTURE
     from dbstereo.runtime.view_smoothing import smooth_views
 
-    want, got, settings, native, lt, _ = _stage_both_ways({"guided_flat_median_passes": 3}, seed=6, spread=1.5,
-                                                       flat_band=(60, 100))
+    want, got, settings, native, lt, _ = _stage_both_ways({"guided_flat_median_passes": 3, "guided_weighted_median_passes": 0},
+                                                       seed=6, spread=1.5, flat_band=(60, 100))
     assert settings.flat_median_passes == 3
     grey = smooth_views(lt, settings.view_sigma).mean(axis=0)  # what the stage's texture mask reads
     textured = (np.sqrt(np.maximum(cv2.boxFilter(grey * grey, -1, (7, 7)) - cv2.boxFilter(grey, -1, (7, 7)) ** 2, 0))
@@ -369,7 +369,8 @@ def test_the_stage_with_a_flat_prior_weight_is_the_same_function_in_torch_and_na
     weigh the distance from the network's answer by their own weight. The torch and native stages
     agree but for near-tie flips, and a heavier weight on a flat band keeps the band on the
     network's answer, where the shared weight lets the stage move it."""
-    overrides = {"guided_flat_prior_weight": 0.05, "guided_median_passes": 0, "guided_flat_median_passes": 0}
+    overrides = {"guided_flat_prior_weight": 0.05, "guided_median_passes": 0, "guided_flat_median_passes": 0,
+                 "guided_weighted_median_passes": 0}
     want, got, settings, native, _, prior = _stage_both_ways(overrides, seed=6, spread=1.5, flat_band=(60, 100))
     assert settings.flat_prior_weight == 0.05 and settings.prior_weight == 0.0007
     diff = np.abs(got - want)
@@ -386,7 +387,8 @@ def test_refining_the_centre_is_the_same_function_in_torch_and_natively_and_plac
     a noisy guess around the surface's 9 px, most pixels' own hypothesis wins: off, they keep
     the fraction the guess (or a neighbour's, through the propagation) had; on, the images place
     it, and the answer lies closer to the surface."""
-    overrides = {"guided_centre_refine": True, "guided_median_passes": 0, "guided_flat_median_passes": 0}
+    overrides = {"guided_centre_refine": True, "guided_median_passes": 0, "guided_flat_median_passes": 0,
+                 "guided_weighted_median_passes": 0}
     want, got, settings, native, _, _ = _stage_both_ways(overrides, seed=5, spread=0.3, guess=9.0)
     assert settings.centre_refine is True
     diff = np.abs(got - want)
@@ -396,3 +398,58 @@ def test_refining_the_centre_is_the_same_function_in_torch_and_natively_and_plac
     on, off = np.abs(got - 9.0)[inner], np.abs(kept - 9.0)[inner]
     assert (np.abs(got - kept)[inner] > 1e-6).mean() > 0.5
     assert on.mean() < off.mean() and np.median(on) < 0.8 * np.median(off), (on.mean(), off.mean())
+
+
+def test_the_weighted_median_is_the_same_in_torch_and_natively_and_puts_the_edge_on_the_images():
+    """``guided_weighted_median_passes`` (runtime/weighted_median.py, net/weighted_median.py):
+    both implementations select the same sample at every pixel, borders and ties included. A
+    depth edge the answer has ragged, row by row up to 2 px off the grey view's edge, comes
+    back onto the view's edge, where plain medians leave some of it off; pixels whose samples
+    span less than the minimum range keep their value; a constant guide makes it a plain
+    (unweighted) median of the 13 samples."""
+    import torch
+
+    from dbstereo.net.weighted_median import WeightedMedian
+    from dbstereo.runtime.guided_settings import WEIGHTED_MEDIAN_MIN_RANGE, WEIGHTED_MEDIAN_OFFSETS
+    from dbstereo.runtime.median_filter import median_passes
+    from dbstereo.runtime.native import numba_module
+
+    numba_module()
+    from dbstereo.runtime.weighted_median import weighted_medians
+
+    rng = np.random.default_rng(8)
+    h, w = 40, 64
+    guide = np.where(np.arange(w)[None, :] < 30, 0.7, 0.3).astype(np.float32).repeat(h, 0)
+    guide += rng.normal(0, 0.01, guide.shape).astype(np.float32)
+    truth = np.where(np.arange(w)[None, :] < 30, 20.0, 8.0).astype(np.float32).repeat(h, 0)
+    edge = 30 + rng.integers(-2, 3, h)  # the answer's edge, row by row up to 2 px off the view's
+    disp = np.where(np.arange(w)[None, :] < edge[:, None], 20.0, 8.0).astype(np.float32)
+    disp += np.round(rng.normal(0, 0.2, disp.shape), 1).astype(np.float32)  # rounded: ties
+    for passes in (1, 2):
+        with torch.no_grad():
+            want = WeightedMedian(passes, 0.063)(torch.from_numpy(disp)[None, None],
+                                                 torch.from_numpy(guide)[None, None])[0, 0].numpy()
+        got = weighted_medians(disp, guide, passes, 0.063)
+        np.testing.assert_array_equal(got, want)
+    got = weighted_medians(disp, guide, 1, 0.063)
+    off = lambda d: (np.abs(d - truth) > 2).mean()  # noqa: E731
+    assert off(disp) > 0.015 and off(got) == 0.0, (off(disp), off(got))
+    assert off(median_passes(disp, 3)) > 0.005, "plain medians leave some of it off"
+    smooth = np.full((h, w), 5.0, np.float32) + rng.uniform(0, WEIGHTED_MEDIAN_MIN_RANGE * 0.9, (h, w)).astype(np.float32)
+    np.testing.assert_array_equal(weighted_medians(smooth, guide, 2, 0.063), smooth)
+    assert weighted_medians(disp, guide, 0, 0.063) is disp
+    flat = np.full((h, w), 0.5, np.float32)
+    plain = weighted_medians(disp, flat, 1, 0.063)
+    y, x = 20, 31
+    samples = sorted(disp[y + dy, x + dx] for dy, dx in WEIGHTED_MEDIAN_OFFSETS)
+    assert len(samples) == 13 and plain[y, x] == samples[6]
+
+
+def test_the_stage_with_its_weighted_median_is_the_same_function_in_torch_and_natively():
+    """The native stage ends with the weighted medians its settings ask for, as the torch stage
+    does: the two agree but for near-tie flips, and the passes change the answer."""
+    want, got, settings, native, _, _ = _stage_both_ways({"guided_weighted_median_passes": 2}, seed=6, spread=1.5)
+    assert settings.weighted_median_passes == 2
+    diff = np.abs(got - want)
+    assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
+    assert (np.abs(native(guided_weighted_median_passes=0) - got) > 0.01).mean() > 0.01

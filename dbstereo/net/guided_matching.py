@@ -25,10 +25,12 @@ left, right, above and below for every step s; after the rounds, an integer sear
 px with a parabola fit refines to sub-pixel (local_search.subpixel_step; with ``centre_refine``
 also where the pixel's own disparity wins, which otherwise keeps the fraction the network or a
 neighbour's propagation gave it), ``median_passes``
-5x5 medians follow, and ``flat_median_passes`` half-resolution ones where the view is too flat
-for the search (median_filter.py). Not learned, not
+5x5 medians follow, ``flat_median_passes`` half-resolution ones where the view is too flat
+for the search (median_filter.py), and last ``weighted_median_passes`` image-guided weighted
+medians (weighted_median.py). Not learned, not
 trained: inference only, inside the exported graph as plain tensor ops (Pad, Slice,
-GatherElements, AveragePool, a fixed depthwise Conv, ArgMin, Min, Max, Resize, Where):
+GatherElements, AveragePool, a fixed depthwise Conv, ArgMin, Min, Max, Resize, Where, and the
+weighted median's LessOrEqual, Mul and ReduceSum):
 TensorRT-friendly.
 """
 
@@ -41,6 +43,7 @@ from torch import nn
 from .local_search import box_mean, subpixel_step, warp_at_offsets, window_variance
 from .median_filter import FlatMedian, MedianFilter
 from .propagation import Propagation
+from .weighted_median import WeightedMedian
 
 
 def contrast_normalize(gray: torch.Tensor, window: int, eps: float) -> torch.Tensor:
@@ -128,7 +131,8 @@ class GuidedMatching(nn.Module):
                  min_texture: float = 0.02, filter_subsample: int = 1, filter_upsample: str = "coefficients",
                  switch_margin: float = 0.0, view_sigma: float = 0.0, median_passes: int = 0,
                  flat_median_passes: int = 0, flat_prior_weight: float | None = None,
-                 centre_refine: bool = False) -> None:
+                 centre_refine: bool = False, weighted_median_passes: int = 0,
+                 weighted_median_sigma: float = 0.063) -> None:
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
@@ -148,6 +152,7 @@ class GuidedMatching(nn.Module):
         self.centre_refine = centre_refine
         self.median = MedianFilter(median_passes)
         self.flat_median = FlatMedian(flat_median_passes)
+        self.weighted_median = WeightedMedian(weighted_median_passes, weighted_median_sigma)
 
     def cost(self, warped: torch.Tensor, gray_left: torch.Tensor, guide_stats: tuple,
              norm_left: torch.Tensor) -> torch.Tensor:
@@ -203,5 +208,6 @@ class GuidedMatching(nn.Module):
             disp = torch.gather(hyp, 1, cost.argmin(dim=1, keepdim=True))
         # The search's hypotheses are d + whole offsets: one shared fractional weight, one gather.
         cost = self.cost(warp_at_offsets(nr, disp, self.radius), *views)
-        return self.flat_median(self.median(subpixel_step(disp, cost, self.radius, textured, margin=0.0,
-                                                                 refine_centre=self.centre_refine)), textured)
+        disp = self.flat_median(self.median(subpixel_step(disp, cost, self.radius, textured, margin=0.0,
+                                                          refine_centre=self.centre_refine)), textured)
+        return self.weighted_median(disp, gl)

@@ -61,7 +61,9 @@ class DBStereo(nn.Module):
                                                view_sigma=c.guided_view_sigma,
                                                median_passes=c.guided_median_passes,
                                                flat_median_passes=c.guided_flat_median_passes,
-                                               centre_refine=c.guided_centre_refine)
+                                               centre_refine=c.guided_centre_refine,
+                                               weighted_median_passes=c.guided_weighted_median_passes,
+                                               weighted_median_sigma=c.guided_weighted_median_sigma)
         elif c.full_res_matching == "zncc":
             self.search = LocalSearch(c.search_radius, window=7, min_texture=0.02, margin=0.05) if c.search_radius else None
             self.propagation = Propagation(c.propagation_steps, window=7, margin=0.05, min_texture=0.04,

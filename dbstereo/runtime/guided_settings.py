@@ -11,6 +11,19 @@ FILTER_RADIUS, FILTER_EPS = 4, 1e-4
 GRADIENT_WEIGHT, MAX_INTENSITY, MAX_GRADIENT = 0.9, 1.0, 0.3
 NORMALIZE_WINDOW, NORMALIZE_EPS = 15, 0.02
 MIN_TEXTURE, TEXTURE_WINDOW = 0.02, 7
+# The weighted median's samples (runtime/weighted_median.py), (dy, dx): every second pixel of the
+# diamond |dy| + |dx| <= WEIGHTED_MEDIAN_RADIUS, 13 of them.
+WEIGHTED_MEDIAN_RADIUS = 4
+WEIGHTED_MEDIAN_OFFSETS = tuple((dy, dx) for dy in range(-4, 5, 2) for dx in range(-4, 5, 2) if abs(dy) + abs(dx) <= 4)
+# ... applied where the samples span at least this many px (elsewhere it would move them less).
+WEIGHTED_MEDIAN_MIN_RANGE = 0.5
+
+
+def weight_scale(sigma: float) -> float:
+    """c in the weighted median's weight (1 - c d^2)^16, clamped at 0, of a grey difference d:
+    exp(-d^2 / (2 sigma^2)) to within 0.02 everywhere (the limit (1 - x/n)^n -> exp(-x) at
+    n = 16), and 0 past 5.7 sigma."""
+    return 1.0 / (32.0 * sigma * sigma)
 
 
 def _optional_float(value: object) -> float | None:
@@ -48,6 +61,10 @@ class StageSettings:
     flat_prior_weight: float | None = None
     # The search's parabola refines the pixel's own disparity too where it wins (False: kept).
     centre_refine: bool = False
+    # Image-guided weighted medians of the answer at the very end (runtime/weighted_median.py; 0:
+    # none), their weights a Gaussian of this sigma on the grey guide's difference (in [0, 1]).
+    weighted_median_passes: int = 0
+    weighted_median_sigma: float = 0.063
 
     @classmethod
     def from_config(cls, cfg: dict) -> StageSettings:
@@ -70,12 +87,15 @@ class StageSettings:
 # Each setting's cast from its JSON form, and the variant-config key that names it.
 CASTS = {"steps": lambda v: tuple(int(s) for s in v), "rounds": int, "radius": int, "prior_weight": float,
          "prior_cap": _optional_float, "switch_margin": float, "view_sigma": float, "median_passes": int,
-         "flat_median_passes": int, "flat_prior_weight": _optional_float, "centre_refine": _flag}
+         "flat_median_passes": int, "flat_prior_weight": _optional_float, "centre_refine": _flag,
+         "weighted_median_passes": int, "weighted_median_sigma": float}
 CONFIG_KEYS = {"propagation_steps": "steps", "propagation_rounds": "rounds", "search_radius": "radius",
                "guided_prior_weight": "prior_weight", "guided_prior_cap": "prior_cap",
                "guided_switch_margin": "switch_margin", "guided_view_sigma": "view_sigma",
                "guided_median_passes": "median_passes", "guided_flat_median_passes": "flat_median_passes",
-               "guided_flat_prior_weight": "flat_prior_weight", "guided_centre_refine": "centre_refine"}
+               "guided_flat_prior_weight": "flat_prior_weight", "guided_centre_refine": "centre_refine",
+               "guided_weighted_median_passes": "weighted_median_passes",
+               "guided_weighted_median_sigma": "weighted_median_sigma"}
 
 
 def supports(cfg: dict) -> bool:

@@ -98,4 +98,9 @@ class GuidedStage:
                                   weight, cap, s.switch_margin)
         disp = median_passes(k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable,
                                         s.centre_refine), s.median_passes)
-        return flat_median(disp, usable, s.flat_median_passes)
+        disp = flat_median(disp, usable, s.flat_median_passes)
+        if s.weighted_median_passes:
+            from .weighted_median import weighted_medians  # numba's cache set up by kernels()
+
+            disp = weighted_medians(disp, gl, s.weighted_median_passes, s.weighted_median_sigma)
+        return disp
