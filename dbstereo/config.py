@@ -94,10 +94,10 @@ class VariantConfig:
     # images' own on textured pixels.
     guided_centre_refine: bool = False
     # Inference only ("guided"): the answer ends with this many image-guided weighted medians (0:
-    # none), each pixel's value the weighted median of 5x5 samples over its 9x9 window, weighed
-    # by how alike the grey view is there (a Gaussian of ``guided_weighted_median_sigma``), so a
-    # depth edge sits on the image's edge in every frame instead of where noise and the
-    # network's grid put it (runtime/weighted_median.py).
+    # none), each pixel's value the weighted median of 13 samples around it (every second pixel
+    # of a diamond of radius 4), weighed by how alike the grey view is there (a Gaussian of
+    # ``guided_weighted_median_sigma``), so a depth edge sits on the image's edge in every frame
+    # instead of where noise and the network's grid put it (runtime/weighted_median.py).
     guided_weighted_median_passes: int = 0
     guided_weighted_median_sigma: float = 0.063
     extra: dict = field(default_factory=dict)

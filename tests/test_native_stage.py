@@ -438,6 +438,8 @@ def test_the_weighted_median_is_the_same_in_torch_and_natively_and_puts_the_edge
     smooth = np.full((h, w), 5.0, np.float32) + rng.uniform(0, WEIGHTED_MEDIAN_MIN_RANGE * 0.9, (h, w)).astype(np.float32)
     np.testing.assert_array_equal(weighted_medians(smooth, guide, 2, 0.063), smooth)
     assert weighted_medians(disp, guide, 0, 0.063) is disp
+    with pytest.raises(ValueError):
+        weighted_medians(disp, guide, 1, 0.0)
     flat = np.full((h, w), 0.5, np.float32)
     plain = weighted_medians(disp, flat, 1, 0.063)
     y, x = 20, 31

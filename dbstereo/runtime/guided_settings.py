@@ -14,7 +14,9 @@ MIN_TEXTURE, TEXTURE_WINDOW = 0.02, 7
 # The weighted median's samples (runtime/weighted_median.py), (dy, dx): every second pixel of the
 # diamond |dy| + |dx| <= WEIGHTED_MEDIAN_RADIUS, 13 of them.
 WEIGHTED_MEDIAN_RADIUS = 4
-WEIGHTED_MEDIAN_OFFSETS = tuple((dy, dx) for dy in range(-4, 5, 2) for dx in range(-4, 5, 2) if abs(dy) + abs(dx) <= 4)
+WEIGHTED_MEDIAN_OFFSETS = tuple((dy, dx) for dy in range(-WEIGHTED_MEDIAN_RADIUS, WEIGHTED_MEDIAN_RADIUS + 1, 2)
+                                for dx in range(-WEIGHTED_MEDIAN_RADIUS, WEIGHTED_MEDIAN_RADIUS + 1, 2)
+                                if abs(dy) + abs(dx) <= WEIGHTED_MEDIAN_RADIUS)
 # ... applied where the samples span at least this many px (elsewhere it would move them less).
 WEIGHTED_MEDIAN_MIN_RANGE = 0.5
 

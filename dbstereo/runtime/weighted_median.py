@@ -141,6 +141,8 @@ def weighted_medians(disp: np.ndarray, guide: np.ndarray, passes: int, sigma: fl
     (0 passes: unchanged); the weights once, for every pass."""
     if passes <= 0:
         return disp
+    if not sigma > 0:
+        raise ValueError(f"the weighted median's sigma is > 0, not {sigma!r}")
     r, (dy, dx) = WEIGHTED_MEDIAN_RADIUS, _offsets()
     guide = np.asarray(guide, dtype=np.float32)
     weights = sample_weights_kernel(np.pad(guide, r, mode="edge"), guide, dy, dx, r, np.float32(weight_scale(sigma)))
