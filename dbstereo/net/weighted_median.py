@@ -28,12 +28,18 @@ def samples(x: torch.Tensor) -> torch.Tensor:
     return torch.cat([padded[:, :, r + dy:r + dy + h, r + dx:r + dx + w] for dy, dx in WEIGHTED_MEDIAN_OFFSETS], dim=1)
 
 
-def weighted_median(disp: torch.Tensor, guide: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(B, 1, H, W) disparity and grey guide -> one pass of the weighted median."""
-    values, grey = samples(disp), samples(guide)
-    weights = (1.0 - (grey - guide) ** 2 * weight_scale(sigma)).clamp(min=0.0)
-    for _ in range(4):  # (1 - c d^2)^16
+def sample_weights(guide: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(B, 1, H, W) grey guide -> (B, S, H, W) each sample's weight, (1 - c d^2)^16 clamped at 0
+    (``weight_scale``): once per pair, for every pass."""
+    weights = (1.0 - (samples(guide) - guide) ** 2 * weight_scale(sigma)).clamp(min=0.0)
+    for _ in range(4):
         weights = weights * weights
+    return weights
+
+
+def weighted_median(disp: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """(B, 1, H, W) disparity and its samples' weights -> one pass of the weighted median."""
+    values = samples(disp)
     half = weights.sum(dim=1, keepdim=True) * 0.5
     top = values.amax(dim=1, keepdim=True)
     best = top  # the largest sample always reaches half
@@ -53,6 +59,9 @@ class WeightedMedian(nn.Module):
 
     def forward(self, disp: torch.Tensor, guide: torch.Tensor) -> torch.Tensor:
         """(B, 1, H, W) disparity, (B, 1, H, W) grey guide -> the disparity after the passes."""
+        if not self.passes:
+            return disp
+        weights = sample_weights(guide, self.sigma)
         for _ in range(self.passes):
-            disp = weighted_median(disp, guide, self.sigma)
+            disp = weighted_median(disp, weights)
         return disp

@@ -14,10 +14,10 @@ the edge and keeps the boundary where it was.
 The function, the same in both implementations: each pixel's samples are the answer at
 ``WEIGHTED_MEDIAN_OFFSETS`` (13, every second pixel of a diamond of radius 4; borders
 replicated), each weighed by (1 - (g_q - g_p)^2 / (32 sigma^2))^16 (clamped at 0: a Gaussian of
-sigma, in ops that vectorise) on the stage's grey guide g; the
-answer is the smallest sample whose samples at most as large weigh at least half of the total,
-where the samples span at least ``WEIGHTED_MEDIAN_MIN_RANGE`` px; elsewhere the pixel keeps its
-value (it could move by less than that), and the kernel does not spend its S^2 comparisons there.
+sigma, in ops that vectorise) on the stage's grey guide g; the answer is the smallest sample
+whose samples at most as large weigh at least half of the total, where the samples span at
+least ``WEIGHTED_MEDIAN_MIN_RANGE`` px; elsewhere the pixel keeps its value (it could move by
+less than that), and the kernel does not spend its S^2 comparisons there.
 Sums in another order may flip the choice where that weight is within float rounding of half.
 """
 
@@ -26,10 +26,12 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
+from .guided_kernels import fjit, pjit
 from .guided_settings import WEIGHTED_MEDIAN_MIN_RANGE, WEIGHTED_MEDIAN_OFFSETS, WEIGHTED_MEDIAN_RADIUS, weight_scale
 
-pjit = nb.njit(cache=True, nogil=True, parallel=True)
-fjit = nb.njit(cache=True, nogil=True, fastmath=True)
+# The samples' offsets as the kernels take them.
+DY = np.array([o[0] for o in WEIGHTED_MEDIAN_OFFSETS], np.int64)
+DX = np.array([o[1] for o in WEIGHTED_MEDIAN_OFFSETS], np.int64)
 
 
 @fjit
@@ -112,8 +114,9 @@ def weighted_median_pass(padded, weights, dy, dx, radius, min_range):
 
 @pjit
 def sample_weights_kernel(padded, guide, dy, dx, radius, scale):
-    """(S, H, W): ``gaussian_weight`` of (g_q - g_p)^2 for each sample q of each pixel p: four
-    squarings, which vectorise, where numba calls exp once per element (rows in parallel)."""
+    """(S, H, W): (1 - scale (g_q - g_p)^2)^16, clamped at 0 (``weight_scale``), for each sample q
+    of each pixel p: four squarings, which vectorise, where numba calls exp once per element
+    (rows in parallel)."""
     h, w = guide.shape
     s = dy.shape[0]
     out = np.empty((s, h, w), np.float32)
@@ -131,11 +134,6 @@ def sample_weights_kernel(padded, guide, dy, dx, radius, scale):
     return out
 
 
-def _offsets() -> tuple[np.ndarray, np.ndarray]:
-    return (np.array([o[0] for o in WEIGHTED_MEDIAN_OFFSETS], np.int64),
-            np.array([o[1] for o in WEIGHTED_MEDIAN_OFFSETS], np.int64))
-
-
 def weighted_medians(disp: np.ndarray, guide: np.ndarray, passes: int, sigma: float) -> np.ndarray:
     """(H, W) float32 disparity after ``passes`` weighted medians guided by (H, W) grey ``guide``
     (0 passes: unchanged); the weights once, for every pass."""
@@ -143,10 +141,10 @@ def weighted_medians(disp: np.ndarray, guide: np.ndarray, passes: int, sigma: fl
         return disp
     if not sigma > 0:
         raise ValueError(f"the weighted median's sigma is > 0, not {sigma!r}")
-    r, (dy, dx) = WEIGHTED_MEDIAN_RADIUS, _offsets()
+    r = WEIGHTED_MEDIAN_RADIUS
     guide = np.asarray(guide, dtype=np.float32)
-    weights = sample_weights_kernel(np.pad(guide, r, mode="edge"), guide, dy, dx, r, np.float32(weight_scale(sigma)))
+    weights = sample_weights_kernel(np.pad(guide, r, mode="edge"), guide, DY, DX, r, np.float32(weight_scale(sigma)))
     for _ in range(passes):
         padded = np.pad(np.asarray(disp, dtype=np.float32), r, mode="edge")
-        disp = weighted_median_pass(padded, weights, dy, dx, r, np.float32(WEIGHTED_MEDIAN_MIN_RANGE))
+        disp = weighted_median_pass(padded, weights, DY, DX, r, np.float32(WEIGHTED_MEDIAN_MIN_RANGE))
     return disp
