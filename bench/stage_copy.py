@@ -6,6 +6,7 @@ manifest's fields, no graph involved) reach every provider.
 
     python -m bench.stage_copy model_store/dbstereo-tiny /tmp/tiny-s05 --set guided_view_sigma=0.5
     python -m bench.stage_copy model_store/dbstereo-tiny /tmp/tiny-n06 --set network_view_sigma=0.6
+    python -m bench.stage_copy model_store/dbstereo-tiny /tmp/tiny-p2 --set network_phases=2
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ PARAMS = {key: param for key, param in CONFIG_KEYS.items() if key not in ("propa
 # their own rounds (export_pipeline).
 BLOCKS = {"propagation_rounds": ("stage",)}
 # Manifest fields the runtime reads itself (executor.py).
-RUNTIME = {"network_view_sigma"}
+RUNTIME = {"network_view_sigma": float, "network_phases": int}
 
 
 def main() -> None:
@@ -41,7 +42,7 @@ def main() -> None:
     for item in args.set:
         key, _, value = item.partition("=")
         if key in RUNTIME:
-            card[key] = float(value)
+            card[key] = RUNTIME[key](value)
             continue
         if key not in PARAMS:
             raise SystemExit(f"--set {key}: one of {', '.join([*PARAMS, *RUNTIME])}")

@@ -81,6 +81,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     # Served on the views it learnt on (load_model_from_checkpoint reads its --view-sigma) unless told.
     manifest.network_view_sigma = model.network_view_sigma if args.network_view_sigma is None \
         else args.network_view_sigma
+    manifest.network_phases = args.network_phases
     if args.wide_range:
         from .runtime.wide_range import WideRange
 
@@ -116,6 +117,7 @@ def _export_from_store(args: argparse.Namespace) -> int:
     manifest.pipeline = pipeline
     manifest.profiles = profiles_for(pipeline, shipped.profiles)
     manifest.wide_range, manifest.network_view_sigma = shipped.wide_range, shipped.network_view_sigma
+    manifest.network_phases = shipped.network_phases
     manifest.write(out / "model.json")
     print(json.dumps({"onnx": str(onnx_path), "from": str(src), "export_seconds": round(seconds, 1),
                       "sha256": manifest.sha256}))
@@ -302,6 +304,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--network-view-sigma", dest="network_view_sigma", type=float,
                    help="the runtime smooths the views by this Gaussian (px) before the network's working-"
                         "resolution pass (default: the checkpoint's last training phase's --view-sigma, else 0)")
+    q.add_argument("--network-phases", dest="network_phases", type=int, choices=(1, 2), default=1,
+                   help="the phases of its grid the runtime runs the network at (runtime/grid_phases.py; 2 needs a "
+                        "confidence output; the fast profile runs 1)")
     q.add_argument("--half-rounds", type=int, default=HALF_ROUNDS,
                    help="propagation rounds of the guided stage on the wide-range pass's half-resolution answer "
                         f"(a half_stage block; default {HALF_ROUNDS}, what the shipped models run)")

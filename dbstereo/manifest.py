@@ -62,6 +62,10 @@ class Manifest(BaseModel):
     # the working resolution (runtime/view_smoothing.py; the stage, the wide-range pass and the
     # ``fast`` profile's half-resolution pass see the views as they are). 0: none.
     network_view_sigma: float = Field(default=0.0, ge=0.0, le=3.0)
+    # The phases of its 1/4 grid the runtime runs the network at (runtime/grid_phases.py): 1, the
+    # views as they are; 2, also moved by half a cell, the answers merged by their confidence (a
+    # profile may run another number). 1 in folders written before it.
+    network_phases: int = Field(default=1, ge=1, le=2)
     # The qualities a request may ask for (runtime/profiles.py), each a way to run ``pipeline``
     # with what it measured. None in folders written before profiles: ``resolved_profiles``
     # derives theirs.
@@ -74,6 +78,9 @@ class Manifest(BaseModel):
             raise ValueError(f"profiles {unknown}: the qualities are {list(QUALITIES)}")
         if self.profiles is not None and "balanced" not in self.profiles:
             raise ValueError("profiles: a folder offers at least 'balanced'")
+        phases = {self.network_phases, *(p.network_phases for p in (self.profiles or {}).values())}
+        if 2 in phases and self.confidence_output is None:
+            raise ValueError("network_phases 2 merges the phases by their confidence: the model has no confidence output")
         return self
 
     @property

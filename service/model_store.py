@@ -86,6 +86,8 @@ class LoadedModel:
             "wide_range": self.runtime.wide_range.to_manifest() if self.runtime.wide_range else None,
             # The Gaussian the network's views are smoothed with (executor.py; 0: none).
             "network_view_sigma": m.network_view_sigma,
+            # The phases of its grid the network runs at (runtime/grid_phases.py; profiles may differ).
+            "network_phases": m.network_phases,
             "training": m.training,
             # The qualities a request may ask for (runtime/profiles.py): how each runs, what it measured.
             "profiles": {name: p.model_dump() for name, p in self.runtime.profiles.items()},

@@ -104,8 +104,11 @@ def test_the_service_says_where_the_stage_runs(client):
     assert models["dbstereo-tiny"]["implementations"] == {"network": "native", "stage": "native", "half_stage": "native",
                                                           "deep_stage": "native"}
     # ... and how the views the network sees are smoothed: what its card says, as the runtime reads it.
+    # ... and at how many phases of its grid the network runs (runtime/grid_phases.py).
     for name, m in models.items():
-        assert m["network_view_sigma"] == Manifest.read(ROOT / "model_store" / name / "model.json").network_view_sigma
+        card = Manifest.read(ROOT / "model_store" / name / "model.json")
+        assert (m["network_view_sigma"], m["network_phases"]) == (card.network_view_sigma, card.network_phases)
+        assert m["profiles"]["fast"]["network_phases"] == 1
     assert models["dbstereo-tiny"]["network_view_sigma"] > 0
 
 

@@ -2,7 +2,8 @@
 ``dbstereo evaluate`` and the benches alike.
 
 The order is the same on every provider: the ``network`` block on the pair (its views smoothed
-first where the manifest has a ``network_view_sigma``); where the manifest
+first where the manifest has a ``network_view_sigma``; at two phases of its grid, merged, where
+the profile runs ``network_phases`` 2: grid_phases.py); where the manifest
 has a wide-range pass, the network again at half resolution (refined first where ``refine_half``,
 by the ``half_stage`` block where the pipeline has one, else the stage), merged into the full
 answer (wide_range.py); then the ``stage`` block once, on the merged map. A quality profile
@@ -23,6 +24,7 @@ import numpy as np
 
 from ..manifest import Manifest
 from . import registry
+from .grid_phases import PHASE_SHIFT, merge_phases, moved, moved_back
 from .pipeline import BLOCK_OUTPUTS, Block, Pipeline, Step
 from .profiles import DEFAULT_QUALITY, Profile
 from .sessions import batch_splits, check_io, make_session, run_feeds, verify_files
@@ -164,10 +166,23 @@ class StereoRuntime:
                 env[value] = results[own]
         return env
 
-    def network(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool = True) -> list[np.ndarray]:
-        """(B, 3, H, W) padded views -> the network's [disparity, confidence?], before the stage."""
-        env = self.block("network", {"left": left, "right": right}, run_options, split)
-        return [env[n] for n in self.outputs]
+    def network(self, left: np.ndarray, right: np.ndarray, run_options=None, split: bool = True,
+                phases: int = 1) -> list[np.ndarray]:
+        """(B, 3, H, W) padded views -> the network's [disparity, confidence?], before the stage;
+        with ``phases`` 2, the views and the views moved by ``PHASE_SHIFT`` as one batch, the
+        second answer moved back and the two merged (grid_phases.py)."""
+        if phases == 1:
+            env = self.block("network", {"left": left, "right": right}, run_options, split)
+            return [env[n] for n in self.outputs]
+        dy, dx = PHASE_SHIFT
+        both = self.network(np.concatenate([left, moved(left, dy, dx)]),
+                            np.concatenate([right, moved(right, dy, dx)]), run_options, split)
+        b = left.shape[0]
+        return merge_phases([o[:b] for o in both], [moved_back(o[b:], dy, dx) for o in both])
+
+    def phases_for(self, profile: Profile) -> int:
+        """The grid phases a profile runs the network at: its own, else the manifest's."""
+        return profile.network_phases or self.manifest.network_phases
 
     def refine(self, disp: np.ndarray, left: np.ndarray, right: np.ndarray, run_options=None,
                split: bool = True, block: str = "stage") -> np.ndarray:
@@ -190,12 +205,13 @@ class StereoRuntime:
         if profile.network_resolution == "half":
             self.last_half_pass = False
             return self._run_half(left, right, profile, run_options, split)
-        outs = self.network(*self.network_views(left, right), run_options, split)
+        phases = self.phases_for(profile)
+        outs = self.network(*self.network_views(left, right), run_options, split, phases)
         wide = self.wide_range_for(profile) if wide_range else None
         self.last_half_pass = wide is not None and wide.wanted(outs[0])
         if wide is not None and self.last_half_pass:
             small = half_views(left, right, self.manifest.divisor)
-            half = self.network(small[0], small[1], run_options, split)
+            half = self.network(small[0], small[1], run_options, split, phases)
             if wide.refine_half:
                 half[0] = self.refine(half[0], small[0], small[1], run_options, split, block="half_stage")
             h, w = left.shape[2] // 2, left.shape[3] // 2
@@ -216,7 +232,7 @@ class StereoRuntime:
         """The network on views downsampled 2x, refined at that resolution or after the answer is
         upsampled to the views' (disparity scaled by 2)."""
         small = half_views(left, right, self.manifest.divisor)
-        outs = self.network(small[0], small[1], run_options, split)
+        outs = self.network(small[0], small[1], run_options, split, self.phases_for(profile))
         if profile.stage is not None and profile.stage_resolution == "network":
             outs[0] = self.refine(outs[0], small[0], small[1], run_options, split, block=profile.stage)
         height, width = left.shape[2:]

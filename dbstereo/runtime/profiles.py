@@ -7,6 +7,8 @@ function for the same name. Each profile says:
 
 - ``network_resolution``: the network on the working resolution, or on views downsampled 2x
   (a quarter of the work; its cost volume then reaches twice as far, so no wide-range pass);
+- ``network_phases``: the phases of its grid the network runs at (grid_phases.py), None for
+  the manifest's ``network_phases``;
 - ``wide_range``: the manifest's pass as it is, its gate (wide_range.py: run only where the full
   pass shows near evidence), or off;
 - ``stage`` / ``stage_resolution``: which stage block refines (``stage``; ``half_stage``, one
@@ -39,6 +41,7 @@ class Profile(BaseModel):
 
     description: str
     network_resolution: Literal["full", "half"] = "full"
+    network_phases: Literal[1, 2] | None = None
     wide_range: Literal["manifest", "gated", "off"] = "manifest"
     stage: StageBlock | None = "stage"
     stage_resolution: Literal["full", "network"] = "full"
@@ -55,18 +58,19 @@ def standard_profiles(pipeline: Pipeline) -> dict[str, Profile]:
     """The profiles a folder offers where its manifest lists none (folders written before
     profiles), and the ones ``dbstereo export`` writes:
 
-    - ``fast``: the network and the stage on views downsampled 2x, the answer upsampled
-      (``python -m bench.profiles``: at 640x480 about a quarter of ``balanced``'s time; with the
-      stage at full resolution instead, 1.6x fast's time for no better bad-2 on Aloe);
-    - ``balanced``: the pipeline as it always ran;
+    - ``fast``: the network (one phase of its grid) and the stage on views downsampled 2x, the
+      answer upsampled (``python -m bench.profiles``: at 640x480 about a quarter of
+      ``balanced``'s time; with the stage at full resolution instead, 1.6x fast's time for no
+      better bad-2 on Aloe);
+    - ``balanced``: the pipeline as it always ran, at the manifest's ``network_phases``;
     - ``best``: ``balanced`` with the ``deep_stage`` block (more propagation rounds), where the
       folder has one.
     """
     stage: StageBlock | None = "stage" if pipeline.stage is not None else None
     profiles = {
-        "fast": Profile(description="network and stage at half the working resolution, no wide-range pass; "
-                                    "upsampled to the request's size", network_resolution="half",
-                        wide_range="off", stage=stage, stage_resolution="network"),
+        "fast": Profile(description="network (one phase of its grid) and stage at half the working resolution, "
+                                    "no wide-range pass; upsampled to the request's size", network_resolution="half",
+                        network_phases=1, wide_range="off", stage=stage, stage_resolution="network"),
         "balanced": Profile(description="the default: network and stage at the working resolution, with the "
                                         "manifest's wide-range pass", stage=stage),
     }
