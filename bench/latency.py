@@ -212,15 +212,17 @@ def main() -> None:
         return lt[None], rt[None]
 
     def network(one):
-        lt, rt = views(one)
-        return lambda: one.network(lt, rt)
+        # The network block as a balanced run calls it: its views smoothed, at the folder's phases.
+        lt, rt = one.network_views(*views(one))
+        phases = one.phases_for(one.profile(None))
+        return lambda: one.network(lt, rt, phases=phases)
 
     def stage_alone(one):
         # The stage by itself, on the network's answer for this pair: its cost measured directly,
         # beside the difference of two medians (one pass - network alone), which carries both
         # timings' noise.
         lt, rt = views(one)
-        disp = one.network(lt, rt)[0]
+        disp = one.network(*one.network_views(lt, rt), phases=one.phases_for(one.profile(None)))[0]
         return lambda: one.refine(disp, lt, rt)
 
     fns = [lambda: sgbm_disparity(left, right, 192)] + [predict(r) for r in shipped.values()] + \
