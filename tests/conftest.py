@@ -186,6 +186,7 @@ def strip_confidence(src: Path, dst: Path) -> Path:
     onnx.save(model, str(dst / "model.onnx"))
     man = Manifest.read(src / "model.json")
     man.confidence_output = None
+    man.network_phases = 1  # two phases are merged by their confidence (runtime/grid_phases.py)
     man.stage_graph = man.pipeline = man.profiles = None  # as exported before any existed: model.onnx alone
     man.sha256 = sha256_of(dst / "model.onnx")
     man.write(dst / "model.json")

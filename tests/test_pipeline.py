@@ -181,14 +181,17 @@ def test_the_network_view_sigma_smooths_the_views_of_the_networks_working_resolu
     from dbstereo.runtime.view_smoothing import smooth_batch
     from dbstereo.runtime.views import prepare_views
 
-    smoothed = tmp_path / "smoothed"
-    shutil.copytree(TINY, smoothed)
-    man = json.loads((smoothed / "model.json").read_text())
-    man["network_view_sigma"] = 0.6
-    (smoothed / "model.json").write_text(json.dumps(man))
+    smoothed, one_phase = tmp_path / "smoothed", tmp_path / "one-phase"
+    for folder, sigma in ((smoothed, 0.6), (one_phase, None)):
+        shutil.copytree(TINY, folder)
+        man = json.loads((folder / "model.json").read_text())
+        man["network_phases"] = 1  # the network block alone, as the by-hand answer below calls it
+        if sigma is not None:
+            man["network_view_sigma"] = sigma
+        (folder / "model.json").write_text(json.dumps(man))
     with pytest.raises(ValidationError, match="network_view_sigma"):
         Manifest.model_validate({**man, "network_view_sigma": -0.5})
-    plain, smooth = (StereoRuntime(f, intra_threads=2, wide_range=False) for f in (TINY, smoothed))
+    plain, smooth = (StereoRuntime(f, intra_threads=2, wide_range=False) for f in (one_phase, smoothed))
     sample = SyntheticSplit("test", 1, 192, 384)[0]
     lt, rt, (h, w) = prepare_views(sample["left"], sample["right"], 32)
     lt, rt = lt[None], rt[None]

@@ -24,6 +24,14 @@ def _pair(i: int = 0, h: int = 128, w: int = 256):
     return s["left"], s["right"]
 
 
+def _one_phase(folder):
+    """The folder's runtime at one phase of the network's grid: the torch model is one pass (the
+    runtime's merge of two phases is held by tests/test_grid_phases.py)."""
+    runner = OnnxStereo(folder, intra_threads=2, wide_range=False)
+    runner.manifest.network_phases = 1
+    return runner
+
+
 def _torch_predict(model, left, right):
     to_t = lambda a: torch.from_numpy(a).permute(2, 0, 1).float()[None] / 255  # noqa: E731
     with torch.no_grad():
@@ -48,7 +56,7 @@ def test_every_shipped_model_carries_weights_that_compute_its_graph(folder):
     model = load_store_weights(folder)
     left, right = _pair()
     disp, conf = _torch_predict(model, left, right)
-    want, want_conf = OnnxStereo(folder, intra_threads=2, wide_range=False).predict_all(left, right)
+    want, want_conf = _one_phase(folder).predict_all(left, right)
     _same_function(disp, conf, want, want_conf)
 
 
@@ -58,7 +66,7 @@ def test_weights_recovered_from_a_graph_compute_that_graph():
     model = weights_from_onnx(folder)
     left, right = _pair(1)
     disp, conf = _torch_predict(model, left, right)
-    want, want_conf = OnnxStereo(folder, intra_threads=2, wide_range=False).predict_all(left, right)
+    want, want_conf = _one_phase(folder).predict_all(left, right)
     _same_function(disp, conf, want, want_conf)
 
 
