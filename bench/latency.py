@@ -211,10 +211,14 @@ def main() -> None:
         lt, rt, _ = prepare_views(left, right, one.manifest.divisor, one.manifest.value_range)
         return lt[None], rt[None]
 
-    def network(one):
-        # The network block as a balanced run calls it: its views smoothed, at the folder's phases.
+    def network_inputs(one):
+        # The network block's views and phases as a balanced run gives them: smoothed, at the
+        # folder's phases.
         lt, rt = one.network_views(*views(one))
-        phases = one.phases_for(one.profile(None))
+        return lt, rt, one.phases_for(one.profile(None))
+
+    def network(one):
+        lt, rt, phases = network_inputs(one)
         return lambda: one.network(lt, rt, phases=phases)
 
     def stage_alone(one):
@@ -222,7 +226,8 @@ def main() -> None:
         # beside the difference of two medians (one pass - network alone), which carries both
         # timings' noise.
         lt, rt = views(one)
-        disp = one.network(*one.network_views(lt, rt), phases=one.phases_for(one.profile(None)))[0]
+        nl, nr, phases = network_inputs(one)
+        disp = one.network(nl, nr, phases=phases)[0]
         return lambda: one.refine(disp, lt, rt)
 
     fns = [lambda: sgbm_disparity(left, right, 192)] + [predict(r) for r in shipped.values()] + \
