@@ -338,6 +338,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--consistency-weight", dest="consistency_weight", type=float, default=d.consistency_weight,
                    help="weight of the consistency between two renderings of each scene (moved by whole pixels, "
                         "own noise); needs an even --batch")
+    q.add_argument("--consistency-shift", dest="consistency_shift", type=int, default=d.consistency_shift,
+                   help="the largest move (px, each axis) of a pair's second rendering (2 reaches the 1/4 grid's "
+                        "phase, 8 the 1/8 and 1/16 grids')")
     q.add_argument("--anchor", default=d.anchor,
                    help="frozen reference model (checkpoint or model folder) that --anchor-weight holds the run to")
     q.add_argument("--anchor-weight", dest="anchor_weight", type=float, default=d.anchor_weight,

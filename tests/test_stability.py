@@ -99,6 +99,14 @@ def test_training_pairs_share_a_scene_and_differ_by_shift_and_noise():
     assert not torch.equal(a["left"], b["left"])  # its own noise
     c = stream[2]
     assert not torch.equal(a["disparity"], c["disparity"])  # the next pair is another scene
+    assert all(abs(int(v)) <= 2 for k in range(1, 40, 2) for v in stream[k]["shift"])  # the default reach
+
+
+def test_training_pairs_reach_the_coarser_grids_with_a_larger_shift():
+    stream = TrainStream("synthetic", parse_crop_schedule("96x192"), 4, 64, seed=7, pairs=True, max_shift=8)
+    shifts = [[int(v) for v in stream[k]["shift"]] for k in range(1, 80, 2)]
+    assert all(abs(v) <= 8 for s in shifts for v in s)
+    assert any(abs(v) > 4 for s in shifts for v in s)  # moves past the 1/4 grid's cell
 
 
 def test_static_sequence_frames_and_back_undo_the_jitter():

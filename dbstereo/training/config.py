@@ -28,9 +28,14 @@ class TrainConfig:
     # and white balance, vignetting, blur, JPEG.
     camera_augment: bool = False
     # Weight of the consistency between two renderings of each scene (net/loss.py's
-    # shift_consistency): samples come in pairs, the second moved by up to 2 whole pixels and
-    # with its own sensor noise. 0: every sample its own scene.
+    # shift_consistency): samples come in pairs, the second moved by up to ``consistency_shift``
+    # whole pixels along each axis and with its own sensor noise. 0: every sample its own scene.
     consistency_weight: float = 0.0
+    # The largest move (px, each axis) of a pair's second rendering. 2 exercises the 1/4 grid's
+    # phase; the network's answer depends more on its 1/8 and 1/16 grids' (a move by 4 or 8 px
+    # changes 5-6 % of Aloe's pixels by more than 1 px, one by 16 or 32 px under 0.7 %:
+    # docs/experiments.md, "Where on its grids the network's answer moves"), which 8 reaches.
+    consistency_shift: int = 2
     # A frozen reference model (checkpoint or model folder) whose answer on the same batch the
     # shipped upsampler's output is held to, with this weight (net/loss.py's anchor). 0: none.
     anchor: str = ""

@@ -36,10 +36,10 @@ class TrainStream(Dataset):
 
     def __init__(self, spec: str, schedule, global_batch: int, max_disparity: int, seed: int,
                  realistic: bool = False, floors: float = 0.0, hard: float = 0.0, camera: bool = False,
-                 pairs: bool = False) -> None:
+                 pairs: bool = False, max_shift: int = 2) -> None:
         self.sources = parse_spec(spec, split="train", max_disparity=max_disparity)
         self.realistic, self.floors, self.hard = realistic, floors, hard
-        self.camera, self.pairs = camera, pairs
+        self.camera, self.pairs, self.max_shift = camera, pairs, max_shift
         self.schedule, self.global_batch = schedule, global_batch
         self.max_disparity, self.seed = max_disparity, seed
 
@@ -49,7 +49,8 @@ class TrainStream(Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         h, w = crop_at(self.schedule, index // self.global_batch)
         # With pairs, indices 2k and 2k + 1 render one scene; the second is moved by whole pixels
-        # and gets its own corruptions (its own rng), so the two differ as consecutive frames do.
+        # (up to max_shift along each axis) and gets its own corruptions (its own rng), so the two
+        # differ as consecutive frames do.
         scene = index - index % 2 if self.pairs else index
         rng = np.random.default_rng([self.seed, scene])
         src = self.sources[int(rng.integers(len(self.sources)))]
@@ -62,7 +63,7 @@ class TrainStream(Dataset):
         if self.pairs:
             rng = np.random.default_rng([self.seed, index, 1])
             if index % 2:
-                dy, dx = (int(v) for v in rng.integers(-2, 3, size=2))
+                dy, dx = (int(v) for v in rng.integers(-self.max_shift, self.max_shift + 1, size=2))
                 s = shifted(s, dy, dx)
         if self.realistic or self.camera:
             s = {**s}
@@ -184,7 +185,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         saved = state["train_config"]
         for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale", "backbone_lr_scale",
                     "realistic_augment", "floors", "hard", "camera_augment", "consistency_weight",
-                    "anchor", "anchor_weight", "as_shipped", "distribution_consistency_weight", "view_sigma"):
+                    "anchor", "anchor_weight", "as_shipped", "distribution_consistency_weight", "view_sigma",
+                    "consistency_shift"):
             was = saved.get(key, getattr(TrainConfig, key))
             if was != getattr(cfg, key):
                 raise ValueError(f"--resume with a different {key}: checkpoint has {was!r}")
@@ -232,7 +234,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
     if pairs and cfg.batch % 2:
         raise ValueError("the consistency weights need an even --batch (samples come in pairs)")
     stream = TrainStream(cfg.data, schedule, cfg.batch * world, cfg.max_disparity, cfg.seed, cfg.realistic_augment,
-                         cfg.floors, cfg.hard, camera=cfg.camera_augment, pairs=pairs)
+                         cfg.floors, cfg.hard, camera=cfg.camera_augment, pairs=pairs,
+                         max_shift=cfg.consistency_shift)
     loader = DataLoader(
         stream, batch_size=cfg.batch, sampler=StepSampler(start, cfg.steps, cfg.batch, rank, world),
         num_workers=cfg.workers, pin_memory=use_cuda, persistent_workers=False,
