@@ -345,6 +345,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frozen reference model (checkpoint or model folder) that --anchor-weight holds the run to")
     q.add_argument("--anchor-weight", dest="anchor_weight", type=float, default=d.anchor_weight,
                    help="weight of the smooth L1 to the reference's answer on the same batch (0: none)")
+    q.add_argument("--anchor-pairs", dest="anchor_pairs", action="store_true",
+                   help="with consistency pairs, anchor both renderings to the reference's answer on the first "
+                        "(moved for the second) instead of its answer on each")
     q.add_argument("--as-shipped", dest="as_shipped", action="store_true",
                    help="train the function that ships: BatchNorm on running statistics, the windowed regression")
     q.add_argument("--view-sigma", dest="view_sigma", type=float, default=d.view_sigma,

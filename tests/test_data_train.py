@@ -408,3 +408,19 @@ def test_an_export_serves_the_views_its_checkpoint_learnt_on(tmp_path):
             ckpt["train_config"] = recipe
         torch.save(ckpt, tmp_path / f"{name}.pt")
         assert load_model_from_checkpoint(tmp_path / f"{name}.pt").network_view_sigma == want, name
+
+
+@pytest.mark.slow
+def test_anchor_pairs_hold_both_renderings_to_the_first_ones_reference(tmp_path):
+    """``--anchor-pairs``: a consistency pair's second rendering is anchored to the reference's
+    answer on the first, moved (net/loss.py's paired_reference), not to the reference's own
+    answer on it: the same seed and data give another anchor term. Without pairs it is refused."""
+    train(_cfg(tmp_path / "ref", steps=1), progress=False)
+    ref = str(tmp_path / "ref/checkpoint.pt")
+    kw = dict(steps=1, consistency_weight=1.0, consistency_shift=8, anchor=ref, anchor_weight=1.0)
+    train(_cfg(tmp_path / "each", **kw), progress=False)
+    train(_cfg(tmp_path / "paired", anchor_pairs=True, **kw), progress=False)
+    anchors = [json.loads((tmp_path / n / "log.jsonl").read_text().splitlines()[0])["anchor"] for n in ("each", "paired")]
+    assert all(a > 0 for a in anchors) and anchors[0] != anchors[1]
+    with pytest.raises(ValueError, match="anchor-pairs"):
+        train(_cfg(tmp_path / "alone", steps=1, anchor=ref, anchor_weight=1.0, anchor_pairs=True), progress=False)

@@ -8,7 +8,7 @@ import torch
 from dbstereo.config import get_variant
 from dbstereo.data.camera import camera, shifted
 from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
-from dbstereo.net.loss import anchor, distribution_consistency, shift_consistency
+from dbstereo.net.loss import anchor, distribution_consistency, paired_reference, shift_consistency
 from dbstereo.net.model import DBStereo
 from dbstereo.stability import JITTER, _pairs, back, evaluate_stability, format_stability, frame, noisy, shift_cost
 from dbstereo.training.config import parse_crop_schedule
@@ -59,6 +59,21 @@ def test_anchor_is_zero_on_the_reference_and_skips_its_invalid_pixels():
     ref = torch.tensor([[1.0, 2.0, float("nan")]])
     assert anchor(torch.tensor([[1.0, 2.0, 50.0]]), ref).item() == 0.0
     assert anchor(torch.tensor([[1.0, 4.0, 2.0]]), ref).item() > 0.5
+
+
+def test_paired_reference_moves_the_first_answer_onto_the_second_rendering():
+    _, _, disp = _pair()
+    d = torch.from_numpy(disp)
+    dy, dx = -1, 3
+    moved = torch.from_numpy(shifted({"d": disp, "v": np.ones(disp.shape, bool)}, dy, dx)["d"])
+    inside = torch.from_numpy(shifted({"d": disp, "v": np.ones(disp.shape, bool)}, dy, dx)["v"])
+    target = paired_reference(torch.stack([d, d + 5]), torch.tensor([[0, 0], [dy, dx], [0, 0], [2, -2]]))
+    assert target.shape == (4, *d.shape)
+    assert torch.equal(target[0], d) and torch.equal(target[2], d + 5)
+    assert torch.equal(target[1][inside], moved[inside])  # the first's answer where the scene moved to
+    assert torch.isnan(target[1][~inside]).all() and (~inside).sum() > 0  # undefined where it uncovered
+    assert anchor(moved, target[1]).item() == 0.0  # the shifted truth meets its target
+    assert torch.equal(target[3][2:, :-2], (d + 5)[:-2, 2:])
 
 
 def test_distribution_consistency_follows_the_shift_and_sees_moved_mass():

@@ -95,3 +95,26 @@ def anchor(pred: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
     if not finite.any():
         return pred.sum() * 0.0
     return F.smooth_l1_loss(pred[finite], reference[finite], reduction="mean")
+
+
+def paired_reference(first: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
+    """The anchor's targets for consistency pairs (``--anchor-pairs``): (K, H, W) reference
+    answers on each pair's first rendering -> (2K, H, W), the first's as it is and the second's
+    the same answer moved by the pair's shift (NaN where the move leaves it undefined, which
+    ``anchor`` skips).
+
+    Why: a reference run on the second rendering gives its own answer there, which differs from
+    the first's wherever the reference depends on where the scene lies on its grids; an anchor to
+    it holds the run to that dependence, against the consistency. One target for both renderings
+    asks for the same answer wherever the scene lies, and keeps the run near the reference.
+    """
+    out = []
+    h, w = first.shape[-2:]
+    for k in range(first.shape[0]):
+        dy, dx = (int(v) for v in shift[2 * k + 1])
+        ya, yb, xa, xb = max(0, -dy), max(0, dy), max(0, -dx), max(0, dx)
+        hh, ww = max(h - abs(dy), 0), max(w - abs(dx), 0)
+        second = torch.full_like(first[k], float("nan"))
+        second[yb : yb + hh, xb : xb + ww] = first[k, ya : ya + hh, xa : xa + ww]
+        out += [first[k], second]
+    return torch.stack(out)

@@ -40,6 +40,10 @@ class TrainConfig:
     # shipped upsampler's output is held to, with this weight (net/loss.py's anchor). 0: none.
     anchor: str = ""
     anchor_weight: float = 0.0
+    # With consistency pairs: both renderings' anchor is the reference's answer on the first
+    # (moved for the second: net/loss.py's paired_reference), not the reference's answer on each,
+    # which carries the reference's own dependence on the grids into the run.
+    anchor_pairs: bool = False
     # Train the function that ships: BatchNorm on its running statistics and the windowed
     # regression (eval mode's), not their batch-statistics and full soft-argmin twins, so that a
     # fine-tuning run's consistency and anchor act on what a user runs. The full-resolution

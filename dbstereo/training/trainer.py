@@ -25,7 +25,7 @@ from ..data.camera import camera, shifted
 from ..data.datasets import SyntheticSplit, parse_spec, random_crop
 from ..data.synthetic import SceneSpec
 from ..net.guided_matching import smooth
-from ..net.loss import anchor, distribution_consistency, shift_consistency, valid_mask
+from ..net.loss import anchor, distribution_consistency, paired_reference, shift_consistency, valid_mask
 from ..net.model import DBStereo
 from .checkpoints import save_atomic
 from .config import TrainConfig, crop_at, parse_crop_schedule
@@ -186,7 +186,7 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale", "backbone_lr_scale",
                     "realistic_augment", "floors", "hard", "camera_augment", "consistency_weight",
                     "anchor", "anchor_weight", "as_shipped", "distribution_consistency_weight", "view_sigma",
-                    "consistency_shift"):
+                    "consistency_shift", "anchor_pairs"):
             was = saved.get(key, getattr(TrainConfig, key))
             if was != getattr(cfg, key):
                 raise ValueError(f"--resume with a different {key}: checkpoint has {was!r}")
@@ -231,6 +231,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         start = state["step"]
 
     pairs = cfg.consistency_weight > 0 or cfg.distribution_consistency_weight > 0
+    if cfg.anchor_pairs and not (pairs and reference is not None):
+        raise ValueError("--anchor-pairs needs --anchor-weight and a consistency weight (samples in pairs)")
     if pairs and cfg.batch % 2:
         raise ValueError("the consistency weights need an even --batch (samples come in pairs)")
     stream = TrainStream(cfg.data, schedule, cfg.batch * world, cfg.max_disparity, cfg.seed, cfg.realistic_augment,
@@ -288,7 +290,10 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
             losses["distribution_consistency"] = l_dc.detach()
         if reference is not None:
             with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=amp):
-                ref_up = reference(left, right)["disp_up"].float()
+                if cfg.anchor_pairs:  # one target per pair: the reference on its first rendering
+                    ref_up = paired_reference(reference(left[0::2], right[0::2])["disp_up"].float(), batch["shift"])
+                else:
+                    ref_up = reference(left, right)["disp_up"].float()
             l_anchor = anchor(outputs["disp_up"], ref_up)
             losses["loss"] = losses["loss"] + cfg.anchor_weight * l_anchor
             losses["anchor"] = l_anchor.detach()
