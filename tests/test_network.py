@@ -275,6 +275,37 @@ def test_lite0_trunk_loads_every_tensor_of_the_pypi_imagenet_weights():
     assert [t.shape[1:] for t in (x4, x8, x16)] == [(24, 16, 24), (40, 8, 12), (112, 4, 6)]
 
 
+def test_an_antialiased_trunk_keeps_its_weights_and_depends_less_on_the_grid():
+    """``backbone_antialias``: the blur has no weights (a checkpoint loads either way), changes
+    the maps, and a 16 px move of the input (one cell of the 1/16 grid, which an 8 px move puts
+    half a cell off) changes the 1/16 map less with it, on the ImageNet trunk and a textured scene."""
+    from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
+    from dbstereo.net.efficientnet_lite import EfficientNetLite0
+
+    plain, blurred = EfficientNetLite0(), EfficientNetLite0((8, 16))
+    plain.load_imagenet()
+    assert blurred.load_state_dict(plain.state_dict(), strict=True) is not None
+    plain.eval(), blurred.eval()
+    img = generate_pair(pair_rng("test", 0, 0), SceneSpec(256, 384, max_disparity=64, augment=False))["left"]
+    x = torch.from_numpy(img).permute(2, 0, 1)[None].float() / 255
+    moved = torch.roll(x, 8, dims=3)  # content moves right by 8 px: half a cell at 1/16
+
+    def spread(trunk):
+        with torch.no_grad():
+            a, b = trunk(x)[2], trunk(moved)[2]
+        # Half a cell off: the moved map compared with the mean of its two neighbouring cells.
+        half = 0.5 * (a[..., 2:-3] + a[..., 3:-2])
+        return ((b[..., 3:-2] - half).abs().mean() / a.abs().mean()).item()
+
+    with torch.no_grad():
+        assert not torch.allclose(plain(x)[2], blurred(x)[2])
+    assert spread(blurred) < spread(plain)
+    with pytest.raises(ValueError, match="strides"):
+        EfficientNetLite0((2,))
+    with pytest.raises(ValueError, match="lite0"):
+        DBStereo(get_variant("tiny", backbone_antialias=(8,)))
+
+
 def test_a_frozen_trunk_keeps_its_batchnorm_statistics_while_training():
     model = DBStereo("tiny-lite0").train()
     trunk_bn = [m for m in model.features.backbone.modules() if isinstance(m, torch.nn.BatchNorm2d)]

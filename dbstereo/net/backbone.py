@@ -120,17 +120,19 @@ class FeatureExtractor(nn.Module):
     efficientnet_lite.py) stops at 1/16, whose map is fused by a 3x3 conv instead."""
 
     def __init__(self, width: float, channels: tuple[int, int, int], trunk: str = "mobilenetv2",
-                 freeze_bn: bool = False, head: str = "dense") -> None:
+                 freeze_bn: bool = False, head: str = "dense", antialias: tuple[int, ...] = ()) -> None:
         super().__init__()
         f16, f8, f4 = channels
         self.backbone: nn.Module
         if trunk == "lite0":
             from .efficientnet_lite import EfficientNetLite0
 
-            self.backbone = EfficientNetLite0()
+            self.backbone = EfficientNetLite0(tuple(antialias))
             c4, c8, c16 = self.backbone.out_channels
             self.up16 = fuse_conv(c16, f16, head)
         elif trunk == "mobilenetv2":
+            if antialias:
+                raise ValueError("backbone_antialias is implemented for the lite0 trunk only")
             self.backbone = MobileNetV2(width)
             c4, c8, c16, c32 = self.backbone.out_channels
             self.up16 = UpBlock(c32, c16, f16, head=head)

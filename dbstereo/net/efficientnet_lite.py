@@ -32,26 +32,47 @@ def _same_pad(kernel: int, stride: int) -> nn.Module:
     return nn.ZeroPad2d((before, total - before, before, total - before))
 
 
-class _ConvBN(nn.Module):
-    def __init__(self, cin: int, cout: int, kernel: int = 1, stride: int = 1, groups: int = 1, act: bool = True) -> None:
+class Blur(nn.Module):
+    """A fixed [1 2 1]^2 / 16 low-pass per channel, edges replicated: before a strided conv, so
+    that what it samples on its coarser grid has less detail than that grid can hold, and its
+    output depends less on where the scene lies on the grid (Zhang, "Making convolutional
+    networks shift-invariant again", 2019, the blur before the subsampling). No weights: a
+    buffer left out of the state dict, so a checkpoint loads with or without it."""
+
+    def __init__(self, channels: int) -> None:
         super().__init__()
+        k = torch.tensor([1.0, 2.0, 1.0])
+        self.register_buffer("kernel", ((k[:, None] * k[None, :]) / 16).expand(channels, 1, 3, 3).clone(),
+                             persistent=False)
+        self.channels = channels
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return nn.functional.conv2d(nn.functional.pad(x, (1, 1, 1, 1), mode="replicate"), self.kernel,
+                                    groups=self.channels)
+
+
+class _ConvBN(nn.Module):
+    def __init__(self, cin: int, cout: int, kernel: int = 1, stride: int = 1, groups: int = 1, act: bool = True,
+                 blur: bool = False) -> None:
+        super().__init__()
+        self.blur = Blur(cin) if blur else nn.Identity()
         self.pad = _same_pad(kernel, stride) if kernel > 1 else nn.Identity()
         self.conv = nn.Conv2d(cin, cout, kernel, stride, 0, groups=groups, bias=False)
         self.bn = nn.BatchNorm2d(cout, eps=_BN_EPS)
         self.act = nn.ReLU6(inplace=True) if act else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.act(self.bn(self.conv(self.pad(x))))
+        return self.act(self.bn(self.conv(self.pad(self.blur(x)))))
 
 
 class _MBConv(nn.Module):
     """Expand 1x1, depthwise kxk, project 1x1; residual when the shape is kept."""
 
-    def __init__(self, cin: int, cout: int, kernel: int, stride: int, expansion: int) -> None:
+    def __init__(self, cin: int, cout: int, kernel: int, stride: int, expansion: int, blur: bool = False) -> None:
         super().__init__()
         hidden = cin * expansion
         self.expand = _ConvBN(cin, hidden) if expansion != 1 else None
-        self.depthwise = _ConvBN(hidden, hidden, kernel, stride, groups=hidden)
+        self.depthwise = _ConvBN(hidden, hidden, kernel, stride, groups=hidden, blur=blur)
         self.project = _ConvBN(hidden, cout, act=False)
         self.residual = stride == 1 and cin == cout
 
@@ -62,18 +83,24 @@ class _MBConv(nn.Module):
 
 
 class EfficientNetLite0(nn.Module):
-    """Returns the 1/4 (24 ch), 1/8 (40 ch) and 1/16 (112 ch) maps of normalised RGB."""
+    """Returns the 1/4 (24 ch), 1/8 (40 ch) and 1/16 (112 ch) maps of normalised RGB; the strided
+    stages whose output stride is in ``antialias`` (of 4, 8, 16) blur their input first."""
 
     out_channels = (24, 40, 112)
 
-    def __init__(self) -> None:
+    def __init__(self, antialias: tuple[int, ...] = ()) -> None:
         super().__init__()
+        unknown = set(antialias) - {4, 8, 16}
+        if unknown:
+            raise ValueError(f"backbone_antialias: output strides of 4, 8, 16, not {sorted(unknown)}")
         self.stem = _ConvBN(3, 32, 3, 2)
         blocks: list[nn.Module] = []
-        cin = 32
+        cin, stride = 32, 2
         for t, k, s, c, n in _LITE0_STAGES:
             for i in range(n):
-                blocks.append(_MBConv(cin, c, k, s if i == 0 else 1, t))
+                step = s if i == 0 else 1
+                stride *= step
+                blocks.append(_MBConv(cin, c, k, step, t, blur=step == 2 and stride in antialias))
                 cin = c
         self.blocks = nn.ModuleList(blocks)
 

@@ -33,7 +33,7 @@ class DBStereo(nn.Module):
         if c.max_disparity % 4:
             raise ValueError("max_disparity must be a multiple of 4")
         self.features = FeatureExtractor(c.backbone_width, c.feature_channels, c.backbone, c.freeze_backbone_bn,
-                                         c.feature_head)
+                                         c.feature_head, c.backbone_antialias)
         f4, f8, f16 = self.features.out_channels
         if f4 % c.groups:
             raise ValueError(f"feature_channels[2]={f4} is not divisible by groups={c.groups}")
