@@ -345,6 +345,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="frozen reference model (checkpoint or model folder) that --anchor-weight holds the run to")
     q.add_argument("--anchor-weight", dest="anchor_weight", type=float, default=d.anchor_weight,
                    help="weight of the smooth L1 to the reference's answer on the same batch (0: none)")
+    q.add_argument("--backbone-antialias", dest="backbone_antialias", default=d.backbone_antialias,
+                   help="the lite0 trunk's strided stages, by output stride (e.g. 8,16), that blur their input first")
     q.add_argument("--anchor-pairs", dest="anchor_pairs", action="store_true",
                    help="with consistency pairs, anchor both renderings to the reference's answer on the first "
                         "(moved for the second) instead of its answer on each")

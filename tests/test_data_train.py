@@ -424,3 +424,25 @@ def test_anchor_pairs_hold_both_renderings_to_the_first_ones_reference(tmp_path)
     assert all(a > 0 for a in anchors) and anchors[0] != anchors[1]
     with pytest.raises(ValueError, match="anchor-pairs"):
         train(_cfg(tmp_path / "alone", steps=1, anchor=ref, anchor_weight=1.0, anchor_pairs=True), progress=False)
+
+
+@pytest.mark.slow
+def test_a_run_with_an_antialiased_trunk_records_it_and_anchors_to_the_reference_as_it_was(tmp_path):
+    """``--backbone-antialias 8,16`` on a run --init from a checkpoint without it: the run's
+    checkpoint records the blur (a load rebuilds it), and its anchor, that checkpoint, runs
+    without it (``recorded_antialias``), as it was trained."""
+    from dbstereo.net.efficientnet_lite import Blur
+    from dbstereo.training.checkpoints import load_model_from_checkpoint
+    from dbstereo.training.trainer import recorded_antialias
+
+    train(_cfg(tmp_path / "plain", variant="tiny-lite0", steps=1), progress=False)
+    plain = str(tmp_path / "plain/checkpoint.pt")
+    train(_cfg(tmp_path / "aa", variant="tiny-lite0", steps=1, init=plain, backbone_antialias="8,16",
+               anchor=plain, anchor_weight=1.0), progress=False)
+    assert recorded_antialias(plain) == () and recorded_antialias(str(tmp_path / "aa/checkpoint.pt")) == (8, 16)
+    blurs = [m for m in load_model_from_checkpoint(tmp_path / "aa/checkpoint.pt").modules() if isinstance(m, Blur)]
+    assert len(blurs) == 2
+    assert not any(isinstance(m, Blur) for m in load_model_from_checkpoint(plain).modules())
+    with pytest.raises(ValueError, match="resume with a different backbone_antialias"):
+        train(_cfg(tmp_path / "aa", variant="tiny-lite0", steps=1, init=plain, anchor=plain, anchor_weight=1.0),
+              resume=True, progress=False)

@@ -56,6 +56,10 @@ class TrainConfig:
     # does for a folder with this ``network_view_sigma`` (runtime/executor.py): the network learns
     # on the views it will see. 0: none.
     view_sigma: float = 0.0
+    # The trunk's strided stages, by output stride ("8,16"), that blur their input first (the
+    # variant config's backbone_antialias; "" keeps the variant's own): a run --init from weights
+    # trained without it learns around the blur.
+    backbone_antialias: str = ""
     # Chance that a generated training scene's background is a steep ground plane (SceneSpec.floors).
     floors: float = 0.0
     # Chance that a generated training scene is a hard one (data/hard_scenes.py): a near

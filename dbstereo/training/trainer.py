@@ -148,6 +148,22 @@ def init_state(init: str) -> dict:
     return torch.load(path, map_location="cpu", weights_only=False)["model"]
 
 
+def parse_strides(text: str) -> tuple[int, ...]:
+    """``--backbone-antialias`` ("8,16"; "" for none) -> the variant config's tuple."""
+    return tuple(int(v) for v in text.split(",") if v.strip())
+
+
+def recorded_antialias(source: str) -> tuple[int, ...]:
+    """The trunk's ``backbone_antialias`` a checkpoint or model folder was made with, so that an
+    anchor computes the function it was trained or shipped as (the blur has no weights to say so)."""
+    from ..manifest import Manifest
+
+    path = Path(source)
+    config = (Manifest.read(path / "model.json").config if path.is_dir()
+              else torch.load(path, map_location="cpu", weights_only=False).get("config") or {})
+    return tuple(config.get("backbone_antialias") or ())
+
+
 def cpu_has_bf16() -> bool:
     """Whether bf16 autocast is native on this CPU; elsewhere (AVX2-only) it is emulated and slower."""
     try:
@@ -186,12 +202,13 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
         for key in ("variant", "batch", "steps", "seed", "crop", "data", "lr", "refine_lr_scale", "backbone_lr_scale",
                     "realistic_augment", "floors", "hard", "camera_augment", "consistency_weight",
                     "anchor", "anchor_weight", "as_shipped", "distribution_consistency_weight", "view_sigma",
-                    "consistency_shift", "anchor_pairs"):
+                    "consistency_shift", "anchor_pairs", "backbone_antialias"):
             was = saved.get(key, getattr(TrainConfig, key))
             if was != getattr(cfg, key):
                 raise ValueError(f"--resume with a different {key}: checkpoint has {was!r}")
     schedule = parse_crop_schedule(cfg.crop)
-    model = DBStereo(get_variant(cfg.variant, max_disparity=cfg.max_disparity))
+    blur = {"backbone_antialias": parse_strides(cfg.backbone_antialias)} if cfg.backbone_antialias else {}
+    model = DBStereo(get_variant(cfg.variant, max_disparity=cfg.max_disparity, **blur))
     if state is None and cfg.init:
         load_init_weights(model, init_state(cfg.init))
     if state is None and not cfg.init and (cfg.imagenet or model.cfg.backbone == "lite0"):
@@ -203,7 +220,8 @@ def train(cfg: TrainConfig, resume: bool = False, progress: bool = True, stop_at
     if cfg.anchor_weight > 0:
         if not cfg.anchor:
             raise ValueError("--anchor-weight needs --anchor (a checkpoint or model folder)")
-        reference = DBStereo(get_variant(cfg.variant, max_disparity=cfg.max_disparity))
+        reference = DBStereo(get_variant(cfg.variant, max_disparity=cfg.max_disparity,
+                                         backbone_antialias=recorded_antialias(cfg.anchor)))
         load_init_weights(reference, init_state(cfg.anchor))
         reference.to(device).eval().requires_grad_(False)
     ddp = model
