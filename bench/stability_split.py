@@ -2,8 +2,8 @@
 the jitter alone (sigma 0), the noise alone (no shift), both, and both without the
 full-resolution stage. With ``--grid``, where on its grids the answer moves instead: the jitter
 alone with the list's shifts scaled by 1, 2 and 4 (a multiple of 4 px keeps the phase of the
-network's 1/4 grid), and the network's answer alone (no stage) under one shift of 1 to 32 px,
-compared in the first pair's interior. ``python -m bench.stability_split [--model DIR]
+network's 1/4 grid), and the network's answer alone (no stage, at the folder's phases) under
+one shift of 1 to 32 px, compared in the first pair's interior. ``python -m bench.stability_split [--model DIR]
 [--data SPEC] [--grid]``."""
 
 from __future__ import annotations

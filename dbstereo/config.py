@@ -18,8 +18,8 @@ class VariantConfig:
     # The output strides (of 4, 8, 16) of the lite0 trunk's strided stages whose input is
     # low-passed first (a fixed [1 2 1]^2 / 16 blur; efficientnet_lite.py), () for none: a
     # strided stage samples its input on a coarser grid, and without the blur its map depends on
-    # where the scene lies on that grid. Tiny's answer alone moves by more than 1 px on 5-7 % of
-    # Aloe's pixels when both views move by 4 or 8 px, under 0.5 % by 16 or 32 (python -m
+    # where the scene lies on that grid. Tiny's answer alone moves by more than 1 px on 5.5-7.5 %
+    # of Aloe's pixels when both views move by 4 or 8 px, under 0.5 % by 16 or 32 (python -m
     # bench.stability_split --grid).
     backbone_antialias: tuple[int, ...] = ()
     # Keep the trunk's BatchNorm statistics fixed while training: batches of a few synthetic

@@ -33,7 +33,7 @@ class TrainConfig:
     consistency_weight: float = 0.0
     # The largest move (px, each axis) of a pair's second rendering. 2 exercises the 1/4 grid's
     # phase; the network's answer depends more on its 1/8 and 1/16 grids' (a move by 4 or 8 px
-    # changes 5-6 % of Aloe's pixels by more than 1 px, one by 16 or 32 px under 0.7 %:
+    # changes 5.5-7.5 % of Aloe's pixels by more than 1 px, one by 16 or 32 px under 0.5 %:
     # docs/experiments.md, "Where on its grids the network's answer moves"), which 8 reaches.
     consistency_shift: int = 2
     # A frozen reference model (checkpoint or model folder) whose answer on the same batch the
