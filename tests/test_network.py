@@ -277,8 +277,8 @@ def test_lite0_trunk_loads_every_tensor_of_the_pypi_imagenet_weights():
 
 def test_an_antialiased_trunk_keeps_its_weights_and_depends_less_on_the_grid():
     """``backbone_antialias``: the blur has no weights (a checkpoint loads either way), changes
-    the maps, and a 16 px move of the input (one cell of the 1/16 grid, which an 8 px move puts
-    half a cell off) changes the 1/16 map less with it, on the ImageNet trunk and a textured scene."""
+    the maps, and after an 8 px move of the input (half a cell of the 1/16 grid) the 1/16 map is
+    nearer the mean of its two neighbouring cells with it, on the ImageNet trunk and a textured scene."""
     from dbstereo.data.synthetic import SceneSpec, generate_pair, pair_rng
     from dbstereo.net.efficientnet_lite import EfficientNetLite0
 

@@ -36,6 +36,14 @@ def distribution_loss(logits: torch.Tensor, gt: torch.Tensor, mask: torch.Tensor
     return nll[m4].mean()
 
 
+def pair_overlap(h: int, w: int, dy: int, dx: int) -> tuple[tuple[slice, slice], tuple[slice, slice]]:
+    """Where a pair's two renderings show the same scene, the second moved by (dy, dx): the
+    first's (rows, columns) and the second's, so that first[a] and second[b] are the same pixels."""
+    hh, ww = max(h - abs(dy), 0), max(w - abs(dx), 0)
+    ya, yb, xa, xb = max(0, -dy), max(0, dy), max(0, -dx), max(0, dx)
+    return (slice(ya, ya + hh), slice(xa, xa + ww)), (slice(yb, yb + hh), slice(xb, xb + ww))
+
+
 def shift_consistency(pred: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     """Smooth L1 between two renderings of one scene, the second moved by whole pixels.
 
@@ -46,13 +54,8 @@ def shift_consistency(pred: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     h, w = pred.shape[-2:]
     terms = []
     for k in range(0, pred.shape[0] - 1, 2):
-        dy, dx = (int(v) for v in shift[k + 1])
-        ya, yb = max(0, -dy), max(0, dy)
-        xa, xb = max(0, -dx), max(0, dx)
-        hh, ww = h - abs(dy), w - abs(dx)
-        a = pred[k, ya : ya + hh, xa : xa + ww]
-        b = pred[k + 1, yb : yb + hh, xb : xb + ww]
-        terms.append(F.smooth_l1_loss(a, b, reduction="mean"))
+        a, b = pair_overlap(h, w, *(int(v) for v in shift[k + 1]))
+        terms.append(F.smooth_l1_loss(pred[k][a], pred[k + 1][b], reduction="mean"))
     if not terms:
         return pred.sum() * 0.0
     return torch.stack(terms).mean()
@@ -111,10 +114,8 @@ def paired_reference(first: torch.Tensor, shift: torch.Tensor) -> torch.Tensor:
     out = []
     h, w = first.shape[-2:]
     for k in range(first.shape[0]):
-        dy, dx = (int(v) for v in shift[2 * k + 1])
-        ya, yb, xa, xb = max(0, -dy), max(0, dy), max(0, -dx), max(0, dx)
-        hh, ww = max(h - abs(dy), 0), max(w - abs(dx), 0)
+        a, b = pair_overlap(h, w, *(int(v) for v in shift[2 * k + 1]))
         second = torch.full_like(first[k], float("nan"))
-        second[yb : yb + hh, xb : xb + ww] = first[k, ya : ya + hh, xa : xa + ww]
+        second[b] = first[k][a]
         out += [first[k], second]
     return torch.stack(out)
