@@ -2,7 +2,7 @@
 average from ``bench.choose_graph --average``), its graphs re-exported: what shipping those
 weights would serve, to measure with ``bench.mix`` before anything is shipped. The copy keeps
 the folder's card, so its recorded figures are still the shipped weights', except the config's
-``backbone_antialias``, the checkpoint's (the trunk's blur has no weights to carry it).
+``backbone_antialias``, the checkpoint's (``save_store_weights`` carries it).
 
     python -m bench.weights_copy model_store/dbstereo-tiny /tmp/tiny-cand runs/tiny-run7/checkpoint.pt
 """
@@ -10,7 +10,6 @@ the folder's card, so its recorded figures are still the shipped weights', excep
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 from pathlib import Path
 
@@ -28,10 +27,6 @@ def weights_copy(source: Path, copy: Path, checkpoint: Path) -> None:
         model = without_refinement(model)
     shutil.rmtree(copy, ignore_errors=True)
     shutil.copytree(source, copy)
-    # The trunk's blur has no weights: the card's config says whether the export builds it.
-    card = json.loads((copy / "model.json").read_text())
-    card["config"]["backbone_antialias"] = list(model.cfg.backbone_antialias)
-    (copy / "model.json").write_text(json.dumps(card, indent=2) + "\n")
     save_store_weights(model, copy, f"candidate from {checkpoint}")
     dbstereo_main(["export-pipeline", "--model", str(copy)])
 

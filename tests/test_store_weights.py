@@ -105,3 +105,33 @@ def test_a_weighted_average_of_two_checkpoints_lies_between_them(tmp_path):
     assert int(soup["model"]["n"]) == 9 and soup["config"] == {"name": "b"} and "optimizer" not in soup
     with pytest.raises(SystemExit):
         average([tmp_path / "a.pt", tmp_path / "b.pt"], tmp_path / "bad.pt", [1.0])
+
+
+def test_weights_saved_into_a_folder_carry_the_trunks_blur_into_its_card(tmp_path):
+    """The trunk's blur has no weights: ``save_store_weights`` writes the model's
+    ``backbone_antialias`` into the folder's card, whose config an export and
+    ``load_store_weights`` build, and leaves the rest of the card as it was."""
+    import shutil
+
+    from dbstereo.manifest import Manifest
+    from dbstereo.net.efficientnet_lite import Blur
+    from dbstereo.net.model import DBStereo
+    from dbstereo.training.store_weights import save_store_weights
+
+    folder = tmp_path / "tiny"
+    folder.mkdir()
+    for name in ("model.json", "weights.pt"):
+        shutil.copy(ROOT / "model_store" / "dbstereo-tiny" / name, folder / name)
+    plain = load_store_weights(folder)
+    blurred = DBStereo(plain.cfg.with_overrides(backbone_antialias=(8, 16)))
+    blurred.load_state_dict(plain.state_dict())
+    before = Manifest.read(folder / "model.json")
+    save_store_weights(blurred, folder, "test")
+    after = Manifest.read(folder / "model.json")
+    assert after.config["backbone_antialias"] == [8, 16]
+    assert {k: v for k, v in after.config.items() if k != "backbone_antialias"} == \
+        {k: v for k, v in before.config.items() if k != "backbone_antialias"}
+    assert after.model_dump(exclude={"config"}) == before.model_dump(exclude={"config"})
+    assert sum(isinstance(m, Blur) for m in load_store_weights(folder).modules()) == 2
+    save_store_weights(plain, folder, "test")
+    assert Manifest.read(folder / "model.json").config["backbone_antialias"] == []

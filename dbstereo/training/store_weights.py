@@ -127,9 +127,17 @@ def recalibrate_batchnorm(model: DBStereo, batches: list[tuple[torch.Tensor, tor
 
 
 def save_store_weights(model: DBStereo, model_dir: str | Path, source: str) -> Path:
-    """Write ``model_dir/weights.pt``: the state dict (no optimizer) and the variant config."""
+    """Write ``model_dir/weights.pt``: the state dict (no optimizer) and the variant config.
+    Where the folder has a card, its config's ``backbone_antialias`` becomes the model's: the
+    trunk's blur has no weights to say so, and the card's config is what an export and
+    ``load_store_weights`` build."""
     path = Path(model_dir) / WEIGHTS_FILE
     torch.save({"model": model.state_dict(), "config": model.cfg.to_dict(), "source": source}, path)
+    card = Path(model_dir) / "model.json"
+    if card.exists():
+        manifest = Manifest.read(card)
+        manifest.config = {**manifest.config, "backbone_antialias": list(model.cfg.backbone_antialias)}
+        manifest.write(card)
     return path
 
 
