@@ -1,9 +1,10 @@
 """Where flicker comes from: the stability measurement (dbstereo/stability.py) on one set with
-the jitter alone (sigma 0), the noise alone (no shift), both, and both without the
-full-resolution stage. With ``--grid``, where on its grids the answer moves instead: the jitter
-alone with the list's shifts scaled by 1, 2 and 4 (a multiple of 4 px keeps the phase of the
-network's 1/4 grid), and the network's answer alone (no stage, at the folder's phases) under
-one shift of 1 to 32 px, compared in the first pair's interior. ``python -m bench.stability_split [--model DIR]
+the jitter alone (sigma 0), the noise alone (no shift) and both, with and without the
+full-resolution stage (what the stage adds to the network's own flicker, or takes from it).
+With ``--grid``, where on its grids the answer moves instead: the jitter alone with the list's
+shifts scaled by 1, 2 and 4 (a multiple of 4 px keeps the phase of the network's 1/4 grid), and
+the network's answer alone (no stage, at the folder's phases) under one shift of 1 to 32 px,
+compared in the first pair's interior. ``python -m bench.stability_split [--model DIR]
 [--data SPEC] [--grid]``."""
 
 from __future__ import annotations
@@ -71,7 +72,9 @@ def main() -> None:
     for label, predict, sigma, jitter in (("jitter and noise", shipped, stability.SIGMA, stability.JITTER),
                                           ("jitter alone", shipped, 0.0, stability.JITTER),
                                           ("noise alone", shipped, stability.SIGMA, still),
-                                          ("jitter and noise, no stage", bare, stability.SIGMA, stability.JITTER)):
+                                          ("jitter and noise, no stage", bare, stability.SIGMA, stability.JITTER),
+                                          ("jitter alone, no stage", bare, 0.0, stability.JITTER),
+                                          ("noise alone, no stage", bare, stability.SIGMA, still)):
         all_, textured, sgbm = flicker(predict.predict_all, args.data, sigma, jitter)
         print(f"{label:28s} flicker all {all_:6.2f} %  textured {textured:6.2f} %  (SGBM textured {sgbm:.2f} %)")
 
