@@ -107,6 +107,13 @@ class VariantConfig:
     # instead of where noise and the network's grid put it (runtime/weighted_median.py).
     guided_weighted_median_passes: int = 0
     guided_weighted_median_sigma: float = 0.063
+    # Inference only ("guided"): this share of the stage's per-pixel cost is a soft census (each
+    # pixel's signs against 8 neighbours 2 px away, on the contrast-normalised grey view), the
+    # rest the truncated intensity and gradient differences (0: those alone). Sensor noise
+    # moves a difference of two values but seldom flips which of two pixels is the brighter,
+    # so the census keeps near-equal hypotheses apart where the intensities are swamped
+    # (bench.stability_split; net/census.py).
+    guided_census_weight: float = 0.0
     extra: dict = field(default_factory=dict)
 
     @property

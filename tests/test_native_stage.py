@@ -4,6 +4,8 @@ implementations are held together in test_pipeline.py)."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -458,3 +460,92 @@ def test_the_stage_with_its_weighted_median_is_the_same_function_in_torch_and_na
     diff = np.abs(got - want)
     assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
     assert (np.abs(native(guided_weighted_median_passes=0) - got) > 0.01).mean() > 0.01
+
+
+def test_the_census_codes_are_the_same_in_torch_and_natively_and_blind_to_gain_and_offset():
+    """The soft census (net/census.py; guided_kernels.census_codes): one code per neighbour in
+    [-1, 1], the same values in both implementations (borders included, the native right view's
+    padding columns 0), and, on contrast-normalised views, the same codes for a view seen with
+    another gain and offset (as the other camera of a pair sees it)."""
+    import torch
+
+    from dbstereo.net.census import census_codes
+    from dbstereo.net.guided_matching import contrast_normalize
+    from dbstereo.runtime.guided_settings import CENSUS_OFFSETS, GRADIENT_WEIGHT, NORMALIZE_EPS, NORMALIZE_WINDOW
+    from dbstereo.runtime.guided_stage import kernels
+
+    left, _ = stereo_pair(48, 80, seed=4)
+    grey = torch.from_numpy(left.mean(axis=2, dtype=np.float32) / 255)[None, None]
+    unit = 1.0 - GRADIENT_WEIGHT
+
+    def codes_of(g):
+        return census_codes(unit * contrast_normalize(g, NORMALIZE_WINDOW, NORMALIZE_EPS), unit)
+
+    want = codes_of(grey)[0].numpy()  # (K, H, W)
+    assert want.shape[0] == len(CENSUS_OFFSETS) == 8 and want.min() == -1.0 and want.max() == 1.0
+    norm = np.ascontiguousarray((unit * contrast_normalize(grey, NORMALIZE_WINDOW, NORMALIZE_EPS))[0, 0].numpy())
+    got = kernels().census_codes(norm, 0)
+    np.testing.assert_allclose(got.transpose(2, 0, 1), want, atol=1e-5)
+    padded = kernels().census_codes(norm, 2)
+    assert padded.shape == (48, 84, 8) and not padded[:, :2].any() and not padded[:, -2:].any()
+    np.testing.assert_array_equal(padded[:, 2:-2], got)
+    other = codes_of(grey * 0.6 + 0.15)[0].numpy()
+    assert (np.abs(other - want) > 0.1).mean() < 0.02 and np.median(np.abs(other - want)) < 0.01
+
+
+def test_the_stage_with_a_census_is_the_same_function_in_torch_and_natively_and_noise_moves_it_less():
+    """``guided_census_weight``: half of the stage's per-pixel cost is the soft census. The torch
+    and native stages agree but for near-tie flips, the census changes the answer, and two draws
+    of the sensor noise move its answer less than the plain cost's where two surfaces meet (the
+    sides of a rectangle before a background: share of pixels moved by more than 1 px)."""
+    overrides = {"guided_census_weight": 0.5, "guided_median_passes": 0, "guided_flat_median_passes": 0,
+                 "guided_weighted_median_passes": 0}
+    want, got, settings, native, _, _ = _stage_both_ways(overrides, seed=7, spread=1.5)
+    assert settings.census_weight == 0.5
+    diff = np.abs(got - want)
+    assert np.median(diff) < 1e-4 and (diff > 0.01).mean() <= 0.005
+    plain = native(guided_census_weight=0.0)
+    assert (np.abs(plain - got) > 0.01).mean() > 0.05
+    from dbstereo.runtime.guided_stage import GuidedStage
+
+    full = _shipped_stage_settings()
+    moved: dict[float, list[float]] = {0.0: [], 0.5: []}
+    for seed in range(6):
+        left, right, truth = _depth_edge_pair(seed)
+        rng = np.random.default_rng(100 + seed)
+        prior = cv2.blur(truth, (9, 9)) + rng.normal(0, 0.3, truth.shape).astype(np.float32)  # a blurry guess
+        draws = [[(np.clip(v + rng.normal(0, 2, v.shape), 0, 255) / 255).transpose(2, 0, 1).astype(np.float32)
+                  for v in (left, right)] for _ in range(3)]
+        for w in moved:
+            stage = GuidedStage(replace(full, census_weight=w))
+            a, b, c = (stage(prior, *views)[8:-8, 24:-8] for views in draws)
+            moved[w].append(((np.abs(a - b) > 1).mean() + (np.abs(b - c) > 1).mean()) / 2)
+    assert np.mean(moved[0.5]) < 0.8 * np.mean(moved[0.0]), moved
+
+
+def _shipped_stage_settings():
+    from dbstereo.config import GUIDED_MATCHING, get_variant
+    from dbstereo.runtime.guided_settings import StageSettings
+
+    return StageSettings.from_config(get_variant("tiny", **GUIDED_MATCHING).to_dict())
+
+
+def _depth_edge_pair(seed: int, h: int = 96, w: int = 160, back: int = 6, front: int = 14):
+    """A textured rectangle at ``front`` px before a textured background at ``back`` px (uint8
+    RGB views), and its true disparity: the two hypotheses every pixel along the rectangle's
+    sides has to choose between."""
+    rng = np.random.default_rng(seed)
+
+    def texture():
+        small = rng.integers(0, 255, (h // 3 + 2, (w + 40) // 3 + 2, 3)).astype(np.uint8)
+        return cv2.resize(small, ((w + 40) // 3 * 3 + 6, h + 6), interpolation=cv2.INTER_CUBIC)[:h, : w + 40]
+
+    tb, tf = texture(), texture()
+    ys, xs = np.mgrid[0:h, 0:w]
+
+    def inside(x):
+        return (x >= 60) & (x < 110) & (ys >= 24) & (ys < 72)
+
+    left = np.where(inside(xs)[..., None], tf[:, :w], tb[:, :w])
+    right = np.where(inside(xs + front)[..., None], tf[ys, xs + front], tb[ys, xs + back])
+    return left, right, np.where(inside(xs), front, back).astype(np.float32)

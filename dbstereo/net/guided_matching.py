@@ -12,8 +12,11 @@ hypotheses (the pixel's own disparity and its neighbours'), never on a full cost
 The per-pixel cost is truncated absolute difference of intensity and of horizontal gradient,
 on images first normalised by their local mean and standard deviation (local contrast
 normalisation), which makes it blind to gain and offset differences between the cameras,
-as ZNCC is. A small penalty on the distance from the network's own disparity keeps the
-network's answer where the images cannot tell hypotheses apart (occlusions, no texture). Left
+as ZNCC is. With a ``census_weight``, that share of the per-pixel cost is a soft census of
+the same normalised views instead (census.py): which of a pixel and its neighbours is the
+brighter, which sensor noise seldom flips where it swamps the differences themselves. A
+small penalty on the distance from the network's own disparity keeps the network's answer
+where the images cannot tell hypotheses apart (occlusions, no texture). Left
 uncapped (``prior_cap=None``), it grows with the jump, so a hypothesis tens of pixels away must
 win by more than a near one: capped at 8 px, far jumps into occluded background cost no more
 than near ones, and were what raised the synthetic EPE (bench/choose_graph.py measures both). A
@@ -40,6 +43,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .census import census_codes, census_cost
 from .local_search import box_mean, subpixel_step, warp_at_offsets, window_variance
 from .median_filter import FlatMedian, MedianFilter
 from .propagation import Propagation
@@ -132,12 +136,14 @@ class GuidedMatching(nn.Module):
                  switch_margin: float = 0.0, view_sigma: float = 0.0, median_passes: int = 0,
                  flat_median_passes: int = 0, flat_prior_weight: float | None = None,
                  centre_refine: bool = False, weighted_median_passes: int = 0,
-                 weighted_median_sigma: float = 0.063) -> None:
+                 weighted_median_sigma: float = 0.063, census_weight: float = 0.0) -> None:
         super().__init__()
         if rounds < 0 or radius < 1:
             raise ValueError("propagation rounds >= 0 and a search radius >= 1")
         if not 0.0 <= gradient_weight < 1.0:
             raise ValueError("the gradient weight is in [0, 1)")
+        if not 0.0 <= census_weight <= 1.0:
+            raise ValueError("the census weight is in [0, 1]")
         self.neighbours = Propagation(steps) if steps and rounds else None
         self.rounds, self.radius = (rounds if self.neighbours is not None else 0), radius
         self.aggregate = GuidedFilter(filter_radius, filter_eps, filter_subsample, filter_upsample)
@@ -153,28 +159,38 @@ class GuidedMatching(nn.Module):
         self.median = MedianFilter(median_passes)
         self.flat_median = FlatMedian(flat_median_passes)
         self.weighted_median = WeightedMedian(weighted_median_passes, weighted_median_sigma)
+        self.census_weight = census_weight
 
     def cost(self, warped: torch.Tensor, gray_left: torch.Tensor, guide_stats: tuple,
-             norm_left: torch.Tensor) -> torch.Tensor:
+             norm_left: torch.Tensor, census: torch.Tensor | None = None) -> torch.Tensor:
         """(B, K, H, W) aggregated cost of the K planes of the right view warped by each pixel's K
         disparity hypotheses. Both views come contrast-normalised and scaled by 1 - w (``views``),
         so the intensity term needs no Mul per plane.
 
         The gradient term compares the two views' forward differences along x; their difference
         is the forward difference of the intensity residual, so one residual serves both terms.
-        The last column has no forward difference (0 in both views): its gradient weight is 0."""
+        The last column has no forward difference (0 in both views): its gradient weight is 0.
+        ``census`` (B, K, H, W), the planes' census cost (census.py), takes ``census_weight`` of
+        the per-pixel cost."""
         w, width = self.gradient_weight, warped.shape[-1]
         residual = norm_left - warped  # (1 - w) * (left - right)
         gradient_weight = torch.full((1, 1, 1, width), w / (1.0 - w), dtype=warped.dtype, device=warped.device)
         gradient_weight[..., -1] = 0.0
         pixel = residual.abs().clamp(max=(1.0 - w) * self.max_intensity) + \
             gradient_x(residual).abs().clamp(max=(1.0 - w) * self.max_gradient) * gradient_weight
+        if census is not None:
+            pixel = pixel * (1.0 - self.census_weight) + census * self.census_weight
         return self.aggregate(gray_left, guide_stats, pixel)
+
+    def census_planes(self, codes: tuple[torch.Tensor, torch.Tensor] | None, warp) -> torch.Tensor | None:
+        """The census cost of the planes ``warp`` samples (None where the stage has no census)."""
+        return None if codes is None else census_cost(codes[0], codes[1], warp)
 
     def views(self, left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, tuple]:
         """Once per pair: the left gray guide with its filter statistics, and both views
         contrast-normalised and scaled by 1 - w (the intensity term's weight); with a
-        ``view_sigma``, all of it from the smoothed views (runtime/view_smoothing.py)."""
+        ``view_sigma``, all of it from the smoothed views (runtime/view_smoothing.py). The
+        census codes of both views come from ``codes``."""
         if self.view_sigma > 0:
             left, right = smooth(left, self.view_sigma), smooth(right, self.view_sigma)
         gl, gr = left.mean(dim=1, keepdim=True), right.mean(dim=1, keepdim=True)
@@ -182,6 +198,14 @@ class GuidedMatching(nn.Module):
         nl = scale * contrast_normalize(gl, self.normalize_window, self.normalize_eps)
         nr = scale * contrast_normalize(gr, self.normalize_window, self.normalize_eps)
         return nr, gl, (gl, self.aggregate.guide_stats(gl), nl)
+
+    def codes(self, views: tuple, nr: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """Both views' census codes (census.py) from their scaled normalised greys, once per
+        pair (None where the stage has no census)."""
+        if self.census_weight <= 0:
+            return None
+        unit = 1.0 - self.gradient_weight
+        return census_codes(views[2], unit), census_codes(nr, unit)
 
     def prior_weights(self, textured: torch.Tensor) -> torch.Tensor | float | None:
         """The prior's weight: one number, or (B, 1, H, W) where the flat pixels weigh otherwise
@@ -194,11 +218,13 @@ class GuidedMatching(nn.Module):
     def forward(self, disp: torch.Tensor, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
         """disp (B, 1, H, W) in pixels -> refined disparity (B, 1, H, W). Images RGB in [0, 1]."""
         nr, gl, views = self.views(left, right)
+        codes = self.codes(views, nr)
         textured = (window_variance(gl, 7) + 1e-12).sqrt() > self.min_texture
         prior, weight = disp, self.prior_weights(textured)
         for _ in range(self.rounds):
             hyp = self.neighbours.candidates(disp)
-            cost = self.cost(Propagation.warp(nr, hyp), *views)
+            cost = self.cost(Propagation.warp(nr, hyp), *views,
+                             census=self.census_planes(codes, lambda g: Propagation.warp(g, hyp)))  # noqa: B023
             if weight is not None:
                 jump = (hyp - prior).abs()
                 cost = cost + weight * (jump if self.prior_cap is None else jump.clamp(max=self.prior_cap))
@@ -207,7 +233,8 @@ class GuidedMatching(nn.Module):
             # Plane 0 is the pixel's own disparity: ArgMin keeps it on ties.
             disp = torch.gather(hyp, 1, cost.argmin(dim=1, keepdim=True))
         # The search's hypotheses are d + whole offsets: one shared fractional weight, one gather.
-        cost = self.cost(warp_at_offsets(nr, disp, self.radius), *views)
+        cost = self.cost(warp_at_offsets(nr, disp, self.radius), *views,
+                         census=self.census_planes(codes, lambda g: warp_at_offsets(g, disp, self.radius)))
         disp = self.flat_median(self.median(subpixel_step(disp, cost, self.radius, textured, margin=0.0,
                                                           refine_centre=self.centre_refine)), textured)
         return self.weighted_median(disp, gl)

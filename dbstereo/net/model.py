@@ -63,7 +63,8 @@ class DBStereo(nn.Module):
                                                flat_median_passes=c.guided_flat_median_passes,
                                                centre_refine=c.guided_centre_refine,
                                                weighted_median_passes=c.guided_weighted_median_passes,
-                                               weighted_median_sigma=c.guided_weighted_median_sigma)
+                                               weighted_median_sigma=c.guided_weighted_median_sigma,
+                                               census_weight=c.guided_census_weight)
         elif c.full_res_matching == "zncc":
             self.search = LocalSearch(c.search_radius, window=7, min_texture=0.02, margin=0.05) if c.search_radius else None
             self.propagation = Propagation(c.propagation_steps, window=7, margin=0.05, min_texture=0.04,

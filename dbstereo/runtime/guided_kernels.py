@@ -14,7 +14,11 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from .guided_settings import GRADIENT_WEIGHT, MAX_GRADIENT, MAX_INTENSITY
+from .guided_settings import CENSUS_OFFSETS, CENSUS_SCALE, CENSUS_THRESHOLD, GRADIENT_WEIGHT, MAX_GRADIENT, MAX_INTENSITY
+
+CENSUS_DY = np.array([dy for dy, _ in CENSUS_OFFSETS], np.int64)
+CENSUS_DX = np.array([dx for _, dx in CENSUS_OFFSETS], np.int64)
+CENSUS_K = len(CENSUS_OFFSETS)  # a compile-time trip count: the codes' loop unrolls and vectorises
 
 njit = nb.njit(cache=True, nogil=True)
 pjit = nb.njit(cache=True, nogil=True, parallel=True)
@@ -186,24 +190,67 @@ def shifted_row(drow, dx, out):
 
 
 @fjit
-def pool_residual_row(res, w, pixrow, pooled_row):
+def pool_residual_row(res, w, pixrow, pooled_row, cen, census_weight):
     """One row's per-pixel cost from its residual ``res`` (length w + 1, res[w] = 0): the
     capped intensity term plus the capped forward difference (no gradient term in the last
-    column), added pairwise into its row of the 2x2-pooled grid."""
+    column), blended with the row's census cost ``cen`` by ``census_weight`` where that is
+    above 0, added pairwise into its row of the 2x2-pooled grid."""
     scale = np.float32(1.0 - GRADIENT_WEIGHT)
     cap_i, cap_g = scale * np.float32(MAX_INTENSITY), scale * np.float32(MAX_GRADIENT)
     gw = np.float32(GRADIENT_WEIGHT / (1.0 - GRADIENT_WEIGHT))
     for x in range(w - 1):
         pixrow[x] = min(abs(res[x]), cap_i) + min(abs(res[x + 1] - res[x]), cap_g) * gw
     pixrow[w - 1] = min(abs(res[w - 1]), cap_i)
+    if census_weight > 0:
+        keep = np.float32(1.0) - census_weight
+        for x in range(w):
+            pixrow[x] = pixrow[x] * keep + cen[x] * census_weight
     for i in range(w // 2):
         pooled_row[i] += pixrow[2 * i] + pixrow[2 * i + 1]
 
 
+@pjit
+def census_codes(norm, pad):
+    """(H, W) contrast-normalised grey (scaled by 1 - GRADIENT_WEIGHT, as ``prepare`` makes it)
+    -> (H, W + 2 pad, K) soft census codes (net/census.py), ``pad`` zero columns each side (0:
+    "outside the image", as the warp's zero columns), each pixel's K codes contiguous so that
+    one warp position reads them in one stretch; edge-replicated neighbours."""
+    h, w = norm.shape
+    k = CENSUS_K
+    inv = np.float32(1.0 / (CENSUS_THRESHOLD * (1.0 - GRADIENT_WEIGHT)))
+    one = np.float32(1.0)
+    out = np.zeros((h, w + 2 * pad, k), np.float32)
+    for y in prange(h):
+        for c in range(k):
+            yy = min(max(y + CENSUS_DY[c], 0), h - 1)
+            ddx = CENSUS_DX[c]
+            nrow, crow = norm[yy], norm[y]
+            for x in range(w):
+                xx = min(max(x + ddx, 0), w - 1)
+                out[y, x + pad, c] = min(max((nrow[xx] - crow[x]) * inv, -one), one)
+    return out
+
+
 @fjit
-def prop_pooled_row(nl, nrp, disp, dx, dy, j, res, pixrow, hyp, prow):
+def census_row(lcodes, rcodes, index, frac, cen):
+    """cen[x]: CENSUS_SCALE times the mean |left code - right code lerped at index[x] + frac[x]|
+    (rcodes' padded columns) of one row's pixels."""
+    one = np.float32(1.0)
+    s = np.float32(CENSUS_SCALE / CENSUS_K)
+    for x in range(lcodes.shape[0]):
+        i, f = index[x], frac[x]
+        g = one - f
+        acc = np.float32(0.0)
+        for c in range(CENSUS_K):
+            acc += abs(lcodes[x, c] - (rcodes[i, c] * g + rcodes[i + 1, c] * f))
+        cen[x] = acc * s
+
+
+@fjit
+def prop_pooled_row(nl, nrp, disp, dx, dy, j, res, pixrow, hyp, prow, cl, crp, cw, index, fracs, cen):
     """Row j of the 2x2-pooled mean per-pixel cost of the plane whose hypothesis at (y, x) is
-    the disparity at (y + dy, x + dx)."""
+    the disparity at (y + dy, x + dx); with the census codes ``cl``, ``crp`` (census_codes, 2
+    columns of padding, as ``nrp``) at weight ``cw`` > 0."""
     h, w = nl.shape
     for i in range(w // 2):
         prow[i] = np.float32(0.0)
@@ -217,13 +264,16 @@ def prop_pooled_row(nl, nrp, disp, dx, dy, j, res, pixrow, hyp, prow):
             i = min(max(np.int64(fb), 0), w + 2)
             v0 = row[i]
             res[x] = lrow[x] - (v0 + frac * (row[i + 1] - v0))
-        pool_residual_row(res, w, pixrow, prow)
+            index[x], fracs[x] = i, frac
+        if cw > 0:
+            census_row(cl[y], crp[y], index, fracs, cen)
+        pool_residual_row(res, w, pixrow, prow, cen, cw)
     for i in range(w // 2):
         prow[i] = prow[i] * np.float32(0.25)
 
 
 @fjit
-def offset_pooled_row(nl, nrp, disp, o, j, res, pixrow, prow):
+def offset_pooled_row(nl, nrp, disp, o, j, res, pixrow, prow, cl, crp, cw, index, fracs, cen):
     """The same row for the search's plane d + o."""
     h, w = nl.shape
     one = np.float32(1.0)
@@ -237,7 +287,10 @@ def offset_pooled_row(nl, nrp, disp, o, j, res, pixrow, prow):
             frac = pos - fb
             c0 = min(max(np.int64(fb) - o + 2, 0), w + 2)
             res[x] = lrow[x] - (row[c0] * (one - frac) + row[c0 + 1] * frac)
-        pool_residual_row(res, w, pixrow, prow)
+            index[x], fracs[x] = c0, frac
+        if cw > 0:
+            census_row(cl[y], crp[y], index, fracs, cen)
+        pool_residual_row(res, w, pixrow, prow, cen, cw)
     for i in range(w // 2):
         prow[i] = prow[i] * np.float32(0.25)
 
@@ -260,7 +313,7 @@ def box_down(acc1, acc2, ring1, ring2, y, r, h, out1, out2):
 
 
 @njit
-def filtered_plane(mode, nl, nrp, disp, dx, dy, o, small, mean_i, inv_var, n, out):
+def filtered_plane(mode, nl, nrp, disp, dx, dy, o, small, mean_i, inv_var, n, out, cl, crp, cw):
     """One plane's guided-filtered cost on the pooled grid, written to ``out``, streamed row by
     row: each pooled row is made, box-filtered across, and summed down through rings of 2r + 2
     rows; the filter's second pair of boxes lags the first by r rows. Only a few rows are live
@@ -287,12 +340,15 @@ def filtered_plane(mode, nl, nrp, disp, dx, dy, o, small, mean_i, inv_var, n, ou
     res = np.zeros(w + 1, np.float32)
     pixrow = np.empty(w, np.float32)
     hyp = np.empty(w, np.float32)
+    index = np.empty(w, np.int64)
+    fracs = np.empty(w, np.float32)
+    cen = np.zeros(w, np.float32)
     for t in range(hh + 2 * r):
         if t < hh:
             if mode == 0:
-                prop_pooled_row(nl, nrp, disp, dx, dy, t, res, pixrow, hyp, prow)
+                prop_pooled_row(nl, nrp, disp, dx, dy, t, res, pixrow, hyp, prow, cl, crp, cw, index, fracs, cen)
             else:
-                offset_pooled_row(nl, nrp, disp, o, t, res, pixrow, prow)
+                offset_pooled_row(nl, nrp, disp, o, t, res, pixrow, prow, cl, crp, cw, index, fracs, cen)
             srow = small[t]
             for i in range(ww):
                 iprow[i] = srow[i] * prow[i]
@@ -419,17 +475,19 @@ def blend_value(dst, value, mask):
 
 
 @pjit
-def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_weight, prior_cap, switch_margin):
+def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_weight, prior_cap, switch_margin,
+              cl, crp, cw):
     """One round: every pixel takes the best of its own and its neighbours' disparities; a
     neighbour's must cost ``switch_margin`` less than the pixel's own (hysteresis: a near tie
     keeps the pixel's answer instead of letting float rounding or sensor noise decide it).
-    ``prior_weight``: (H, W) float32, the prior's weight per pixel."""
+    ``prior_weight``: (H, W) float32, the prior's weight per pixel. ``cl``, ``crp``: the views'
+    census codes (census_codes), weighed ``cw`` (0: unused, and they may be empty)."""
     h, w = disp.shape
     k = dx.shape[0]
     hh, ww = h // 2, w // 2
     costs = np.empty((k, hh, ww), np.float32)
     for p in prange(k):
-        filtered_plane(0, nl, nrp, disp, dx[p], dy[p], 0, small, mean_i, inv_var, n, costs[p])
+        filtered_plane(0, nl, nrp, disp, dx[p], dy[p], 0, small, mean_i, inv_var, n, costs[p], cl, crp, cw)
     out = np.empty((h, w), np.float32)
     ty0, ty1, tly = upsample_table(h, hh)
     cap = np.float32(prior_cap)
@@ -456,15 +514,15 @@ def propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, dx, dy, prior_wei
 
 
 @pjit
-def search(disp, nl, nrp, small, mean_i, inv_var, n, radius, usable, centre_refine):
+def search(disp, nl, nrp, small, mean_i, inv_var, n, radius, usable, centre_refine, cl, crp, cw):
     """+-radius whole-pixel search with a parabola fit (subpixel_step, margin 0; ``centre_refine``
-    its refine_centre)."""
+    its refine_centre); the census as in ``propagate``."""
     h, w = disp.shape
     k = 2 * radius + 1
     hh, ww = h // 2, w // 2
     costs = np.empty((k, hh, ww), np.float32)
     for i in prange(k):
-        filtered_plane(1, nl, nrp, disp, 0, 0, i - radius, small, mean_i, inv_var, n, costs[i])
+        filtered_plane(1, nl, nrp, disp, 0, 0, i - radius, small, mean_i, inv_var, n, costs[i], cl, crp, cw)
     out = np.empty((h, w), np.float32)
     ty0, ty1, tly = upsample_table(h, hh)
     for y in prange(h):

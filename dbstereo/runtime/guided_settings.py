@@ -11,6 +11,13 @@ FILTER_RADIUS, FILTER_EPS = 4, 1e-4
 GRADIENT_WEIGHT, MAX_INTENSITY, MAX_GRADIENT = 0.9, 1.0, 0.3
 NORMALIZE_WINDOW, NORMALIZE_EPS = 15, 0.02
 MIN_TEXTURE, TEXTURE_WINDOW = 0.02, 7
+# The soft census (net/census.py; natively in guided_kernels.py): per pixel,
+# clip((n(p + o) - n(p)) / CENSUS_THRESHOLD, -1, 1) for each offset o (dy, dx), n the
+# contrast-normalised grey view (in units of its local std);
+# the cost is the mean absolute difference of the two views' codes times CENSUS_SCALE, which
+# puts it on the intensity and gradient cost's scale (so the prior's weights keep their sense).
+CENSUS_OFFSETS = tuple((dy, dx) for dy in (-2, 0, 2) for dx in (-2, 0, 2) if (dy, dx) != (0, 0))
+CENSUS_THRESHOLD, CENSUS_SCALE = 0.5, 0.3
 # The weighted median's samples (runtime/weighted_median.py), (dy, dx): every second pixel of the
 # diamond |dy| + |dx| <= WEIGHTED_MEDIAN_RADIUS, 13 of them.
 WEIGHTED_MEDIAN_RADIUS = 4
@@ -67,6 +74,9 @@ class StageSettings:
     # none), their weights a Gaussian of this sigma on the grey guide's difference (in [0, 1]).
     weighted_median_passes: int = 0
     weighted_median_sigma: float = 0.063
+    # The soft census's share of the per-pixel cost (net/census.py; 0: intensity and gradient
+    # alone).
+    census_weight: float = 0.0
 
     @classmethod
     def from_config(cls, cfg: dict) -> StageSettings:
@@ -90,14 +100,16 @@ class StageSettings:
 CASTS = {"steps": lambda v: tuple(int(s) for s in v), "rounds": int, "radius": int, "prior_weight": float,
          "prior_cap": _optional_float, "switch_margin": float, "view_sigma": float, "median_passes": int,
          "flat_median_passes": int, "flat_prior_weight": _optional_float, "centre_refine": _flag,
-         "weighted_median_passes": int, "weighted_median_sigma": float}
+         "weighted_median_passes": int, "weighted_median_sigma": float,
+         "census_weight": float}
 CONFIG_KEYS = {"propagation_steps": "steps", "propagation_rounds": "rounds", "search_radius": "radius",
                "guided_prior_weight": "prior_weight", "guided_prior_cap": "prior_cap",
                "guided_switch_margin": "switch_margin", "guided_view_sigma": "view_sigma",
                "guided_median_passes": "median_passes", "guided_flat_median_passes": "flat_median_passes",
                "guided_flat_prior_weight": "flat_prior_weight", "guided_centre_refine": "centre_refine",
                "guided_weighted_median_passes": "weighted_median_passes",
-               "guided_weighted_median_sigma": "weighted_median_sigma"}
+               "guided_weighted_median_sigma": "weighted_median_sigma",
+               "guided_census_weight": "census_weight"}
 
 
 def supports(cfg: dict) -> bool:

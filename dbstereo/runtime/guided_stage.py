@@ -93,11 +93,16 @@ class GuidedStage:
         cap = -1.0 if s.prior_cap is None else s.prior_cap
         flat = s.prior_weight if s.flat_prior_weight is None else s.flat_prior_weight
         weight = np.where(usable, np.float32(s.prior_weight), np.float32(flat)).astype(np.float32)
+        cw = np.float32(s.census_weight)
+        if cw > 0:  # the codes of both views (net/census.py), the right one's padded as nrp is
+            cl, crp = k.census_codes(nl, 0), k.census_codes(np.ascontiguousarray(nrp[:, 2:-2]), 2)
+        else:
+            cl = crp = np.zeros((1, 1, 1), np.float32)
         for _ in range(s.rounds if len(self.dx) > 1 else 0):
             disp = k.propagate(disp, prior, nl, nrp, small, mean_i, inv_var, n, self.dx, self.dy,
-                                  weight, cap, s.switch_margin)
+                                  weight, cap, s.switch_margin, cl, crp, cw)
         disp = median_passes(k.search(disp, nl, nrp, small, mean_i, inv_var, n, s.radius, usable,
-                                        s.centre_refine), s.median_passes)
+                                        s.centre_refine, cl, crp, cw), s.median_passes)
         disp = flat_median(disp, usable, s.flat_median_passes)
         if s.weighted_median_passes:
             from .weighted_median import weighted_medians  # numba's cache set up by kernels()
