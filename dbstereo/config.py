@@ -194,7 +194,7 @@ GUIDED_MATCHING = {"full_res_matching": "guided", "propagation_steps": (4, 8, 16
                    "guided_filter_upsample": "output", "guided_prior_weight": 0.0007,
                    "guided_flat_prior_weight": 0.0015, "guided_prior_cap": None,
                    "guided_view_sigma": 0.7, "guided_median_passes": 3, "guided_flat_median_passes": 3,
-                   "guided_centre_refine": True, "guided_weighted_median_passes": 2}
+                   "guided_centre_refine": True, "guided_weighted_median_passes": 2, "guided_census_weight": 0.5}
 
 # Parameter counts reported by the paper; our S/M/L must stay within 10 % of them.
 PAPER_PARAMS = {"s": 2.57e6, "s-lite0": 2.57e6, "m": 30.2e6, "l": 68.49e6}

@@ -38,10 +38,11 @@ def test_shipped_folders_have_both_implementations_of_every_block(folder):
     assert config["guided_median_passes"] == GUIDED_MATCHING["guided_median_passes"] > 0
     assert [b.native[0].params["median_passes"] for b in (pipe.stage, pipe.deep_stage, pipe.half_stage)] == [
         config["guided_median_passes"]] * 3
-    # So do the flat pixels' half-resolution medians and the weighted medians, and every stage
-    # searches as far.
+    # So do the flat pixels' half-resolution medians and the weighted medians, every stage
+    # searches as far, and every stage's cost is half census.
     for key, param in (("guided_flat_median_passes", "flat_median_passes"), ("search_radius", "radius"),
-                       ("guided_weighted_median_passes", "weighted_median_passes")):
+                       ("guided_weighted_median_passes", "weighted_median_passes"),
+                       ("guided_census_weight", "census_weight")):
         assert config[key] == GUIDED_MATCHING[key] > 0
         assert [b.native[0].params[param] for b in (pipe.stage, pipe.deep_stage, pipe.half_stage)] == [config[key]] * 3
     assert [s.name for s in pipe.network.native or []] == ["features", "cost_volume", "aggregation", "regression",
