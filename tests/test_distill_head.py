@@ -51,13 +51,16 @@ def test_the_fit_trains_the_head_only_and_its_checkpoint_loads(tmp_path, logits_
 @pytest.mark.slow
 def test_a_checkpoint_evaluates_as_its_export_would_run():
     """``dbstereo evaluate --model CKPT.pt --as-shipped`` (how the distilled heads were measured):
-    the PyTorch network with the guided stage and no refinement, as the exported folder runs
-    in one pass."""
+    the PyTorch network with the guided stage and no refinement, as the exported folder runs at one
+    phase of its grid, in one pass."""
     from dbstereo.evaluate import evaluate
+    from dbstereo.runtime.executor import OnnxStereo
 
     kw = {"data": "synthetic", "count": 2, "height": 128, "width": 256, "max_disparity": 192, "threads": 2,
           "split": "val"}
-    onnx = evaluate(TINY, wide_range=False, **kw)["summary"]["model"]["epe"]
+    runner = OnnxStereo(TINY, intra_threads=2, wide_range=False)
+    runner.manifest.network_phases = 1  # the torch model is one pass of its grid (test_grid_phases.py: the merge)
+    onnx = evaluate(runner.predict_all, **kw)["summary"]["model"]["epe"]
     shipped = evaluate(TINY / "weights.pt", as_shipped=True, **kw)["summary"]["model"]
     assert abs(shipped["epe"] - onnx) < 0.02, (shipped["epe"], onnx)
     assert "as shipped" in shipped["name"]
