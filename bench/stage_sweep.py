@@ -22,7 +22,6 @@ import cv2
 import numpy as np
 
 from dbstereo import stability
-from dbstereo.data.camera import shifted
 from dbstereo.metrics import stereo_metrics
 from dbstereo.runtime.executor import OnnxStereo
 from dbstereo.runtime.guided_settings import CASTS, CONFIG_KEYS, StageSettings
@@ -67,12 +66,6 @@ def capture(runtime: OnnxStereo, spec: str, sigma: float, jittered: bool) -> lis
     return frames
 
 
-def _back(d: np.ndarray, shift: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
-    dx, dy = shift
-    out = shifted({"d": d.astype(np.float32), "valid": np.ones(d.shape, bool)}, -dy, -dx)
-    return out["d"], out["valid"]
-
-
 def measure(frames: list[dict], stage: GuidedStage) -> tuple[float, list[dict]]:
     """(textured flicker %, metrics.stereo_metrics of each pair's first frame where it has ground
     truth) of ``stage`` on the captured frames."""
@@ -84,8 +77,8 @@ def measure(frames: list[dict], stage: GuidedStage) -> tuple[float, list[dict]]:
         d = stage(*f["stage"])[:h, :w]
         if f["gt"] is not None:
             metrics.append(stereo_metrics(d, f["gt"], 192, f["valid"]))
-        md, inside = _back(d, f["shift"])
-        sg, _ = _back(f["sgbm"], f["shift"])
+        md, inside = stability.unshift(d, f["shift"])
+        sg, _ = stability.unshift(f["sgbm"], f["shift"])
         if prev is not None and prev[0] == f["pair"]:
             _, pmd, psg, pin = prev
             m = inside & pin & np.isfinite(sg) & np.isfinite(psg)

@@ -79,7 +79,13 @@ def noisy_moving(seq: list[dict[str, np.ndarray]], seed: int, sigma: float = SIG
 
 def back(disp: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
     """Frame t's answer in the first frame's pixels, and where it exists there."""
-    dx, dy = JITTER[t]
+    return unshift(disp, JITTER[t])
+
+
+def unshift(disp: np.ndarray, shift: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """An answer on views moved by ``shift`` (dx, dy) in the unmoved views' pixels, and where it
+    exists there."""
+    dx, dy = shift
     out = shifted({"d": disp.astype(np.float32), "valid": np.ones(disp.shape, bool)}, -dy, -dx)
     return out["d"], out["valid"]
 
