@@ -8,6 +8,7 @@ import subprocess
 import sys
 
 import numpy as np
+import onnxruntime as ort
 import pytest
 import torch
 from conftest import ROOT
@@ -86,6 +87,19 @@ def test_export_from_store_rebuilds_the_shipped_graph(tmp_path):
         (da, ca), (db, cb) = a.predict_all(left, right), b.predict_all(left, right)
         assert (np.abs(da - db) > 0.01).mean() <= 0.001
         assert np.abs(ca - cb).max() < 1e-4
+    # The stage graphs (GPU providers, hosts without numba) are written without the optimizer's
+    # rewrite rules (export.fold_without_rewrites); the runtime above ran the native stage, so run
+    # each graph itself against the shipped one on a real-sized pair.
+    left, right = _pair(0, 192, 384)
+    views = {k: (v.transpose(2, 0, 1)[None] / np.float32(255)).astype(np.float32) for k, v in
+             (("left", left), ("right", right))}
+    feed = {**views, "disparity": np.random.default_rng(0).uniform(5, 40, (1, 192, 384)).astype(np.float32)}
+    stage_files = sorted(p.name for p in folder.glob("model.stage*.onnx"))
+    assert stage_files and sorted(p.name for p in out.glob("model.stage*.onnx")) == stage_files
+    for name in stage_files:
+        want, got = (ort.InferenceSession(str(d / name), providers=["CPUExecutionProvider"]).run(None, feed)[0]
+                     for d in (folder, out))
+        assert np.abs(want - got).max() < 1e-4, name
 
 
 def test_a_weighted_average_of_two_checkpoints_lies_between_them(tmp_path):

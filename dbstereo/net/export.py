@@ -81,6 +81,33 @@ class StageOnly(nn.Module):
         return d.squeeze(1)
 
 
+def fold_without_rewrites(model) -> None:
+    """torch.onnx's optimizer less its pattern rewrites, in place on an ``onnx_ir`` model:
+    functions inlined, constants folded, unused nodes dropped, constants lifted, common
+    subexpressions merged.
+
+    Why, for the stage graphs: they are thousands of elementwise ops (the medians' sorting
+    networks, the planes' warps) on which the rewrite rules match almost nothing (3,117 nodes
+    without them, 3,107 with, the same outputs on a real pair), yet matching them took most of
+    an export: tiny's stage graph in 76 s instead of 187 s on one thread (runs/probe, session
+    2026-12-25), and ``export --from-store`` writes three. The network graphs keep the whole
+    optimizer."""
+    import onnx_ir as ir
+    import onnx_ir.passes.common as common
+    from onnxscript.optimizer import _constant_folding
+
+    fold = ir.passes.PassManager([_constant_folding.FoldConstantsPass(
+        shape_inference=True, input_size_limit=_constant_folding.DEFAULT_CONSTANT_FOLD_INPUT_SIZE_LIMIT,
+        output_size_limit=_constant_folding.DEFAULT_CONSTANT_FOLD_OUTPUT_SIZE_LIMIT),
+        common.RemoveUnusedNodesPass(), common.RemoveUnusedFunctionsPass(), common.RemoveUnusedOpsetsPass()],
+        steps=2, early_stop=True)
+    ir.passes.Sequential(
+        common.InlinePass(), fold, common.RemoveUnusedNodesPass(),
+        common.LiftConstantsToInitializersPass(lift_all_constants=True, size_limit=0),
+        common.LiftSubgraphInitializersToMainGraphPass(), common.DeduplicateInitializersPass(),
+        common.CommonSubexpressionEliminationPass(), common.OutputFixPass(), common.NameFixPass())(model)
+
+
 def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 512), part: str = "full") -> float:
     """Write ``path``; returns the export wall time in seconds. ``part``: "full" (left, right ->
     disparity[, confidence], with whatever stages the model has), the native runtime's two
@@ -125,18 +152,21 @@ def export_onnx(model: DBStereo, path: Path, sample_hw: tuple[int, int] = (256, 
     path.parent.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     with torch.no_grad():
-        torch.onnx.export(
+        program = torch.onnx.export(
             wrapper,
             args,
-            str(path),
             input_names=inputs,
             output_names=names,
             dynamic_shapes=shapes,
             opset_version=OPSET,
             dynamo=True,
-            external_data=False,
             verbose=False,
+            optimize=part != "stage",
         )
+    assert program is not None  # dynamo=True always returns the program
+    if part == "stage":
+        fold_without_rewrites(program.model)
+    program.save(str(path), external_data=False)
     import onnx
 
     from ..graph_rewrite import gather_indices_int32
