@@ -33,8 +33,11 @@ def figures(key: str, summary: dict) -> dict[str, float]:
         return out
     if "model_corners" in summary:
         c = summary["model_corners"]
-        return {f"{name} median px": c["median_px"], f"{name} > 1 px %": c["over1_percent"],
-                f"{name} > 3 px %": c["over3_percent"]}
+        out = {f"{name} median px": c["median_px"], f"{name} > 1 px %": c["over1_percent"],
+               f"{name} > 3 px %": c["over3_percent"]}
+        if "model_vs_sgbm" in summary:
+            out[f"{name} off strict SGBM > 3 px %"] = summary["model_vs_sgbm"]["off3_percent"]
+        return out
     m = summary["model"]
     return {f"{name} EPE px": m["epe"], f"{name} bad-1 %": m["bad1"], f"{name} bad-2 %": m["bad2"]}
 

@@ -215,8 +215,8 @@ def record_in_card(model_dir: str, summary: dict, command: str, quality: str | N
     target[key] = {
         "command": command, "pairs": summary["pairs"], "machine": f"{platform.machine()}, {os_cpus()} CPUs",
         **{k: summary[k] for k in ("model", "sgbm_holes", "sgbm_filled", "sgbm_density_percent", "model_corners",
-                                   "sgbm_corners", "calibration", "focal_px", "baseline", "sgbm", "sgbm_range", "frames",
-                                   "sigma", "noise_draws")
+                                   "sgbm_corners", "model_vs_sgbm", "calibration", "focal_px", "baseline", "sgbm",
+                                   "sgbm_range", "frames", "sigma", "noise_draws")
            if k in summary},
     }
     manifest.write(path / "model.json")

@@ -68,6 +68,18 @@ def corner_truth(left: np.ndarray, right: np.ndarray, pattern: tuple[int, int]) 
     return cl, cl[:, 0] - cr[:, 0]
 
 
+def off_board(points: np.ndarray, shape: tuple[int, int], scale: float = 1.8) -> np.ndarray:
+    """(H, W) bool: the pixels away from the chessboard whose inner corners are ``points``. The
+    corners' hull, grown about its centre by ``scale``, covers the outer squares and the white
+    border too (9x6 inner corners span 8x5 squares of a board about 12x9 squares wide)."""
+    hull = cv2.convexHull(points.astype(np.float32)).reshape(-1, 2)
+    centre = hull.mean(axis=0)
+    grown = np.round(centre + (hull - centre) * scale).astype(np.int32)
+    board = np.zeros(shape, np.uint8)
+    cv2.fillConvexPoly(board, grown, 1)
+    return board == 0
+
+
 def sample(img: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Bilinear samples of (H, W) float ``img`` at (N, 2) x, y points; NaN stays NaN."""
     x, y = points[:, 0].astype(np.float32)[None], points[:, 1].astype(np.float32)[None]
@@ -109,6 +121,7 @@ def evaluate_rig_corners(predict: Predictor | None, folder: str | Path, baseline
     folder = Path(folder)
     named, rectified, cal, cal_source, rect = rectified_pairs(folder, pattern, square)
     rows, model_err, model_conf, sgbm_err = [], [], [], []
+    answered = off = total = 0  # off the board: strict SGBM's answered pixels, the model's off them by > 3 px
     for (pid, _, _), (rl, rr) in zip(named, rectified, strict=True):
         truth = corner_truth(rl, rr, pattern)
         if truth is None:
@@ -134,6 +147,10 @@ def evaluate_rig_corners(predict: Predictor | None, folder: str | Path, baseline
             err = np.abs(sample(np.nan_to_num(raw, nan=-1e6), pts) - disp)
             sgbm_err.append(err)
             row["sgbm_median_px"] = float(np.median(err))
+            if predict is not None:
+                ok = np.isfinite(raw) & off_board(pts, raw.shape)
+                answered, total = answered + int(ok.sum()), total + ok.size
+                off += int((np.abs(pred[ok] - raw[ok]) > 3.0).sum())
         rows.append(row)
     summary: dict = {"pairs": len(named), "data": f"rig-corners:{folder}", "split": "all", "size": [cal.image_size[1],
                      cal.image_size[0]], "calibration": cal_source, "focal_px": rect.focal_px,
@@ -145,6 +162,15 @@ def evaluate_rig_corners(predict: Predictor | None, folder: str | Path, baseline
         summary["sgbm_corners"] = corner_summary(np.concatenate(sgbm_err))
         if baseline == "sgbm-192":
             summary["sgbm_range"] = "192 disparities"
+    if answered:
+        # The room around the board: where a strict SGBM answers (its uniqueness and left-right
+        # checks, holes left as holes), the share where the model's answer is more than 3 px from
+        # SGBM's. Not truth (SGBM errs too); it is how issue 39 measured an unseen robot camera with
+        # no ground truth, so the rig, a real grey camera, gives that measure here. The board is
+        # left out: there the corners are the truth, and SGBM takes the wrong period of its
+        # squares on whole rows of them (its corners' > 3 px share above).
+        summary["model_vs_sgbm"] = {"region": "off the board", "sgbm_answered_percent": 100.0 * answered / total,
+                                    "off3_percent": 100.0 * off / answered}
     return {"summary": summary, "per_image": rows}
 
 
@@ -159,6 +185,10 @@ def format_corner_table(summary: dict, label: str) -> str:
     if by:
         lines.append("> 3 px among the most confident corners: " + ", ".join(
             f"{k:g} %: {v:.1f}" for k, v in zip(by["kept_percent"], by["over3_percent"], strict=True)))
+    agree = summary.get("model_vs_sgbm")
+    if agree:
+        lines.append(f"off the board, where a strict SGBM 3-way answers ({agree['sgbm_answered_percent']:.1f} % of "
+                     f"those pixels), {label} is more than 3 px from it on {agree['off3_percent']:.2f} %")
     lines.append(f"pairs: {summary['pairs']}  data: {summary['data']}  calibration: {summary['calibration']}  "
                  f"rectified f {summary['focal_px']:.1f} px, baseline {summary['baseline']:.4f}")
     return "\n".join(lines)

@@ -13,7 +13,7 @@ import pytest
 from conftest import ROOT
 
 from dbstereo.calibration import StereoCalibration, read_calibration, rectification
-from dbstereo.rig_corners import corner_summary, evaluate_rig_corners, rig_pairs
+from dbstereo.rig_corners import corner_summary, corner_truth, evaluate_rig_corners, off_board, rectified_pairs, rig_pairs
 
 F, W, H, BASELINE = 500.0, 640, 480, 0.08
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])
@@ -69,6 +69,43 @@ def test_corner_truth_is_the_geometry_and_sgbm_finds_it(tmp_path):
     assert s["sgbm_corners"]["median_px"] < 0.5
 
 
+def test_the_model_is_measured_against_strict_sgbm_where_sgbm_answers(tmp_path):
+    """The rig's measure for a camera with no ground truth: off the board, where the strict SGBM
+    answers, the share of the pixels where the model's answer is more than 3 px from SGBM's."""
+    from dbstereo.sgbm import fill_holes, sgbm_disparity
+
+    make_rig(tmp_path / "rig", with_calibration=True)
+    nd = 208  # what evaluate_rig_corners gives SGBM for truth up to MAX_TRUTH
+
+    def as_sgbm(left, right):
+        return fill_holes(sgbm_disparity(left, right, nd)), None
+
+    def off_by_5(left, right):
+        return as_sgbm(left, right)[0] + 5.0, None
+
+    def every_other_row_off(left, right):
+        return as_sgbm(left, right)[0] + 5.0 * (np.arange(left.shape[0])[:, None] % 2), None
+
+    got = {fn.__name__: evaluate_rig_corners(fn, tmp_path / "rig", baseline="sgbm")["summary"]["model_vs_sgbm"]
+           for fn in (as_sgbm, off_by_5, every_other_row_off)}
+    assert 10 < got["as_sgbm"]["sgbm_answered_percent"] < 100
+    assert got["as_sgbm"]["off3_percent"] == 0.0 and got["off_by_5"]["off3_percent"] == 100.0
+    assert 40 < got["every_other_row_off"]["off3_percent"] < 60
+    assert "model_vs_sgbm" not in evaluate_rig_corners(None, tmp_path / "rig", baseline="sgbm")["summary"]
+
+
+def test_off_the_board_leaves_out_its_outer_squares_and_keeps_the_room(tmp_path):
+    make_rig(tmp_path / "rig", with_calibration=True)
+    _, rectified, *_ = rectified_pairs(tmp_path / "rig")
+    left, right = rectified[0]
+    pts, _ = corner_truth(left, right, (9, 6))
+    room = off_board(pts, left.shape)
+    step = pts[1] - pts[0]  # one square along the first row
+    inside = np.vstack([pts, pts[0] - step, pts[8] + step]).round().astype(int)  # the outer squares too
+    assert not room[inside[:, 1], inside[:, 0]].any()
+    assert room[0, 0] and room[-1, -1] and 0.3 < room.mean() < 0.95
+
+
 def test_without_a_calibration_file_the_pairs_calibrate_the_rig(tmp_path):
     make_rig(tmp_path / "rig", with_calibration=False)
     result = evaluate_rig_corners(None, tmp_path / "rig", baseline=None)
@@ -110,6 +147,7 @@ def test_evaluate_cli_reports_corners_next_to_sgbm(tmp_path, model_store):
     s = json.loads(out.read_text())["summary"]
     assert s["model_corners"]["corners"] == s["sgbm_corners"]["corners"] == 4 * 54
     assert len(s["model_corners"]["over3_by_confidence"]["over3_percent"]) == 5
+    assert "more than 3 px from it" in r.stdout and 0 <= s["model_vs_sgbm"]["off3_percent"] <= 100
 
 
 def test_only_numbered_pairs_are_pairs(tmp_path):
