@@ -284,6 +284,24 @@ def _stage_free_entry(model: DBStereo, folder: Path) -> dict:
             "upsampler": "dbstereo.runtime.context_upsampler"}
 
 
+def die_with_parent(parent: int) -> None:
+    """A worker's initializer: on Linux, the kernel kills this process when the one that started
+    it dies (PR_SET_PDEATHSIG), and it exits now if that already happened. Why: a killed export
+    (a test's timeout, Ctrl-C twice, the OOM killer) left its spawned workers tracing on for
+    minutes as orphans, holding a core each."""
+    import os
+    import signal
+    import sys
+
+    if sys.platform.startswith("linux"):
+        import ctypes
+
+        pr_set_pdeathsig = 1
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
+    if os.getppid() != parent:
+        os._exit(1)
+
+
 def _export_job(job: GraphJob) -> float:
     torch.set_num_threads(1)  # tracing is single-threaded; the sibling exports have the other cores
     model, path, part = job
@@ -309,7 +327,8 @@ def export_graphs(jobs: list[GraphJob], workers: int | None = None) -> None:
 
     # Slowest first (the networks), so that the short stage graphs fill the gaps at the end.
     ordered = sorted(jobs, key=lambda j: j[2] == "stage")
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
         list(pool.map(_export_job, ordered))
 
 
