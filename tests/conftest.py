@@ -48,6 +48,17 @@ def tiny_export(tmp_path_factory):
     return ckpt, exported, out
 
 
+def one_phase_runner(folder: Path):
+    """The folder's runtime at one phase of the network's grid, no wide-range pass: the function a
+    PyTorch model computes in one pass (the runtime's merge of two phases is held by
+    tests/test_grid_phases.py)."""
+    from dbstereo.runtime.executor import OnnxStereo
+
+    runner = OnnxStereo(folder, intra_threads=2, wide_range=False)
+    runner.manifest.network_phases = 1
+    return runner
+
+
 def png_bytes(img) -> bytes:
     """RGB (or gray, RGBA, 16-bit) numpy image -> PNG bytes."""
     import cv2

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, one_phase_runner
 
 from dbstereo.training.checkpoints import load_model_from_checkpoint
 from dbstereo.training.config import DistillConfig
@@ -54,13 +54,10 @@ def test_a_checkpoint_evaluates_as_its_export_would_run():
     the PyTorch network with the guided stage and no refinement, as the exported folder runs at one
     phase of its grid, in one pass."""
     from dbstereo.evaluate import evaluate
-    from dbstereo.runtime.executor import OnnxStereo
 
     kw = {"data": "synthetic", "count": 2, "height": 128, "width": 256, "max_disparity": 192, "threads": 2,
           "split": "val"}
-    runner = OnnxStereo(TINY, intra_threads=2, wide_range=False)
-    runner.manifest.network_phases = 1  # the torch model is one pass of its grid (test_grid_phases.py: the merge)
-    onnx = evaluate(runner.predict_all, **kw)["summary"]["model"]["epe"]
+    onnx = evaluate(one_phase_runner(TINY).predict_all, **kw)["summary"]["model"]["epe"]
     shipped = evaluate(TINY / "weights.pt", as_shipped=True, **kw)["summary"]["model"]
     assert abs(shipped["epe"] - onnx) < 0.02, (shipped["epe"], onnx)
     assert "as shipped" in shipped["name"]

@@ -13,7 +13,15 @@ import pytest
 from conftest import ROOT
 
 from dbstereo.calibration import StereoCalibration, read_calibration, rectification
-from dbstereo.rig_corners import corner_summary, corner_truth, evaluate_rig_corners, off_board, rectified_pairs, rig_pairs
+from dbstereo.rig_corners import (
+    MAX_TRUTH,
+    corner_summary,
+    corner_truth,
+    evaluate_rig_corners,
+    off_board,
+    rectified_pairs,
+    rig_pairs,
+)
 
 F, W, H, BASELINE = 500.0, 640, 480, 0.08
 K = np.array([[F, 0, W / 2], [0, F, H / 2], [0, 0, 1]])
@@ -75,7 +83,7 @@ def test_the_model_is_measured_against_strict_sgbm_where_sgbm_answers(tmp_path):
     from dbstereo.sgbm import fill_holes, sgbm_disparity
 
     make_rig(tmp_path / "rig", with_calibration=True)
-    nd = 208  # what evaluate_rig_corners gives SGBM for truth up to MAX_TRUTH
+    nd = int(np.ceil(MAX_TRUTH / 16 + 1) * 16)  # evaluate_rig_corners' SGBM range: this rig's truth is under MAX_TRUTH
 
     def as_sgbm(left, right):
         return fill_holes(sgbm_disparity(left, right, nd)), None

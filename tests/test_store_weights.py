@@ -11,7 +11,7 @@ import numpy as np
 import onnxruntime as ort
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, one_phase_runner
 
 from dbstereo.data.datasets import SyntheticSplit
 from dbstereo.runtime.executor import OnnxStereo
@@ -23,14 +23,6 @@ SHIPPED = sorted(p for p in (ROOT / "model_store").iterdir() if (p / "model.json
 def _pair(i: int = 0, h: int = 128, w: int = 256):
     s = SyntheticSplit("test", i + 1, h, w)[i]
     return s["left"], s["right"]
-
-
-def _one_phase(folder):
-    """The folder's runtime at one phase of the network's grid: the torch model is one pass (the
-    runtime's merge of two phases is held by tests/test_grid_phases.py)."""
-    runner = OnnxStereo(folder, intra_threads=2, wide_range=False)
-    runner.manifest.network_phases = 1
-    return runner
 
 
 def _torch_predict(model, left, right):
@@ -57,7 +49,7 @@ def test_every_shipped_model_carries_weights_that_compute_its_graph(folder):
     model = load_store_weights(folder)
     left, right = _pair()
     disp, conf = _torch_predict(model, left, right)
-    want, want_conf = _one_phase(folder).predict_all(left, right)
+    want, want_conf = one_phase_runner(folder).predict_all(left, right)
     _same_function(disp, conf, want, want_conf)
 
 
@@ -67,7 +59,7 @@ def test_weights_recovered_from_a_graph_compute_that_graph():
     model = weights_from_onnx(folder)
     left, right = _pair(1)
     disp, conf = _torch_predict(model, left, right)
-    want, want_conf = _one_phase(folder).predict_all(left, right)
+    want, want_conf = one_phase_runner(folder).predict_all(left, right)
     _same_function(disp, conf, want, want_conf)
 
 
