@@ -8,7 +8,8 @@ has a wide-range pass, the network again at half resolution (refined first where
 by the ``half_stage`` block where the pipeline has one, else the stage), merged into the full
 answer (wide_range.py); then the ``stage`` block once, on the merged map. A quality profile
 (profiles.py) may run the network on views downsampled 2x, leave the wide-range pass out or gate
-it, and refine with another stage block (or none); ``balanced`` is the order above. Only the
+it, refine with another stage block (or none), and end with a left-right check (the mirrored
+pair through the same blocks: left_right.py); ``balanced`` is the order above. Only the
 implementation of each block depends on the provider (``choose``): native steps on the CPU
 provider, where graphs of elementwise full-resolution work are bound by memory traffic, graphs
 on GPU providers, where they are cheap. Both compute the same function (tests/test_pipeline.py
@@ -25,6 +26,7 @@ import numpy as np
 from ..manifest import Manifest
 from . import registry
 from .grid_phases import PHASE_SHIFT, merge_phases, moved, moved_back
+from .left_right import LEFT_RIGHT_THRESHOLD, checked, mirrored_back, mirrored_pair
 from .pipeline import BLOCK_OUTPUTS, Block, Pipeline, Step
 from .profiles import DEFAULT_QUALITY, Profile
 from .sessions import batch_splits, check_io, make_session, run_feeds, verify_files
@@ -199,9 +201,18 @@ class StereoRuntime:
         """(B, 3, H, W) float32 padded views -> [disparity, confidence?], each (B, H, W) float32,
         as the quality's profile runs them (``balanced``: the network, the wide-range pass merged
         in where the manifest has one and its gate lets it run (``last_half_pass`` says whether
-        it did), then the stage). ``wide_range`` False leaves the pass out of this run."""
+        it did), then the stage; where the profile has ``left_right``, the check after it).
+        ``wide_range`` False leaves the pass out of this run."""
         profile = self.profile(quality)
         split = batch_splits(self.providers) if split is None else split
+        outs = self._run_profile(left, right, profile, run_options, split, wide_range)
+        if profile.left_right:
+            outs = self._left_right(outs, left, right, profile, run_options, split, wide_range)
+        return outs
+
+    def _run_profile(self, left: np.ndarray, right: np.ndarray, profile: Profile, run_options, split: bool,
+                     wide_range: bool) -> list[np.ndarray]:
+        """The profile's blocks on the pair, before any left-right check."""
         if profile.network_resolution == "half":
             self.last_half_pass = False
             return self._run_half(left, right, profile, run_options, split)
@@ -219,6 +230,17 @@ class StereoRuntime:
         if profile.stage is not None:
             outs[0] = self.refine(outs[0], left, right, run_options, split, block=profile.stage)
         return outs
+
+    def _left_right(self, outs: list[np.ndarray], left: np.ndarray, right: np.ndarray, profile: Profile,
+                    run_options, split: bool, wide_range: bool) -> list[np.ndarray]:
+        """The left-right check (left_right.py): the mirrored pair through the same profile, then
+        the left answer's occluded pixels filled from the background, their confidence 0."""
+        ran_half_pass = self.last_half_pass  # the left answer's, which the mirrored run would overwrite
+        mirrored = self._run_profile(*mirrored_pair(left, right), profile, run_options, split, wide_range)
+        self.last_half_pass = ran_half_pass
+        disp, conf, _ = checked(outs[0], mirrored_back(mirrored[0]), LEFT_RIGHT_THRESHOLD,
+                                outs[1] if len(outs) > 1 else None)
+        return [disp] if conf is None else [disp, conf]
 
     def network_views(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The views the network's pass at the working resolution sees: smoothed by the

@@ -13,7 +13,10 @@ function for the same name. Each profile says:
   pass shows near evidence), or off;
 - ``stage`` / ``stage_resolution``: which stage block refines (``stage``; ``half_stage``, one
   propagation round; ``deep_stage``, more rounds; or none), at the working resolution or at the
-  network's.
+  network's;
+- ``left_right``: a left-right check after it (left_right.py): the pair as the right camera
+  sees it through the same blocks, and the left answer's occluded pixels filled from the
+  background (twice the work; ``best`` has it).
 
 ``balanced`` is the folder's pipeline exactly as it ran before profiles existed, so a request
 without ``quality`` gets the answer it always got. Torch-free: the service validates manifests
@@ -45,6 +48,7 @@ class Profile(BaseModel):
     wide_range: Literal["manifest", "gated", "off"] = "manifest"
     stage: StageBlock | None = "stage"
     stage_resolution: Literal["full", "network"] = "full"
+    left_right: bool = False
     metrics: dict[str, Any] = {}
     latency: dict[str, Any] = {}
 
@@ -64,7 +68,9 @@ def standard_profiles(pipeline: Pipeline) -> dict[str, Profile]:
       better bad-2 on Aloe);
     - ``balanced``: the pipeline as it always ran, at the manifest's ``network_phases``;
     - ``best``: ``balanced`` with the ``deep_stage`` block (more propagation rounds), where the
-      folder has one.
+      folder has one, and the left-right check (left_right.py: twice the work; on tiny 3.13.0's
+      balanced it took Aloe bad-2 from 10.67 to 10.04 % and bad-1 from 15.92 to 14.68 %, with
+      flicker within 0.05 points and EPE 0.07 px higher, docs/experiments.md).
     """
     stage: StageBlock | None = "stage" if pipeline.stage is not None else None
     profiles = {
@@ -76,7 +82,9 @@ def standard_profiles(pipeline: Pipeline) -> dict[str, Profile]:
     }
     if pipeline.deep_stage is not None:
         profiles["best"] = Profile(description="balanced, with more propagation rounds in the full-resolution "
-                                               "stage", stage="deep_stage")
+                                               "stage and a left-right check: the pixels the right camera "
+                                               "cannot see take the background's disparity, confidence 0",
+                                   stage="deep_stage", left_right=True)
     return profiles
 
 
