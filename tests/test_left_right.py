@@ -24,10 +24,10 @@ def scene(width: int = 160) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     x = np.arange(width, dtype=np.float32)
     truth = np.where((x >= X0) & (x < X1), FRONT, BACK).astype(np.float32)
     smeared = truth.copy()
-    strip = (x >= X0 - (FRONT - BACK)) & (x < X0)
-    smeared[strip] = BACK + (x[strip] - (X0 - 20)) / 20 * (FRONT - BACK)
-    xr = np.arange(width, dtype=np.float32)
-    right = np.where((xr >= X0 - FRONT) & (xr < X1 - FRONT), FRONT, BACK).astype(np.float32)
+    ramp = FRONT - BACK  # the strip's width: as far as the bar's match moves past the wall's
+    strip = (x >= X0 - ramp) & (x < X0)
+    smeared[strip] = BACK + (x[strip] - (X0 - ramp)) / ramp * (FRONT - BACK)
+    right = np.where((x >= X0 - FRONT) & (x < X1 - FRONT), FRONT, BACK).astype(np.float32)
     return smeared[None].repeat(4, 0), right[None].repeat(4, 0), truth[None].repeat(4, 0)
 
 
