@@ -81,6 +81,9 @@ class Manifest(BaseModel):
         phases = {self.network_phases, *(p.network_phases for p in (self.profiles or {}).values())}
         if 2 in phases and self.confidence_output is None:
             raise ValueError("network_phases 2 merges the phases by their confidence: the model has no confidence output")
+        if any(p.sgbm_fallback for p in (self.profiles or {}).values()) and self.confidence_output is None:
+            raise ValueError("sgbm_fallback takes SGBM's answer where the confidence is low: the model has no "
+                             "confidence output")
         return self
 
     @property
@@ -113,7 +116,8 @@ class Manifest(BaseModel):
     def resolved_profiles(self) -> dict[str, Profile]:
         """The folder's profiles, each checked against its pipeline: its own, or the standard ones."""
         pipeline = self.resolved_pipeline()
-        profiles = self.profiles if self.profiles is not None else standard_profiles(pipeline)
+        profiles = (self.profiles if self.profiles is not None
+                    else standard_profiles(pipeline, self.confidence_output is not None))
         for name, profile in profiles.items():
             profile.check(name, pipeline)
         return profiles

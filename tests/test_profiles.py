@@ -80,6 +80,7 @@ def test_the_catalogue_lists_each_profile_with_how_it_runs(client):
     assert tiny["profiles"]["fast"]["network_resolution"] == "half"
     assert tiny["profiles"]["best"]["stage"] == "deep_stage"
     assert tiny["profiles"]["best"]["left_right"] is True and tiny["profiles"]["balanced"]["left_right"] is False
+    assert {q: p["sgbm_fallback"] for q, p in tiny["profiles"].items()} == {"fast": False, "balanced": True, "best": True}
     assert all(p["description"] for p in tiny["profiles"].values())
 
 

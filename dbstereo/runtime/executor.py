@@ -30,6 +30,7 @@ from .left_right import LEFT_RIGHT_THRESHOLD, checked, mirrored_back, mirrored_p
 from .pipeline import BLOCK_OUTPUTS, Block, Pipeline, Step
 from .profiles import DEFAULT_QUALITY, Profile
 from .sessions import batch_splits, check_io, make_session, run_feeds, verify_files
+from .sgbm_fallback import with_fallback
 from .view_smoothing import smooth_batch
 from .views import pad_to, padded_size, prepare_views
 from .wide_range import WideRange, downsample_views, merge, upsample
@@ -142,6 +143,12 @@ class StereoRuntime:
             raise ValueError(f"model {self.manifest.name!r} offers quality {sorted(self.profiles)}, not {name!r}")
         return self.profiles[name]
 
+    @property
+    def reach(self) -> int:
+        """The widest disparity the pipeline answers: the manifest's, twice that with the
+        wide-range pass (whose half-resolution network reaches twice as far)."""
+        return self.manifest.max_disparity * (2 if self.wide_range is not None else 1)
+
     def wide_range_for(self, profile: Profile) -> WideRange | None:
         """The wide-range pass a profile runs: the manifest's, the manifest's with the default
         gate, or none (also none where the caller turned the pass off)."""
@@ -201,13 +208,16 @@ class StereoRuntime:
         """(B, 3, H, W) float32 padded views -> [disparity, confidence?], each (B, H, W) float32,
         as the quality's profile runs them (``balanced``: the network, the wide-range pass merged
         in where the manifest has one and its gate lets it run (``last_half_pass`` says whether
-        it did), then the stage; where the profile has ``left_right``, the check after it).
+        it did), then the stage; where the profile has ``left_right``, the check after it, and
+        where it has ``sgbm_fallback``, SGBM's answer on the unsure pixels last).
         ``wide_range`` False leaves the pass out of this run."""
         profile = self.profile(quality)
         split = batch_splits(self.providers) if split is None else split
         outs = self._run_profile(left, right, profile, run_options, split, wide_range)
         if profile.left_right:
             outs = self._left_right(outs, left, right, profile, run_options, split, wide_range)
+        if profile.sgbm_fallback:  # the manifest has a confidence output (Manifest refuses it otherwise)
+            outs[0] = with_fallback(outs[0], outs[1], left, right, self.reach, self.manifest.value_range)[0]
         return outs
 
     def _run_profile(self, left: np.ndarray, right: np.ndarray, profile: Profile, run_options, split: bool,

@@ -16,10 +16,12 @@ function for the same name. Each profile says:
   network's;
 - ``left_right``: a left-right check after it (left_right.py): the pair as the right camera
   sees it through the same blocks, and the left answer's occluded pixels filled from the
-  background (twice the work; ``best`` has it).
+  background (twice the work; ``best`` has it);
+- ``sgbm_fallback``: SGBM's answer where the network's confidence is low and a strict SGBM
+  answers near it (sgbm_fallback.py), last.
 
-``balanced`` is the folder's pipeline exactly as it ran before profiles existed, so a request
-without ``quality`` gets the answer it always got. Torch-free: the service validates manifests
+``balanced`` is the default, the folder's pipeline with the fallback added (tiny 3.15.0, s
+2.18.0); a request without ``quality`` gets it. Torch-free: the service validates manifests
 with these classes.
 """
 
@@ -49,6 +51,7 @@ class Profile(BaseModel):
     stage: StageBlock | None = "stage"
     stage_resolution: Literal["full", "network"] = "full"
     left_right: bool = False
+    sgbm_fallback: bool = False
     metrics: dict[str, Any] = {}
     latency: dict[str, Any] = {}
 
@@ -58,15 +61,22 @@ class Profile(BaseModel):
             raise ValueError(f"profile {name!r} refines with {self.stage!r}, which the pipeline has no block for")
 
 
-def standard_profiles(pipeline: Pipeline) -> dict[str, Profile]:
+_FALLBACK_NOTE = "; where the network is unsure, a strict SGBM's answer near it"
+
+
+def standard_profiles(pipeline: Pipeline, confidence: bool = True) -> dict[str, Profile]:
     """The profiles a folder offers where its manifest lists none (folders written before
-    profiles), and the ones ``dbstereo export`` writes:
+    profiles), and the ones ``dbstereo export`` writes; ``confidence``: whether the model has a
+    confidence output, which the SGBM fallback needs:
 
     - ``fast``: the network (one phase of its grid) and the stage on views downsampled 2x, the
       answer upsampled (``python -m bench.profiles``: at 640x480 about a quarter of
       ``balanced``'s time; with the stage at full resolution instead, 1.6x fast's time for no
-      better bad-2 on Aloe);
-    - ``balanced``: the pipeline as it always ran, at the manifest's ``network_phases``;
+      better bad-2 on Aloe); no fallback, whose SGBM would add most of fast's time again;
+    - ``balanced``: the network at the manifest's ``network_phases``, the wide-range pass, the
+      stage, and SGBM's answer where the network is unsure (sgbm_fallback.py: on tiny 3.14.0 it
+      took Aloe bad-2 from 10.67 to 9.83 %, bad-1 from 15.92 to 14.62 % and textured flicker from
+      3.65 to 3.04 %, docs/experiments.md);
     - ``best``: ``balanced`` with the ``deep_stage`` block (more propagation rounds), where the
       folder has one, and the left-right check (left_right.py: twice the work; on tiny 3.13.0's
       balanced it took Aloe bad-2 from 10.67 to 10.04 % and bad-1 from 15.92 to 14.68 %, with
@@ -78,20 +88,23 @@ def standard_profiles(pipeline: Pipeline) -> dict[str, Profile]:
                                     "no wide-range pass; upsampled to the request's size", network_resolution="half",
                         network_phases=1, wide_range="off", stage=stage, stage_resolution="network"),
         "balanced": Profile(description="the default: network and stage at the working resolution, with the "
-                                        "manifest's wide-range pass", stage=stage),
+                                        "manifest's wide-range pass" + (_FALLBACK_NOTE if confidence else ""), stage=stage,
+                            sgbm_fallback=confidence),
     }
     if pipeline.deep_stage is not None:
         profiles["best"] = Profile(description="balanced, with more propagation rounds in the full-resolution "
                                                "stage and a left-right check: the pixels the right camera "
-                                               "cannot see take the background's disparity, confidence 0",
-                                   stage="deep_stage", left_right=True)
+                                               "cannot see take the background's disparity, confidence 0"
+                                               + (_FALLBACK_NOTE if confidence else ""),
+                                   stage="deep_stage", left_right=True, sgbm_fallback=confidence)
     return profiles
 
 
-def profiles_for(pipeline: Pipeline, previous: dict[str, Profile] | None = None) -> dict[str, Profile]:
+def profiles_for(pipeline: Pipeline, previous: dict[str, Profile] | None = None, confidence: bool = True
+                 ) -> dict[str, Profile]:
     """The standard profiles of a (re-)exported pipeline, each keeping what ``previous`` measured
     where its definition is unchanged (a re-export of the same weights and blocks)."""
-    out = standard_profiles(pipeline)
+    out = standard_profiles(pipeline, confidence)
     for name, profile in out.items():
         old = (previous or {}).get(name)
         if old is not None and old.model_dump(exclude={"metrics", "latency"}) == profile.model_dump(
