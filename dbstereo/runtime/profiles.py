@@ -76,7 +76,7 @@ def standard_profiles(pipeline: Pipeline, confidence: bool = True) -> dict[str, 
     - ``balanced``: the network at the manifest's ``network_phases``, the wide-range pass, the
       stage, and SGBM's answer where the network is unsure (sgbm_fallback.py: on tiny 3.14.0 it
       took Aloe bad-2 from 10.67 to 9.83 %, bad-1 from 15.92 to 14.62 % and textured flicker from
-      3.65 to 3.04 %, docs/experiments.md);
+      3.65 to 3.08 %, the card commands rerun; docs/experiments.md);
     - ``best``: ``balanced`` with the ``deep_stage`` block (more propagation rounds), where the
       folder has one, and the left-right check (left_right.py: twice the work; on tiny 3.13.0's
       balanced it took Aloe bad-2 from 10.67 to 10.04 % and bad-1 from 15.92 to 14.68 %, with
