@@ -77,7 +77,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     name = args.name or f"dbstereo-{model.cfg.name}"
     manifest = build_manifest(model, onnx_path, name, args.version, training=training, metrics=card.get("metrics", {}))
     manifest.pipeline = pipeline
-    manifest.profiles = profiles_for(pipeline, confidence=manifest.confidence_output is not None)
+    manifest.profiles = profiles_for(pipeline, confidence=manifest.has_confidence)
     # Served on the views it learnt on (load_model_from_checkpoint reads its --view-sigma) unless told.
     manifest.network_view_sigma = model.network_view_sigma if args.network_view_sigma is None \
         else args.network_view_sigma
@@ -115,7 +115,7 @@ def _export_from_store(args: argparse.Namespace) -> int:
     manifest = build_manifest(model, onnx_path, args.name or shipped.name, shipped.version,
                               training=shipped.training, metrics=shipped.metrics)
     manifest.pipeline = pipeline
-    manifest.profiles = profiles_for(pipeline, shipped.profiles, manifest.confidence_output is not None)
+    manifest.profiles = profiles_for(pipeline, shipped.profiles, manifest.has_confidence)
     manifest.wide_range, manifest.network_view_sigma = shipped.wide_range, shipped.network_view_sigma
     manifest.network_phases = shipped.network_phases
     manifest.write(out / "model.json")
@@ -177,7 +177,7 @@ def _cmd_export_pipeline(args: argparse.Namespace) -> int:
     from .manifest import sha256_of
 
     manifest.pipeline, manifest.stage_graph = pipeline, None
-    manifest.profiles = profiles_for(pipeline, manifest.profiles, manifest.confidence_output is not None)
+    manifest.profiles = profiles_for(pipeline, manifest.profiles, manifest.has_confidence)
     manifest.sha256 = sha256_of(folder / manifest.file)
     manifest.write(folder / "model.json")
     print(json.dumps({"model": manifest.name, "graphs": pipeline.graph_files()}))

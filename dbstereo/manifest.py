@@ -79,9 +79,9 @@ class Manifest(BaseModel):
         if self.profiles is not None and "balanced" not in self.profiles:
             raise ValueError("profiles: a folder offers at least 'balanced'")
         phases = {self.network_phases, *(p.network_phases for p in (self.profiles or {}).values())}
-        if 2 in phases and self.confidence_output is None:
+        if 2 in phases and not self.has_confidence:
             raise ValueError("network_phases 2 merges the phases by their confidence: the model has no confidence output")
-        if any(p.sgbm_fallback for p in (self.profiles or {}).values()) and self.confidence_output is None:
+        if any(p.sgbm_fallback for p in (self.profiles or {}).values()) and not self.has_confidence:
             raise ValueError("sgbm_fallback takes SGBM's answer where the confidence is low: the model has no "
                              "confidence output")
         return self
@@ -89,6 +89,11 @@ class Manifest(BaseModel):
     @property
     def input_names(self) -> list[str]:
         return [i["name"] for i in self.inputs]
+
+    @property
+    def has_confidence(self) -> bool:
+        """Whether the graph has a confidence output (phase merging and the SGBM fallback need it)."""
+        return self.confidence_output is not None
 
     @property
     def output_names(self) -> list[str]:
@@ -117,7 +122,7 @@ class Manifest(BaseModel):
         """The folder's profiles, each checked against its pipeline: its own, or the standard ones."""
         pipeline = self.resolved_pipeline()
         profiles = (self.profiles if self.profiles is not None
-                    else standard_profiles(pipeline, self.confidence_output is not None))
+                    else standard_profiles(pipeline, self.has_confidence))
         for name, profile in profiles.items():
             profile.check(name, pipeline)
         return profiles

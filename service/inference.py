@@ -75,7 +75,7 @@ def resolve_model(engine: Engine, settings: Settings, name: str | None, needs_co
     model = engine.models.get(name)
     if model is None or not model.warmed:
         raise Problem("unknown-model", f"no model {name!r}; available: {sorted(engine.models)}")
-    if needs_confidence and model.manifest.confidence_output is None:
+    if needs_confidence and not model.manifest.has_confidence:
         raise Problem("confidence-unavailable", f"model {name!r} has no confidence output (exported before it "
                                                 "existed); leave out min_confidence or choose another model")
     return model

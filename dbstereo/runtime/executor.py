@@ -129,7 +129,7 @@ class StereoRuntime:
                                  for s in steps]
         self.providers = (self.blocks["network"][0][1].session.get_providers()
                           if isinstance(self.blocks["network"][0][1], _Graph) else [CPU])
-        self.outputs = list(BLOCK_OUTPUTS["network"][: 2 if manifest.confidence_output else 1])
+        self.outputs = list(BLOCK_OUTPUTS["network"][: 2 if manifest.has_confidence else 1])
         # The manifest's wide-range pass (wide_range.py), unless the caller turns it off.
         self.wide_range = (WideRange.from_manifest(manifest.wide_range)
                            if wide_range and manifest.wide_range is not None else None)
