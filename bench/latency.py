@@ -153,9 +153,9 @@ def sizes_main(args) -> None:
         print(f"{w}x{h}: SGBM {row['opencv-sgbm-3way']['median_ms']:.1f} ms "
               f"({row['opencv-sgbm-3way']['median_ms'] / mp:.0f}/MP)  {cells}  service {args.service_model}: "
               f"adopting {sv['adopting_ms']:.1f} ms, always giving back {sv['always_giving_back_ms']:.1f} ms")
+    command = f"python -m bench.latency --sizes {args.sizes} --repeats {args.repeats}"
     path = write("latency_sizes", {"threads": args.threads, "repeats": args.repeats, "sgbm_num_disparities": 192,
-                                   "machine": machine(), "command": "python -m bench.latency --sizes " + args.sizes,
-                                   "results": rows}, args.record)
+                                   "machine": machine(), "command": command, "results": rows}, args.record)
     print(f"wrote {path}")
 
 
