@@ -145,9 +145,9 @@ class StereoRuntime:
 
     @property
     def reach(self) -> int:
-        """The widest disparity the pipeline answers: the manifest's, twice that with the
-        wide-range pass (whose half-resolution network reaches twice as far)."""
-        return self.manifest.max_disparity * (2 if self.wide_range is not None else 1)
+        """The widest disparity the pipeline answers: the manifest's, times the wide-range pass's
+        scale where it has one (its downsampled network reaches that much farther)."""
+        return self.manifest.max_disparity * (self.wide_range.scale if self.wide_range is not None else 1)
 
     def wide_range_for(self, profile: Profile) -> WideRange | None:
         """The wide-range pass a profile runs: the manifest's, the manifest's with the default
